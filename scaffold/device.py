@@ -8,6 +8,7 @@ take the device from the arrays; ``device=`` is only used to create them.
 from __future__ import annotations
 
 import functools
+import os
 
 DEVICE_CHOICES = ("cpu", "cuda", "cuda:N", "auto")
 
@@ -74,3 +75,15 @@ def resolve_device(device: str | None = "cpu") -> str:
 def cuda_devices() -> list[str]:
     """Names of the CUDA devices Warp can use (empty on a machine without one)."""
     return [str(d) for d in warp().get_devices() if str(d).startswith("cuda")]
+
+
+def available_memory_bytes() -> int:
+    """Memory the OS can give this process now (``MemAvailable``), in bytes."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")

@@ -11,7 +11,6 @@ and :class:`GradedBuilder` (porosity / cell-size maps, blends, hierarchical pore
 
 from __future__ import annotations
 
-import os
 import time
 import warnings
 from collections.abc import Callable
@@ -20,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scaffold.design import Domain, Grid, Lattice
+from scaffold.device import available_memory_bytes
 from scaffold.grading import check_target
 from scaffold.meshing import Mesh
 
@@ -53,18 +53,6 @@ class Result:
 
     mesh: Mesh
     report: dict = field(repr=False)
-
-
-def available_memory_bytes() -> int:
-    """Memory the OS can give this process now (``MemAvailable``), in bytes."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
 
 
 def check_resolution(lattice: Lattice, grid: Grid) -> None:

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from scaffold.cli.generate import check_output_paths, stage_progress
+from scaffold.cli.generate import check_output_paths
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -120,6 +120,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="MM",
         help="porosity-map window edge in mm, one value or z y x",
     )
+    b = p.add_argument_group("big scans")
+    b.add_argument(
+        "--max-memory",
+        type=float,
+        metavar="GB",
+        help="working memory for one brick; the scan is analysed in z-bricks that fit, with "
+        "the whole volume's answers (default a quarter of the available memory)",
+    )
+    b.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the bricks on a Dask cluster: tcp://host:port, or local[:N] for a local "
+        "cluster of N workers (the 'dask' extra)",
+    )
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
 
@@ -183,10 +197,40 @@ def summary(report: dict, written: list[str]) -> str:
     return "\n".join(lines)
 
 
+class BrickProgress:
+    """A tqdm bar per stage (bricks done, rate, ETA) on stderr, only on a terminal."""
+
+    def __init__(self, *, quiet: bool):
+        self.quiet = quiet or not sys.stderr.isatty()
+        self.bar = None
+        self.stage = None
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if self.quiet:
+            return
+        from tqdm import tqdm
+
+        if stage != self.stage:
+            self.close()
+            self.stage = stage
+            self.bar = tqdm(total=total, desc=stage, unit="brick", file=sys.stderr, leave=False)
+        self.bar.n = done
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
 def run(args) -> int:
     from scaffold.imaging.analysis import AnalysisOptions, analyze, crop_box, crop_to_mask
+    from scaffold.imaging.volume import LazyVolume
     from scaffold.io.files import write_json
     from scaffold.io.images import load_volume
+
+    def open_volume(path, voxel_size=None):  # until the lazy readers land
+        return LazyVolume.from_volume(load_volume(path, voxel_size=voxel_size))
 
     if (args.porosity_map is None) != (args.window is None):
         raise ValueError("--porosity-map and --window go together (the map needs a window size)")
@@ -218,18 +262,34 @@ def run(args) -> int:
     voxel = None
     if args.voxel_size is not None:
         voxel = args.voxel_size[0] if len(args.voxel_size) == 1 else tuple(args.voxel_size)
-    volume = load_volume(args.input, voxel_size=voxel)
+    if args.max_memory is not None and not args.max_memory > 0:
+        raise ValueError(f"--max-memory must be a positive number of GB, got {args.max_memory:g}")
+    volume = open_volume(args.input, voxel_size=voxel)
     roi = None
     if args.roi_box is not None:
         volume = crop_box(volume, args.roi_box)
     elif args.roi is not None:
-        mask = load_volume(args.roi, voxel_size=volume.voxel_size_mm)
-        volume, roi = crop_to_mask(volume, mask.data)
-    step, close = stage_progress(9, quiet=args.quiet)
+        mask = open_volume(args.roi, voxel_size=volume.voxel_size_mm)
+        volume, roi = crop_to_mask(volume, mask)
+    from scaffold.cli.tiled import _client
+
+    client, cluster = _client(args.scheduler)
+    bars = BrickProgress(quiet=args.quiet)
     try:
-        result = analyze(volume, options, roi=roi, progress=step)
+        result = analyze(
+            volume,
+            options,
+            roi=roi,
+            max_memory=None if args.max_memory is None else args.max_memory * 1e9,
+            client=client,
+            progress=bars,
+        )
     finally:
-        close()
+        bars.close()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
     report = result.report
     written = []
     if args.porosity_map is not None:

@@ -321,7 +321,8 @@ def _region(args):
 
 
 def _needs_tiling(args, grid) -> bool:
-    from scaffold.generate import BYTES_PER_NODE, available_memory_bytes
+    from scaffold.device import available_memory_bytes
+    from scaffold.generate import BYTES_PER_NODE
 
     if args.max_memory is not None or args.scheduler or args.devices:
         return True

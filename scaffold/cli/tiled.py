@@ -50,7 +50,7 @@ def run_tiled(args, lattice, domain, grid, region_size=None) -> dict:
 
     if Path(args.output).suffix.lower() != ".stl" or args.ascii:
         raise ValueError("tiled generation streams binary STL: use -o FILE.stl without --ascii")
-    from scaffold.generate import available_memory_bytes
+    from scaffold.device import available_memory_bytes
 
     if args.max_memory is not None and not args.max_memory > 0:
         raise ValueError(f"--max-memory must be positive, got {args.max_memory:g} GB")

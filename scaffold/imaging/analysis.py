@@ -16,7 +16,7 @@ import numpy as np
 
 from scaffold.imaging import morphometry as morph
 from scaffold.imaging.porosity_map import PorosityMap
-from scaffold.imaging.volume import Volume
+from scaffold.imaging.volume import LazyVolume, Volume
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -93,37 +93,41 @@ class AnalysisOptions:
 class Analysis:
     """Result of :func:`analyze`.
 
+    A big scan is never held whole: the result keeps the measures, the shown slice and the
+    porosity maps (when asked for), not the volume's masks.
+
     Attributes
     ----------
     report : dict
         JSON-ready (NaN replaced by None).
-    volume : Volume
-        The analysed (cropped) volume.
-    mask : (Z, Y, X) bool
-        Bone.
-    roi : (Z, Y, X) bool
+    volume : LazyVolume
+        The analysed (cropped) volume, as opened.
     slice_index : int
+        The slice shown and profiled.
+    slice_grey : (Y, X) array
+        Its grey values (the file's dtype).
+    slice_mask, slice_roi : (Y, X) bool
+        Its bone (inside the ROI) and its region of interest.
     quantized : (Y, X) int32
         The shown slice quantised to ``quantize_levels``.
     profiles : dict
         ``{'x': (profile, BezierFit), 'y': (profile, BezierFit)}``.
-    thickness_mm : (Z, Y, X) float32 or None
-        Local thickness of bone (0 elsewhere).
-    spacing_mm : (Z, Y, X) float32 or None
-        Local thickness of the pores (0 elsewhere).
+    slice_thickness_mm, slice_spacing_mm : (Y, X) float32 or None
+        Local thickness of bone and of the pores on the shown slice (0 elsewhere).
     porosity_map, porosity_slices : PorosityMap or None
         3-D window and in-plane (per-slice) window maps.
     """
 
     report: dict
-    volume: Volume
-    mask: np.ndarray
-    roi: np.ndarray
+    volume: LazyVolume
     slice_index: int
+    slice_grey: np.ndarray
+    slice_mask: np.ndarray
+    slice_roi: np.ndarray
     quantized: np.ndarray
     profiles: dict
-    thickness_mm: np.ndarray | None = None
-    spacing_mm: np.ndarray | None = None
+    slice_thickness_mm: np.ndarray | None = None
+    slice_spacing_mm: np.ndarray | None = None
     porosity_map: PorosityMap | None = None
     porosity_slices: PorosityMap | None = None
 
@@ -146,8 +150,12 @@ SKIP_2D = {
 """Measures that need a 3-D volume -> what they are (listed as skipped for 2-D input)."""
 
 
-def crop_box(volume: Volume, box) -> Volume:
-    """The sub-volume ``[z0:z1, y0:y1, x0:x1]`` (voxel indices, half-open), origin moved."""
+def crop_box(volume, box):
+    """The sub-volume ``[z0:z1, y0:y1, x0:x1]`` (voxel indices, half-open), origin moved.
+
+    Takes and returns a :class:`Volume` or a :class:`LazyVolume` (read lazily, cropped slab by
+    slab).
+    """
     try:
         b = [int(v) for v in box]
     except (TypeError, ValueError):
@@ -166,31 +174,60 @@ def crop_box(volume: Volume, box) -> Volume:
     origin = tuple(
         o + s.start * h for o, s, h in zip(volume.origin_mm, sl, volume.voxel_size_mm, strict=True)
     )
+    meta = {**volume.meta, "roi_box": b}
+    if isinstance(volume, LazyVolume):
+        return LazyVolume(
+            shape=tuple(s.stop - s.start for s in sl),
+            dtype=volume.dtype,
+            voxel_size_mm=volume.voxel_size_mm,
+            origin_mm=origin,
+            source=volume.source,
+            meta=meta,
+            reader=_CroppedSlabs(volume, sl[0].start, sl[1], sl[2]),
+        )
     return Volume(
         data=volume.data[tuple(sl)],
         voxel_size_mm=volume.voxel_size_mm,
         origin_mm=origin,
         source=volume.source,
-        meta={**volume.meta, "roi_box": b},
+        meta=meta,
     )
 
 
-def crop_to_mask(volume: Volume, roi: np.ndarray) -> tuple[Volume, np.ndarray]:
-    """Crop ``volume`` to the bounding box of ``roi`` (True = analysed); both returned."""
-    roi = np.asarray(roi)
-    if roi.ndim == 2:
-        roi = roi[np.newaxis]
-    if roi.shape != volume.shape:
-        raise ValueError(f"the ROI mask is {roi.shape}, the image is {volume.shape}")
-    roi = roi != 0
-    if not roi.any():
+class _CroppedSlabs:
+    """Slab reader of a box cut out of a lazy volume."""
+
+    def __init__(self, volume: LazyVolume, z0: int, ys: slice, xs: slice):
+        self.volume, self.z0, self.ys, self.xs = volume, z0, ys, xs
+
+    def __call__(self, z0: int, z1: int) -> np.ndarray:
+        return self.volume.slab(self.z0 + z0, self.z0 + z1)[:, self.ys, self.xs]
+
+
+def crop_to_mask(volume, roi):
+    """Crop ``volume`` to the bounding box of ``roi`` (nonzero = analysed); both returned.
+
+    ``roi`` is an array, a :class:`Volume` or a :class:`LazyVolume` of the image's shape; a
+    lazy one is scanned slab by slab for its box.
+    """
+    src = _roi_source(roi, volume.shape)
+    nz = volume.shape[0]
+    step = max(1, int(2e8 // max(1, volume.shape[1] * volume.shape[2])))
+    lo = np.array([nz, volume.shape[1], volume.shape[2]])
+    hi = np.array([-1, -1, -1])
+    for z in range(0, nz, step):
+        part = src.slab(z, min(z + step, nz)) != 0
+        if part.any():
+            zs = np.flatnonzero(part.any(axis=(1, 2)))
+            ys = np.flatnonzero(part.any(axis=(0, 2)))
+            xs = np.flatnonzero(part.any(axis=(0, 1)))
+            lo = np.minimum(lo, [z + zs[0], ys[0], xs[0]])
+            hi = np.maximum(hi, [z + zs[-1], ys[-1], xs[-1]])
+    if hi[0] < 0:
         raise ValueError("the ROI mask is empty (no nonzero voxel)")
-    idx = np.argwhere(roi)
-    lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
-    box = [int(v) for pair in zip(lo, hi, strict=True) for v in pair]
+    box = [int(v) for pair in zip(lo, hi + 1, strict=True) for v in pair]
     cropped = crop_box(volume, box)
-    sl = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
-    return cropped, roi[sl]
+    return cropped, crop_box(src, box)
 
 
 def _clean(obj):
@@ -227,24 +264,117 @@ def _versions() -> dict:
     }
 
 
+DEFAULT_MEMORY_FRACTION = 0.25
+"""Share of the available memory the brick plan uses when no ``max_memory`` is given."""
+
+
+def _as_lazy(volume) -> LazyVolume:
+    if isinstance(volume, LazyVolume):
+        return volume
+    if isinstance(volume, Volume):
+        return LazyVolume.from_volume(volume)
+    raise TypeError(f"analyze takes a Volume or a LazyVolume, got {type(volume).__name__}")
+
+
+def _roi_source(roi, shape) -> LazyVolume | None:
+    if roi is None:
+        return None
+    if isinstance(roi, (Volume, LazyVolume)):
+        src = _as_lazy(roi)
+    else:
+        arr = np.asarray(roi)
+        if arr.ndim == 2:
+            arr = arr[np.newaxis]
+        src = LazyVolume.from_volume(
+            Volume(data=arr.astype(np.uint8) if arr.dtype == bool else arr, voxel_size_mm=1.0)
+        )
+    if tuple(src.shape) != tuple(shape):
+        raise ValueError(f"the ROI mask is {tuple(src.shape)}, the image is {tuple(shape)}")
+    return src
+
+
+def _threshold(opt, inp, bricks, parts, client):
+    """The segmentation threshold from the brick statistics (the whole volume's)."""
+    from scaffold.imaging import bricks as bk
+    from scaffold.imaging.segment import parse_threshold
+
+    method, choose = parse_threshold(opt.threshold)
+    lo = min(p.smooth_min for p in parts)
+    hi = max(p.smooth_max for p in parts)
+    if method == "number":
+        return method, choose(None, None), (lo, hi)
+    if lo == hi:
+        raise ValueError(
+            f"the image has a single grey value ({lo:g}); nothing to separate into bone and pores"
+        )
+    if method == "gradient":
+        if len(bricks) > 1:
+            raise ValueError(
+                "--threshold gradient needs the whole volume in memory at once; this scan is "
+                f"analysed in {len(bricks)} bricks: use otsu, multi-otsu:K or a grey value, or "
+                "a larger --max-memory"
+            )
+        img, _ = inp.grey(0, inp.volume.shape[0])
+        roi = None if inp.roi is None else inp.roi_slab(0, inp.volume.shape[0])
+        return method, choose(img, roi), (lo, hi)
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    if all(p.uniques is not None for p in parts):
+        vals = np.concatenate([p.uniques[0] for p in parts])
+        cnts = np.concatenate([p.uniques[1] for p in parts])
+        counts, edges = np.histogram(vals, bins=256, range=(lo32, hi32), weights=cnts)
+    else:
+        counts = sum(
+            bk.run_tasks(
+                bk.histogram_brick, bricks, client=client, inp=inp, lo=lo32, hi=hi32, bins=256
+            )
+        )
+        edges = np.histogram_bin_edges(np.array([lo32, hi32]), bins=256, range=(lo32, hi32))
+    return method, _threshold_from_histogram(method, np.asarray(counts), edges), (lo, hi)
+
+
+def _threshold_from_histogram(method: str, counts: np.ndarray, edges: np.ndarray) -> float:
+    from skimage.filters import threshold_multiotsu, threshold_otsu
+
+    centres = (edges[:-1] + edges[1:]) / 2.0
+    hist = (np.asarray(counts, dtype=np.int64), centres)
+    if method == "otsu":
+        return float(threshold_otsu(hist=hist))
+    classes = int(method.split(":", 1)[1])
+    if np.count_nonzero(counts) < classes:
+        raise ValueError(
+            f"multi-otsu:{classes} needs at least {classes} distinct grey values, "
+            f"the image has {np.count_nonzero(counts)}"
+        )
+    return float(threshold_multiotsu(classes=classes, hist=hist)[-1])
+
+
 def analyze(
-    volume: Volume,
+    volume,
     options: AnalysisOptions | None = None,
     *,
-    roi: np.ndarray | None = None,
+    roi=None,
+    max_memory: float | None = None,
+    client=None,
     progress=None,
 ) -> Analysis:
-    """Segment and measure a volume.
+    """Segment and measure a scan brick by brick, with the whole volume's answers.
 
     Parameters
     ----------
-    volume : Volume
-        Already cropped to the region of interest's box.
+    volume : Volume or LazyVolume
+        In memory, or opened lazily (:func:`scaffold.io.images.open_volume`): a big scan is
+        read slab by slab and never held whole.
     options : AnalysisOptions, optional
-    roi : (Z, Y, X) bool, optional
-        Analysed voxels (default all).
-    progress : callable(str), optional
-        Called with each stage's name as it starts.
+    roi : (Z, Y, X) bool array, Volume or LazyVolume, optional
+        Analysed voxels (nonzero; default all).
+    max_memory : float [bytes], optional
+        Working-memory budget of one brick (default a quarter of the available memory); the
+        scan is cut into z-bricks that fit (report key ``bricks``). A budget too small for one
+        slice and its halos is refused with the numbers.
+    client : dask.distributed.Client, optional
+        Run the bricks as tasks on this Dask cluster.
+    progress : callable(stage: str, done: int, total: int), optional
+        Called as each stage starts (``done = 0``) and as its bricks finish.
 
     Returns
     -------
@@ -253,96 +383,154 @@ def analyze(
     Raises
     ------
     ValueError
-        Bad options, an empty or all-bone segmentation.
+        Bad options, an empty or all-bone segmentation, a budget too small.
     """
     import warnings
 
-    from scaffold.device import resolve_device
-    from scaffold.imaging.porosity_map import porosity_map
+    from scaffold.device import available_memory_bytes, resolve_device
+    from scaffold.imaging import bricks as bk
+    from scaffold.imaging import thickness as th
+    from scaffold.imaging.porosity_map import window_half_widths
     from scaffold.imaging.profiles import fit_bezier, mean_profiles, quantize
-    from scaffold.imaging.segment import segment
-    from scaffold.imaging.texture import glcm_features
+    from scaffold.imaging.segment import parse_threshold
 
     opt = options or AnalysisOptions()
-    step = progress or (lambda name: None)
+    tell = progress or (lambda stage, done, total: None)
     device = resolve_device(opt.device)
-    vox = volume.voxel_size_mm
-    data = volume.data
-    if roi is None:
-        roi = np.ones(volume.shape, dtype=bool)
-    roi = np.asarray(roi, dtype=bool).reshape(volume.shape)
-    nz = volume.shape[0]
+    lazy = _as_lazy(volume)
+    roi_src = _roi_source(roi, lazy.shape)
+    vox = lazy.voxel_size_mm
+    nz = lazy.shape[0]
     k = nz // 2 if opt.slice_index is None else int(opt.slice_index)
     if not 0 <= k < nz:
         raise ValueError(f"--slice {k} is outside the volume's 0..{nz - 1}")
+    budget = (
+        float(max_memory)
+        if max_memory is not None
+        else (DEFAULT_MEMORY_FRACTION * available_memory_bytes())
+    )
+    if not (math.isfinite(budget) and budget > 0):
+        raise ValueError(f"--max-memory must be a positive number of GB, got {budget / 1e9:g}")
+    three_d = not lazy.is_2d
+    map_half = (
+        window_half_widths(vox, opt.window_mm, planar=not three_d)
+        if opt.window_mm is not None
+        else None
+    )
+    inp = bk.SlabInput(
+        volume=lazy,
+        roi=roi_src,
+        smooth_sigma=float(opt.smooth_sigma),
+        threshold=0.0,
+        bone_above=not opt.invert,
+        grey_range=(0.0, 1.0),
+        glcm_levels=int(opt.glcm_levels),
+        glcm_distances=tuple(int(d) for d in opt.glcm_distances),
+        glcm_angles=tuple(float(a) for a in opt.glcm_angles),
+        map_half=map_half,
+        device=device,
+    )
+    halo = inp.smooth_reach + max(1, map_half[0] if map_half else 0)
+    bricks = bk.plan_bricks(
+        lazy.shape, budget_bytes=budget, bytes_per_voxel=bk.MEASURE_BYTES_PER_VOXEL, halo=halo
+    )
     timings, skipped, notes = {}, {}, []
     clock = time.perf_counter
 
-    def timed(name):
-        step(name)
+    def stage(name, fn, items, **kwargs):
+        tell(name, 0, len(items))
         t0 = clock()
-        return lambda: timings.__setitem__(name, round(clock() - t0, 4))
+        out = []
+        for done, r in enumerate(bk.run_tasks(fn, items, client=client, **kwargs), start=1):
+            out.append(r)
+            tell(name, done, len(items))
+        timings[name] = round(timings.get(name, 0.0) + clock() - t0, 4)
+        return out
 
-    done = timed("segment")
-    seg = segment(
-        volume, threshold=opt.threshold, smooth_sigma=opt.smooth_sigma, invert=opt.invert, roi=roi
+    # 1. grey values: ranges, and the threshold from the whole volume's histogram
+    method, _ = parse_threshold(opt.threshold)
+    want_uniques = (
+        (method in ("otsu",) or method.startswith("multi-otsu"))
+        and inp.smooth_sigma == 0
+        and np.issubdtype(lazy.dtype, np.integer)
     )
-    mask = seg.mask & roi
-    done()
-    if volume.meta.get("units") == "HU" and not seg.inverted and seg.threshold < BONE_HU_MIN:
+    parts = stage("grey values", bk.grey_brick, bricks, inp=inp, uniques=want_uniques)
+    roi_voxels = sum(p.roi_voxels for p in parts)
+    if roi_voxels == 0:
+        raise ValueError("the region of interest is empty")
+    t0 = clock()
+    method, threshold, (lo, hi) = _threshold(opt, inp, bricks, parts, client)
+    timings["threshold"] = round(clock() - t0, 4)
+    inp.threshold = float(threshold)
+    inp.grey_range = (
+        min(p.roi_min for p in parts),
+        max(p.roi_max for p in parts),
+    )
+
+    # 2. the additive measures
+    ms = stage("measures", bk.measure_brick, bricks, inp=inp, three_d=three_d)
+    bone_per_slice = np.concatenate([m.bone for m in ms])
+    n_bone = int(bone_per_slice.sum())
+    side = "at or below" if opt.invert else "above"
+    if n_bone == 0 or n_bone == roi_voxels:
+        what = "empty: no voxel is" if n_bone == 0 else "all bone: every voxel is"
+        raise ValueError(
+            f"the segmentation is {what} {side} the threshold {threshold:g} "
+            f"(grey values {lo:g} to {hi:g}); check --threshold / --invert"
+        )
+    if lazy.meta.get("units") == "HU" and not opt.invert and threshold < BONE_HU_MIN:
         notes.append(
-            f"the threshold {seg.threshold:.0f} HU lies below bone (about {BONE_HU_MIN} HU and "
+            f"the threshold {threshold:.0f} HU lies below bone (about {BONE_HU_MIN} HU and "
             "up): it separates air from soft tissue; for bone try --threshold multi-otsu:3 "
             "or a value in HU"
         )
-    tv_mm3 = float(np.count_nonzero(roi)) * float(np.prod(vox))
+    tv_mm3 = float(roi_voxels) * float(np.prod(vox))
     report = {
         "input": {
-            "source": volume.source,
-            "shape_zyx": list(volume.shape),
+            "source": lazy.source,
+            "shape_zyx": list(lazy.shape),
             "voxel_size_mm": list(vox),
-            "origin_mm": list(volume.origin_mm),
-            "dimensions": 2 if volume.is_2d else 3,
-            "grey_range": [float(data.min()), float(data.max())],
-            **{k_: v for k_, v in volume.meta.items()},
+            "origin_mm": list(lazy.origin_mm),
+            "dimensions": 3 if three_d else 2,
+            "dtype": str(lazy.dtype),
+            "grey_range": [min(p.raw_min for p in parts), max(p.raw_max for p in parts)],
+            **{k_: v for k_, v in lazy.meta.items()},
         },
-        "roi_voxels": int(np.count_nonzero(roi)),
+        "roi_voxels": int(roi_voxels),
         "tv_mm3": tv_mm3,
         "segmentation": {
-            "method": seg.method,
-            "threshold": seg.threshold,
-            "bone_is": "dark (value <= threshold)"
-            if seg.inverted
-            else "bright (value > threshold)",
-            "smooth_sigma_voxels": seg.smooth_sigma,
+            "method": method,
+            "threshold": float(threshold),
+            "bone_is": "dark (value <= threshold)" if opt.invert else "bright (value > threshold)",
+            "smooth_sigma_voxels": inp.smooth_sigma,
         },
     }
-    bv_tv = morph.bone_volume_fraction(mask, roi=roi)
+    bv_tv = n_bone / roi_voxels
     report.update(bv_tv=bv_tv, porosity=1.0 - bv_tv, tbv=bv_tv)
-
-    done = timed("2-D measures")
-    report["mtpt_mm"] = morph.mtpt(mask, vox, roi=roi)
-    tn = morph.trabecular_number(mask, vox, roi=roi, origin_mm=volume.origin_mm)
+    report["mtpt_mm"] = morph.mtpt_summary([v for m in ms for v in m.mtpt])
+    tn = morph.tn_summary([v for m in ms for v in m.tn], [c for m in ms for c in m.tn_centroids])
     report["tn_centroids_mm"] = tn.pop("centroids_mm")
     report["tn"] = tn
-    done()
 
-    thickness = spacing = None
-    if volume.is_2d:
+    shown = {}
+    if not three_d:
         for key, what in SKIP_2D.items():
             skipped[key] = f"{what} needs a 3-D volume; the input is one 2-D image"
     else:
-        done = timed("topology")
-        chi = morph.euler_number(mask, roi=roi)
+        codes = sum(m.euler_codes for m in ms)
+        chi = int(codes @ bk.euler_table())
         report["euler_number"] = chi
         report["euler_connectivity"] = 26
         report["conn_d_per_mm3"] = (1.0 - chi) / tv_mm3
         report["conn_d_method"] = "(1 - euler_number) / TV, no edge correction"
-        report["bone_components"] = morph.bone_components(mask, roi=roi)
-        report["pore_interconnectivity"] = morph.pore_connectivity(mask, roi=roi)
-        done()
-        done = timed("surface")
-        bs, bv = morph.bone_surface(mask, vox, roi=roi)
+        n_bodies, _, _ = bk.join_components(
+            [m.bone_labels for m in ms], [m.bone_faces for m in ms], diagonal=True
+        )
+        report["bone_components"] = n_bodies
+        report["pore_interconnectivity"] = _pore_report(ms)
+        cells = sum(m.surface_codes for m in ms)
+        bs = float(cells @ bk.surface_table(tuple(vox)))
+        bv = float(cells @ bk._POPCOUNT) / 8.0 * float(np.prod(vox))
         report["bs_mm2"] = bs
         report["bs_bv_per_mm"] = bs / bv if bv > 0 else float("nan")
         report["bs_method"] = (
@@ -350,57 +538,78 @@ def analyze(
             " BV over the same cells"
         )
         report["tb_th_plate_model_mm"] = 2.0 / report["bs_bv_per_mm"] if bs > 0 else float("nan")
-        done()
-        done = timed("anisotropy")
+        pairs = sum(m.mil_pairs for m in ms)
+        crossings = sum(m.mil_crossings for m in ms)
         try:
-            report.update(morph.degree_of_anisotropy(mask, vox, roi=roi))
+            report.update(
+                morph.anisotropy_from_mil(*morph.intercepts_to_mil(pairs, crossings, vox))
+            )
         except ValueError as exc:
             skipped["da"] = str(exc)
-        done()
         if opt.thickness:
-            done = timed("local thickness")
-            thickness = morph.local_thickness(mask, vox, roi=roi, device=device)
-            spacing = morph.local_thickness(~mask & roi, vox, roi=roi, device=device)
-            th = morph.thickness_stats(thickness, mask)
-            sp = morph.thickness_stats(spacing, ~mask & roi)
-            report["tb_th_mm"] = th["mean_mm"]
-            report["tb_th_sd_mm"] = th["sd_mm"]
-            report["tb_th_max_mm"] = th["max_mm"]
-            report["tb_sp_mm"] = sp["mean_mm"]
-            report["tb_sp_sd_mm"] = sp["sd_mm"]
-            report["tb_n_per_mm"] = 1.0 / (th["mean_mm"] + sp["mean_mm"])
+            stats = {}
+            for phase in ("bone", "pores"):
+                name = f"local thickness ({phase})"
+                found = stage(f"{name}: reach", th.max_radius_brick, bricks, inp=inp, phase=phase)
+                if not any(f[3] for f in found):
+                    raise ValueError("the region holds only one phase; local thickness needs both")
+                radius = max(f[0] for f in found)
+                _, t_halo = th.paint_halo(radius, vox[0], morph.RIDGE_HOOD)
+                t_bricks = bk.plan_bricks(
+                    lazy.shape,
+                    budget_bytes=budget,
+                    bytes_per_voxel=th.THICKNESS_BYTES_PER_VOXEL,
+                    halo=t_halo + inp.smooth_reach,
+                )
+                parts_t = stage(
+                    name,
+                    th.thickness_brick,
+                    t_bricks,
+                    inp=inp,
+                    phase=phase,
+                    radius_mm=radius,
+                    shown=k,
+                )
+                table = th.ValueCounts.merge(p.table for p in parts_t)
+                stats[phase] = th.thickness_stats(table)
+                shown[phase] = next(p.shown for p in parts_t if p.shown is not None)
+                report.setdefault("thickness_bricks", {})[phase] = {
+                    "bricks": len(t_bricks),
+                    "halo_slices": t_halo,
+                    "max_radius_mm": radius,
+                    "ridge_spheres": int(sum(p.ridge_spheres for p in parts_t)),
+                }
+            t_s, s_s = stats["bone"], stats["pores"]
+            report["tb_th_mm"] = t_s["mean_mm"]
+            report["tb_th_sd_mm"] = t_s["sd_mm"]
+            report["tb_th_max_mm"] = t_s["max_mm"]
+            report["tb_sp_mm"] = s_s["mean_mm"]
+            report["tb_sp_sd_mm"] = s_s["sd_mm"]
+            report["tb_n_per_mm"] = 1.0 / (t_s["mean_mm"] + s_s["mean_mm"])
             report["thickness_method"] = (
                 "local thickness (Hildebrand & Ruegsegger 1997): diameter 2 D of the largest "
                 "inscribed sphere, D = distance to the nearest other-phase voxel centre; the "
                 "volume edge is not a boundary; Tb.N = 1/(Tb.Th + Tb.Sp)"
             )
-            report["pore_size_mm"] = sp
-            report["tb_th_distribution_mm"] = th
-            smallest = min(vox)
-            if th["mean_mm"] < 4 * smallest:
+            report["pore_size_mm"] = s_s
+            report["tb_th_distribution_mm"] = t_s
+            if t_s["mean_mm"] < 4 * min(vox):
                 notes.append(
-                    f"Tb.Th {th['mean_mm']:.4g} mm is under 4 voxels: thickness is resolved to "
+                    f"Tb.Th {t_s['mean_mm']:.4g} mm is under 4 voxels: thickness is resolved to "
                     "about one voxel, expect large relative errors"
                 )
-            done()
         else:
             for key in ("tb_th_mm", "tb_sp_mm", "tb_n_per_mm", "pore_size_mm"):
                 skipped[key] = "local thickness not requested (--no-thickness)"
 
-    done = timed("texture")
-    qg = quantize(data, opt.glcm_levels, mask=roi)
-    report["glcm"] = glcm_features(
-        qg,
-        levels=opt.glcm_levels,
-        distances=tuple(opt.glcm_distances),
-        angles=tuple(opt.glcm_angles),
-        mask=roi,
-    )
-    report["glcm"]["quantization"] = "equal-width bins between the ROI's min and max grey value"
-    done()
+    report["glcm"] = _glcm_report([m.glcm for m in ms], inp)
 
-    done = timed("profiles")
-    q = quantize(data[k], opt.quantize_levels, mask=roi[k] if roi[k].any() else None)
+    t0 = clock()
+    tell("profiles", 0, 1)
+    raw_k = lazy.slab(k, k + 1)[0]
+    mask_k, roi_k = inp.bone(k, k + 1)
+    mask_k, roi_k = mask_k[0], roi_k[0]
+    q = quantize(raw_k, opt.quantize_levels, mask=roi_k if roi_k.any() else None)
     px, py = mean_profiles(q)
     fx = fit_bezier(px, initial_points=opt.bezier_points, mse_threshold=opt.bezier_mse)
     fy = fit_bezier(py, initial_points=opt.bezier_points, mse_threshold=opt.bezier_mse)
@@ -414,28 +623,25 @@ def analyze(
         "method": "Ahsan et al. 2.2-2.3: P_x = column means, P_y = row means of the quantised "
         "slice (levels 0..l-1); Algorithm 1 segmented Bezier fit, control points = samples",
     }
-    done()
+    timings["profiles"] = round(clock() - t0, 4)
+    tell("profiles", 1, 1)
 
     pmap = pslices = None
-    map_roi = None if roi.all() else roi  # no ROI: the window sizes are known, not counted
-    if opt.window_mm is not None:
-        done = timed("porosity map")
-        pmap = porosity_map(
-            seg.mask,
-            vox,
-            window_mm=opt.window_mm,
-            roi=map_roi,
-            origin_mm=volume.origin_mm,
-            device=device,
+    if map_half is not None:
+        from scaffold.imaging.porosity_map import PorosityMap
+
+        used = tuple((2 * h + 1) * v for h, v in zip(map_half, vox, strict=True))
+        pmap = PorosityMap(
+            porosity=np.concatenate([m.porosity_map for m in ms]),
+            voxel_size_mm=vox,
+            origin_mm=lazy.origin_mm,
+            window_mm=used if three_d else (0.0, used[1], used[2]),
         )
-        pslices = porosity_map(
-            seg.mask,
-            vox,
-            window_mm=opt.window_mm,
-            roi=map_roi,
-            origin_mm=volume.origin_mm,
-            planar=True,
-            device=device,
+        pslices = PorosityMap(
+            porosity=np.concatenate([m.porosity_slices for m in ms]),
+            voxel_size_mm=vox,
+            origin_mm=lazy.origin_mm,
+            window_mm=(0.0, used[1], used[2]),
         )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -450,10 +656,17 @@ def analyze(
         }
         if max(pmap.window_mm) <= max(vox) * 1.0001:
             notes.append("the porosity window is one voxel: the map is the segmentation itself")
-        done()
     else:
         skipped["porosity_map"] = "no --porosity-map requested"
 
+    report["bricks"] = len(bricks)
+    report["brick_plan"] = {
+        "max_memory_gb": budget / 1e9,
+        "measure_bricks": len(bricks),
+        "measure_halo_slices": halo,
+        "slices_per_brick": bricks[0].z1 - bricks[0].z0,
+        "scheduler": "local" if client is None else "dask",
+    }
     report["skipped"] = skipped
     report["warnings"] = notes
     report["parameters"] = {
@@ -469,6 +682,7 @@ def analyze(
         "bezier_mse": opt.bezier_mse,
         "slice": k,
         "device": device,
+        "max_memory_gb": budget / 1e9,
     }
     report["timings_s"] = timings
     report["versions"] = _versions()
@@ -476,14 +690,60 @@ def analyze(
         warnings.warn(note, stacklevel=2)
     return Analysis(
         report=_clean(report),
-        volume=volume,
-        mask=mask,
-        roi=roi,
+        volume=lazy,
         slice_index=k,
+        slice_grey=raw_k,
+        slice_mask=mask_k & roi_k,
+        slice_roi=roi_k,
         quantized=q,
         profiles={"x": (px, fx), "y": (py, fy)},
-        thickness_mm=thickness,
-        spacing_mm=spacing,
+        slice_thickness_mm=shown.get("bone"),
+        slice_spacing_mm=shown.get("pores"),
         porosity_map=pmap,
         porosity_slices=pslices,
     )
+
+
+def _pore_report(ms) -> dict:
+    """Pore interconnectivity from the bricks' 6-connected pore labels."""
+    from scaffold.imaging import bricks as bk
+
+    n_pores = int(sum(int(m.pore_sizes[1:].sum()) for m in ms))
+    if n_pores == 0:
+        raise ValueError("there are no pores in the region of interest")
+    n, base, comp = bk.join_components(
+        [m.pore_labels for m in ms], [m.pore_faces for m in ms], diagonal=False
+    )
+    sizes = np.concatenate([m.pore_sizes[1:] for m in ms])
+    opened = np.concatenate([m.pore_open[1:] for m in ms])
+    comp_size = np.bincount(comp, weights=sizes, minlength=n)
+    comp_open = np.zeros(n, dtype=bool)
+    comp_open[comp[opened]] = True
+    return {
+        "interconnectivity": float(comp_size[comp_open].sum()) / n_pores,
+        "pore_components": int(n),
+        "closed_pores": int(n - np.count_nonzero(comp_open)),
+        "connectivity": 6,
+    }
+
+
+def _glcm_report(per_brick: list, inp) -> dict:
+    """GLCM features averaged over all slices (the bricks' per-slice values, in order)."""
+    from scaffold.imaging.texture import FEATURES
+
+    per = {f: [v for part in per_brick for v in part[f]] for f in FEATURES}
+    out = {}
+    for f in FEATURES:
+        v = np.asarray(per[f], float)
+        out[f] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+    out.update(
+        per_slice=per,
+        levels=inp.glcm_levels,
+        distances=list(inp.glcm_distances),
+        angles_deg=list(inp.glcm_angles),
+        symmetric=True,
+        aggregation="per slice: mean over directions and distances; volume: mean over slices",
+        definitions="IBSI: energy = angular second moment = sum P^2; entropy in log2",
+        quantization="equal-width bins between the ROI's min and max grey value",
+    )
+    return out

@@ -429,6 +429,27 @@ def _shifted_pairs(a: np.ndarray, d):
     return a[tuple(src)], a[tuple(dst)]
 
 
+def intercept_counts(mask, *, roi=None) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel pairs inside the ROI and bone/pore crossings along the 13 lattice directions.
+
+    Returns
+    -------
+    pairs, crossings : (13,) int64
+        For each of :data:`LATTICE_DIRECTIONS`: pairs ``(p, p + d)`` with both ends in the ROI,
+        and those whose ends differ (one bone, one pore).
+    """
+    mask, _, roi = _prepare(mask, 1.0, roi)
+    require_3d(mask, "the degree of anisotropy (3-D)")
+    pairs, crossings = [], []
+    for d in LATTICE_DIRECTIONS:
+        m0, m1 = _shifted_pairs(mask, d)
+        r0, r1 = _shifted_pairs(roi, d)
+        both = r0 & r1
+        pairs.append(np.count_nonzero(both))
+        crossings.append(np.count_nonzero((m0 != m1) & both))
+    return np.asarray(pairs, np.int64), np.asarray(crossings, np.int64)
+
+
 def mean_intercept_lengths(mask, voxel_size_mm, *, roi=None) -> tuple[np.ndarray, np.ndarray]:
     """Mean intercept length along the 13 lattice directions.
 
@@ -439,25 +460,29 @@ def mean_intercept_lengths(mask, voxel_size_mm, *, roi=None) -> tuple[np.ndarray
     mil_mm : (13,) float [mm]
         Line length through the ROI per bone/pore interface crossing (inf where none).
     """
-    mask, vox, roi = _prepare(mask, voxel_size_mm, roi)
-    require_3d(mask, "the degree of anisotropy (3-D)")
+    pairs, crossings = intercept_counts(mask, roi=roi)
+    return intercepts_to_mil(pairs, crossings, voxel_size_mm)
+
+
+def intercepts_to_mil(pairs, crossings, voxel_size_mm) -> tuple[np.ndarray, np.ndarray]:
+    """(directions, MIL [mm]) from :func:`intercept_counts` (summable over bricks)."""
+    vox = voxel_triple(voxel_size_mm)
     dirs, mil = [], []
-    for d in LATTICE_DIRECTIONS:
+    for d, n_pairs, n_cross in zip(LATTICE_DIRECTIONS, pairs, crossings, strict=True):
         step = np.asarray(d, float) * vox
         length = float(np.linalg.norm(step))
-        m0, m1 = _shifted_pairs(mask, d)
-        r0, r1 = _shifted_pairs(roi, d)
-        both = r0 & r1
-        pairs = int(np.count_nonzero(both))
-        crossings = int(np.count_nonzero((m0 != m1) & both))
         dirs.append(step / length)
-        mil.append(pairs * length / crossings if crossings else np.inf)
+        mil.append(int(n_pairs) * length / int(n_cross) if n_cross else np.inf)
     return np.asarray(dirs), np.asarray(mil)
 
 
 def degree_of_anisotropy(mask, voxel_size_mm, *, roi=None) -> dict:
     """Degree of anisotropy from the MIL fabric tensor (see the module docstring)."""
-    n, mil = mean_intercept_lengths(mask, voxel_size_mm, roi=roi)
+    return anisotropy_from_mil(*mean_intercept_lengths(mask, voxel_size_mm, roi=roi))
+
+
+def anisotropy_from_mil(n: np.ndarray, mil: np.ndarray) -> dict:
+    """The DA report entry from the directions and mean intercept lengths."""
     y = np.where(np.isfinite(mil), 1.0 / np.where(np.isfinite(mil), mil, 1.0) ** 2, 0.0)
     a = np.stack(
         [
@@ -528,11 +553,12 @@ def slice_mtpt(mask2d, pixel_mm) -> tuple[float, float, float]:
 def mtpt(mask, voxel_size_mm, *, roi=None) -> dict:
     """MTPT = S/C per slice and its mean over the slices that hold bone (Shi et al. eq. 2)."""
     mask, vox, roi = _prepare(mask, voxel_size_mm, roi)
-    per_slice = []
-    for z in range(mask.shape[0]):
-        _, _, r = slice_mtpt(mask[z] & roi[z], vox[1:])
-        per_slice.append(r)
-    vals = np.asarray(per_slice)
+    return mtpt_summary([slice_mtpt(mask[z] & roi[z], vox[1:])[2] for z in range(mask.shape[0])])
+
+
+def mtpt_summary(per_slice) -> dict:
+    """The MTPT report entry from the per-slice S/C values (NaN where a slice has no bone)."""
+    vals = np.asarray(per_slice, dtype=float)
     ok = np.isfinite(vals)
     if not ok.any():
         raise ValueError("no slice holds bone; MTPT is undefined")
@@ -546,24 +572,37 @@ def mtpt(mask, voxel_size_mm, *, roi=None) -> dict:
     }
 
 
-def trabecular_number(mask, voxel_size_mm, *, roi=None, origin_mm=(0.0, 0.0, 0.0)) -> dict:
-    """TN: 8-connected bone regions per slice with their centroids in mm (z, y, x)."""
+def slice_regions(mask2d, z: int, voxel_size_mm, *, origin_mm=(0.0, 0.0, 0.0)):
+    """8-connected bone regions of slice ``z``: their number and centroids (mm, z y x)."""
     from scipy import ndimage
 
+    vox = np.asarray(voxel_triple(voxel_size_mm))
+    lab, n = ndimage.label(mask2d, structure=np.ones((3, 3), dtype=bool))
+    if not n:
+        return 0, []
+    cy_cx = np.asarray(ndimage.center_of_mass(lab > 0, lab, range(1, n + 1)), float)
+    zyx = np.column_stack([np.full(n, z, float), cy_cx])
+    return int(n), (np.asarray(origin_mm) + zyx * vox).tolist()
+
+
+def trabecular_number(mask, voxel_size_mm, *, roi=None, origin_mm=(0.0, 0.0, 0.0)) -> dict:
+    """TN: 8-connected bone regions per slice with their centroids in mm (z, y, x)."""
     mask, vox, roi = _prepare(mask, voxel_size_mm, roi)
     counts, centroids = [], []
     for z in range(mask.shape[0]):
-        lab, n = ndimage.label(mask[z] & roi[z], structure=np.ones((3, 3), dtype=bool))
-        counts.append(int(n))
-        if n:
-            cy_cx = np.asarray(ndimage.center_of_mass(lab > 0, lab, range(1, n + 1)), float)
-            zyx = np.column_stack([np.full(n, z, float), cy_cx])
-            centroids.extend((np.asarray(origin_mm) + zyx * vox).tolist())
+        n, cents = slice_regions(mask[z] & roi[z], z, vox, origin_mm=origin_mm)
+        counts.append(n)
+        centroids.extend(cents)
+    return tn_summary(counts, centroids)
+
+
+def tn_summary(counts, centroids) -> dict:
+    """The TN report entry from per-slice region counts and their centroids."""
     c = np.asarray(counts, float)
     return {
         "mean": float(c.mean()),
         "sd": float(c.std()),
-        "per_slice": counts,
+        "per_slice": [int(v) for v in counts],
         "connectivity": 8,
         "centroids_mm": centroids,
     }

@@ -43,19 +43,19 @@ def _save(fig, path: Path) -> Path:
 def _segmentation(a, folder: Path) -> Path:
     plt = _pyplot()
     k, vox = a.slice_index, a.volume.voxel_size_mm
-    grey = a.volume.data[k].astype(np.float32)
+    grey = a.slice_grey.astype(np.float32)
     ext = _extent(grey.shape, vox[1:])
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
     axes[0].imshow(grey, cmap="gray", extent=ext)
     axes[0].set_title(f"slice {k}: grey values")
     axes[1].imshow(grey, cmap="gray", extent=ext)
     tint = np.zeros((*grey.shape, 4), dtype=np.float32)
-    tint[a.mask[k]] = (1.0, 0.2, 0.1, 0.45)
+    tint[a.slice_mask] = (1.0, 0.2, 0.1, 0.45)
     axes[1].imshow(tint, extent=ext)
-    if a.mask[k].any() and not a.mask[k].all():
+    if a.slice_mask.any() and not a.slice_mask.all():
         ys, xs = np.arange(grey.shape[0]) * vox[1], np.arange(grey.shape[1]) * vox[2]
         axes[1].contour(
-            xs, ys, a.mask[k].astype(float), levels=[0.5], colors="yellow", linewidths=0.6
+            xs, ys, a.slice_mask.astype(float), levels=[0.5], colors="yellow", linewidths=0.6
         )
     seg = a.report["segmentation"]
     axes[1].set_title(
@@ -70,14 +70,20 @@ def _segmentation(a, folder: Path) -> Path:
 
 def _thickness(a, folder: Path) -> Path:
     plt = _pyplot()
-    k, vox = a.slice_index, a.volume.voxel_size_mm
-    ext = _extent(a.mask[k].shape, vox[1:])
+    vox = a.volume.voxel_size_mm
+    ext = _extent(a.slice_mask.shape, vox[1:])
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     for ax, field, phase, name, key in (
-        (axes[0], a.thickness_mm, a.mask, "bone: local thickness", "tb_th_mm"),
-        (axes[1], a.spacing_mm, ~a.mask & a.roi, "pores: local thickness", "tb_sp_mm"),
+        (axes[0], a.slice_thickness_mm, a.slice_mask, "bone: local thickness", "tb_th_mm"),
+        (
+            axes[1],
+            a.slice_spacing_mm,
+            ~a.slice_mask & a.slice_roi,
+            "pores: local thickness",
+            "tb_sp_mm",
+        ),
     ):
-        img = np.where(phase[k], field[k] * 1000.0, np.nan)
+        img = np.where(phase, field * 1000.0, np.nan)
         im = ax.imshow(img, cmap="viridis", extent=ext)
         fig.colorbar(im, ax=ax, label="diameter [um]", shrink=0.8)
         ax.set_title(f"{name} (mean {a.report[key] * 1000:.1f} um)")
@@ -125,7 +131,7 @@ def _profiles(a, folder: Path) -> Path:
 def _porosity(a, folder: Path) -> Path:
     plt = _pyplot()
     k = a.slice_index
-    ext = _extent(a.mask[k].shape, a.volume.voxel_size_mm[1:])
+    ext = _extent(a.slice_mask.shape, a.volume.voxel_size_mm[1:])
     maps = [(a.porosity_map, "3-D window")]
     if a.porosity_slices is not None and not a.volume.is_2d:
         maps.append((a.porosity_slices, "in-plane window"))
@@ -152,7 +158,7 @@ def write_figures(analysis, folder) -> list[Path]:
         _quantized(analysis, folder),
         _profiles(analysis, folder),
     ]
-    if analysis.thickness_mm is not None:
+    if analysis.slice_thickness_mm is not None:
         out.append(_thickness(analysis, folder))
     if analysis.porosity_map is not None:
         out.append(_porosity(analysis, folder))

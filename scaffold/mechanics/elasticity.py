@@ -273,7 +273,7 @@ class _System:
 
 def check_memory(nodes: int, *, limit_bytes: int | None = None) -> None:
     """Refuse a model whose estimated peak memory exceeds what is available."""
-    from scaffold.generate import available_memory_bytes
+    from scaffold.device import available_memory_bytes
 
     need = nodes * BYTES_PER_NODE
     have = available_memory_bytes() if limit_bytes is None else limit_bytes

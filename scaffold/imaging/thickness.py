@@ -1,0 +1,253 @@
+"""Local thickness brick by brick, exact across brick seams (Tb.Th, Tb.Sp, pore sizes).
+
+The definition is :func:`scaffold.imaging.morphometry.local_thickness`'s (Hildebrand &
+Ruegsegger, spheres centred on voxel centres, radius = Euclidean distance to the nearest
+other-phase voxel centre in the ROI). A brick's thickness needs:
+
+1. the distance ``D`` exact on every centre whose sphere can reach the core. A slab's distance
+   is exact at a voxel when it is no larger than the voxel's distance to the slab's cut ends
+   (the true nearest voxel cannot lie beyond them); a first pass finds the largest distance
+   ``R`` of the whole volume with halos grown until every core is exact;
+2. then centres within ``P = floor(R / h_z) + 1`` slices of the core (a sphere reaches at most
+   ``R``), their ridge test needs ``D`` on ``RIDGE_HOOD`` more slices, and those distances are
+   exact with ``ceil(R / h_z) + 1`` slices beyond: the slab is the core with
+   ``P + RIDGE_HOOD + ceil(R / h_z) + 1`` slices each side;
+3. the ridge spheres of those centres are painted onto the core only.
+
+So the map of every core voxel equals the whole-volume map bit for bit: the same distances, the
+same ridge, and painting takes a maximum, which does not depend on order. Statistics are made
+from a table of (value, count) pairs summed over bricks (:class:`ValueCounts`), so means,
+percentiles and histograms are the whole volume's too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from scaffold.device import resolve_device, warp
+
+THICKNESS_BYTES_PER_VOXEL = 36
+"""Host memory of the thickness pass per slab voxel: masks, distances (float32 and SciPy's
+float64), the ridge, the painter's row links (int32) and the radius map."""
+
+FIRST_HALO = 16
+"""Slices of halo the first distance pass starts with (doubled where a core is not exact)."""
+
+
+@dataclass
+class ValueCounts:
+    """Distinct values of a map over a phase and how many voxels hold each (summable)."""
+
+    values: np.ndarray  # (K,) float32, ascending
+    counts: np.ndarray  # (K,) int64
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> ValueCounts:
+        v, c = np.unique(np.asarray(values, dtype=np.float32), return_counts=True)
+        return cls(v, c.astype(np.int64))
+
+    @classmethod
+    def merge(cls, parts) -> ValueCounts:
+        parts = list(parts)
+        if not parts:
+            return cls(np.zeros(0, np.float32), np.zeros(0, np.int64))
+        v = np.concatenate([p.values for p in parts])
+        c = np.concatenate([p.counts for p in parts])
+        u, inv = np.unique(v, return_inverse=True)
+        return cls(u, np.bincount(inv, weights=c, minlength=len(u)).astype(np.int64))
+
+    @property
+    def total(self) -> int:
+        return int(self.counts.sum())
+
+    def quantile(self, q: float) -> float:
+        """``np.percentile(values, 100 q)`` of the expanded values (linear interpolation)."""
+        pos = q * (self.total - 1)
+        lo, frac = int(math.floor(pos)), pos - math.floor(pos)
+        cum = np.cumsum(self.counts)
+        a = self.values[np.searchsorted(cum, lo, side="right")]
+        b = self.values[np.searchsorted(cum, min(lo + 1, self.total - 1), side="right")]
+        return float(a) + (float(b) - float(a)) * frac
+
+
+def thickness_stats(table: ValueCounts, *, bins: int = 20) -> dict:
+    """Mean, SD, max, percentiles and a volume-weighted histogram of a local-thickness map [mm].
+
+    The same entries as :func:`scaffold.imaging.morphometry.thickness_stats`, from the value
+    table (so bricks and the whole volume give identical numbers).
+    """
+    n = table.total
+    if n == 0:
+        raise ValueError("the phase is empty; no thickness to summarise")
+    v = table.values.astype(np.float64)
+    c = table.counts
+    mean = float((v * c).sum() / n)
+    sd = float(math.sqrt(max(0.0, float((c * (v - mean) ** 2).sum()) / n)))
+    hi = float(v[-1])
+    counts, edges = np.histogram(
+        table.values, bins=bins, range=(0.0, hi if hi > 0 else 1.0), weights=c
+    )
+    return {
+        "mean_mm": mean,
+        "sd_mm": sd,
+        "max_mm": hi,
+        "d10_mm": table.quantile(0.10),
+        "d50_mm": table.quantile(0.50),
+        "d90_mm": table.quantile(0.90),
+        "histogram": {
+            "edges_mm": edges.tolist(),
+            "volume_fraction": (counts / n).tolist(),
+        },
+    }
+
+
+def distance_to_other(other: np.ndarray, voxel_size_mm) -> np.ndarray:
+    """Euclidean distance [mm] (float32) from each voxel centre to the nearest ``other`` voxel
+    centre; +inf everywhere when ``other`` is empty."""
+    from scipy import ndimage
+
+    if not other.any():
+        return np.full(other.shape, np.inf, dtype=np.float32)
+    return ndimage.distance_transform_edt(~other, sampling=voxel_size_mm).astype(np.float32)
+
+
+def exact_rows(dist: np.ndarray, a: int, b: int, nz: int, hz: float) -> np.ndarray:
+    """Per voxel of slab ``[a, b)``: whether its distance is certainly the whole volume's.
+
+    True where ``dist`` is no more than the distance to the slab's cut ends (a slab end on the
+    volume's boundary is no cut).
+    """
+    z = np.arange(a, b, dtype=np.float64)
+    lo = (z - a) * hz if a > 0 else np.full(z.shape, np.inf)
+    hi = (b - 1 - z) * hz if b < nz else np.full(z.shape, np.inf)
+    return dist <= np.minimum(lo, hi)[:, None, None]
+
+
+@dataclass
+class PhaseSlab:
+    """Target (phase in the ROI) and other-phase voxels of a slab."""
+
+    target: np.ndarray
+    other: np.ndarray
+
+
+def _phase_slab(inp, a: int, b: int, phase: str) -> PhaseSlab:
+    mask, roi = inp.bone(a, b)
+    bone = mask & roi
+    pores = ~mask & roi
+    return PhaseSlab(bone, pores) if phase == "bone" else PhaseSlab(pores, bone)
+
+
+def max_radius_brick(brick, *, inp, phase: str) -> tuple[float, int, bool, bool]:
+    """(largest exact distance over the core's phase voxels [mm], halo used, any target,
+    any other-phase voxel) for one brick: pass 1."""
+    nz = inp.volume.shape[0]
+    hz = inp.volume.voxel_size_mm[0]
+    halo = FIRST_HALO
+    while True:
+        a, b = brick.reach(halo, nz)
+        s = _phase_slab(inp, a, b, phase)
+        core = slice(brick.z0 - a, brick.z1 - a)
+        target = s.target[core]
+        if not target.any():
+            return 0.0, halo, False, bool(s.other.any())
+        dist = distance_to_other(s.other, inp.volume.voxel_size_mm)
+        exact = exact_rows(dist, a, b, nz, hz)[core]
+        if (exact | ~target).all() or (a == 0 and b == nz):
+            d = dist[core][target]
+            return float(d.max()), halo, True, bool(s.other.any())
+        halo *= 2
+
+
+def paint_halo(radius_mm: float, hz: float, hood: int) -> tuple[int, int]:
+    """(centre reach P, slab halo) in slices for spheres up to ``radius_mm`` (module doc)."""
+    p = int(math.floor(radius_mm / hz)) + 1
+    return p, p + hood + int(math.ceil(radius_mm / hz)) + 1
+
+
+@dataclass
+class BrickThickness:
+    """A brick's local-thickness part."""
+
+    table: ValueCounts
+    shown: np.ndarray | None  # (Y, X) float32 map of the shown slice, when it is in the core
+    ridge_spheres: int
+
+
+def thickness_brick(
+    brick, *, inp, phase: str, radius_mm: float, shown: int | None = None
+) -> BrickThickness:
+    """Local thickness [mm] of the core's ``phase`` voxels (pass 2, see the module doc)."""
+    from kernels.imaging import distance_ridge, paint_spheres
+    from scaffold.imaging import morphometry as morph
+
+    wp = warp()
+    dev = resolve_device(inp.device)
+    vol = inp.volume
+    nz = vol.shape[0]
+    vox = vol.voxel_size_mm
+    reach, halo = paint_halo(radius_mm, vox[0], morph.RIDGE_HOOD)
+    a, b = brick.reach(halo, nz)
+    s = _phase_slab(inp, a, b, phase)
+    c0, c1 = brick.z0 - a, brick.z1 - a
+    target_core = s.target[c0:c1]
+    if not target_core.any():
+        return BrickThickness(ValueCounts.of(np.zeros(0, np.float32)), None, 0)
+    dist = distance_to_other(s.other, vox)
+    dist[~s.target] = 0.0
+    # centres that can reach the core, and the ridge test on them
+    p0, p1 = max(0, c0 - reach), min(b - a, c1 + reach)
+    h0, h1 = max(0, p0 - morph.RIDGE_HOOD), min(b - a, p1 + morph.RIDGE_HOOD)
+    sub = np.ascontiguousarray(dist[h0:h1])
+    sub[~np.isfinite(sub)] = 0.0  # cannot happen for a phase voxel with an other phase
+    del dist
+    spacing = wp.vec3(*vox)
+    dist_w = wp.array(sub, dtype=float, device=dev)
+    keys, table = morph.ball_reach_table(float(radius_mm), vox, morph.RIDGE_HOOD)
+    ridge_w = wp.empty(dist_w.shape, dtype=wp.uint8, device=dev)
+    wp.launch(
+        distance_ridge,
+        dim=dist_w.shape,
+        inputs=[
+            dist_w,
+            spacing,
+            wp.array(keys, dtype=float, device=dev),
+            wp.array(table, dtype=float, device=dev),
+            morph.RIDGE_HOOD,
+        ],
+        outputs=[ridge_w],
+        device=dev,
+    )
+    ridge = ridge_w.numpy()
+    del ridge_w, dist_w
+    ridge[: p0 - h0] = 0
+    ridge[p1 - h0 :] = 0
+    centres = np.argwhere(ridge).astype(np.int32)
+    del ridge
+    radii = sub[tuple(centres.T)].astype(np.float32)
+    del sub
+    centres[:, 0] += h0 - c0  # into core coordinates
+    radius = wp.zeros(target_core.shape, dtype=float, device=dev)
+    if radius.device.is_cpu:
+        morph._paint_sorted_cpu(centres, radii, target_core, vox, radius)
+    else:
+        wp.launch(
+            paint_spheres,
+            dim=len(centres),
+            inputs=[
+                wp.array(centres, dtype=wp.vec3i, device=dev),
+                wp.array(radii, dtype=float, device=dev),
+                spacing,
+            ],
+            outputs=[radius],
+            device=dev,
+        )
+    thick = 2.0 * radius.numpy()
+    thick[~target_core] = 0.0
+    view = None
+    if shown is not None and brick.z0 <= shown < brick.z1:
+        view = thick[shown - brick.z0].copy()
+    return BrickThickness(ValueCounts.of(thick[target_core]), view, len(centres))

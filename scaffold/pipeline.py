@@ -305,7 +305,14 @@ def run_pipeline(
         thickness=spec.thickness and not volume.is_2d,
         device=spec.device,
     )
-    analysis = analyze(volume, options, roi=roi, progress=progress)
+    stages = None
+    if progress is not None:
+
+        def stages(stage: str, done: int, total: int) -> None:
+            if done == 0:
+                progress(stage)
+
+    analysis = analyze(volume, options, roi=roi, progress=stages)
     extent = [float(n * h * scale) for n, h in zip(volume.shape, volume.voxel_size_mm, strict=True)]
     report = {
         "scale": scale,

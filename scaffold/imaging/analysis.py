@@ -356,6 +356,7 @@ def analyze(
     max_memory: float | None = None,
     client=None,
     progress=None,
+    brick_slices: int | None = None,
 ) -> Analysis:
     """Segment and measure a scan brick by brick, with the whole volume's answers.
 
@@ -375,6 +376,8 @@ def analyze(
         Run the bricks as tasks on this Dask cluster.
     progress : callable(stage: str, done: int, total: int), optional
         Called as each stage starts (``done = 0``) and as its bricks finish.
+    brick_slices : int, optional
+        Force bricks of this many core slices whatever the budget (tests, tuning).
 
     Returns
     -------
@@ -432,7 +435,11 @@ def analyze(
     )
     halo = inp.smooth_reach + max(1, map_half[0] if map_half else 0)
     bricks = bk.plan_bricks(
-        lazy.shape, budget_bytes=budget, bytes_per_voxel=bk.MEASURE_BYTES_PER_VOXEL, halo=halo
+        lazy.shape,
+        budget_bytes=budget,
+        bytes_per_voxel=bk.MEASURE_BYTES_PER_VOXEL,
+        halo=halo,
+        core_slices=brick_slices,
     )
     timings, skipped, notes = {}, {}, []
     clock = time.perf_counter
@@ -560,6 +567,7 @@ def analyze(
                     budget_bytes=budget,
                     bytes_per_voxel=th.THICKNESS_BYTES_PER_VOXEL,
                     halo=t_halo + inp.smooth_reach,
+                    core_slices=brick_slices,
                 )
                 parts_t = stage(
                     name,

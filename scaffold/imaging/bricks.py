@@ -50,9 +50,16 @@ class Brick:
 
 
 def plan_bricks(
-    shape: tuple[int, int, int], *, budget_bytes: float, bytes_per_voxel: float, halo: int
+    shape: tuple[int, int, int],
+    *,
+    budget_bytes: float,
+    bytes_per_voxel: float,
+    halo: int,
+    core_slices: int | None = None,
 ) -> list[Brick]:
     """Z-bricks whose slab (core and ``halo`` slices each side) fits ``budget_bytes``.
+
+    ``core_slices`` forces the core's height instead (tests, tuning).
 
     Raises
     ------
@@ -60,6 +67,9 @@ def plan_bricks(
         If not even one core slice with its halos fits, saying what would.
     """
     nz, ny, nx = shape
+    if core_slices is not None:
+        core = max(1, int(core_slices))
+        return [Brick(i, z, min(z + core, nz)) for i, z in enumerate(range(0, nz, core))]
     slice_bytes = float(ny) * float(nx) * float(bytes_per_voxel)
     fit = int(budget_bytes // slice_bytes)
     if fit >= nz + 2 * halo or fit >= nz:

@@ -175,12 +175,16 @@ class BrickThickness:
     table: ValueCounts
     shown: np.ndarray | None  # (Y, X) float32 map of the shown slice, when it is in the core
     ridge_spheres: int
+    core_map: np.ndarray | None = None  # (core, Y, X) float32, when asked for
 
 
 def thickness_brick(
-    brick, *, inp, phase: str, radius_mm: float, shown: int | None = None
+    brick, *, inp, phase: str, radius_mm: float, shown: int | None = None, keep: bool = False
 ) -> BrickThickness:
-    """Local thickness [mm] of the core's ``phase`` voxels (pass 2, see the module doc)."""
+    """Local thickness [mm] of the core's ``phase`` voxels (pass 2, see the module doc).
+
+    ``keep`` returns the core's whole map too (``core_map``).
+    """
     from kernels.imaging import distance_ridge, paint_spheres
     from scaffold.imaging import morphometry as morph
 
@@ -195,7 +199,10 @@ def thickness_brick(
     c0, c1 = brick.z0 - a, brick.z1 - a
     target_core = s.target[c0:c1]
     if not target_core.any():
-        return BrickThickness(ValueCounts.of(np.zeros(0, np.float32)), None, 0)
+        zero = np.zeros(target_core.shape, np.float32)
+        inside = shown is not None and brick.z0 <= shown < brick.z1
+        view = zero[shown - brick.z0] if inside else None
+        return BrickThickness(ValueCounts.of(zero[:0]), view, 0, zero if keep else None)
     dist = distance_to_other(s.other, vox)
     dist[~s.target] = 0.0
     # centres that can reach the core, and the ridge test on them
@@ -250,4 +257,6 @@ def thickness_brick(
     view = None
     if shown is not None and brick.z0 <= shown < brick.z1:
         view = thick[shown - brick.z0].copy()
-    return BrickThickness(ValueCounts.of(thick[target_core]), view, len(centres))
+    return BrickThickness(
+        ValueCounts.of(thick[target_core]), view, len(centres), thick if keep else None
+    )

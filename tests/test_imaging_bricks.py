@@ -1,0 +1,230 @@
+"""Brick-wise analysis gives the whole volume's answers, whatever the brick size.
+
+Every phantom is analysed once as one brick and again in bricks forced small (a few slices,
+so that halos, seams and the thickness reach are all exercised); the reports must be equal
+(every measure, bit for bit) and so must the porosity maps and the local-thickness maps. The
+window tables are checked against scikit-image, and the thickness map against the
+whole-volume reference :func:`scaffold.imaging.morphometry.local_thickness`.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scaffold.imaging import bricks as bk
+from scaffold.imaging import morphometry as M
+from scaffold.imaging import thickness as th
+from scaffold.imaging.analysis import AnalysisOptions, analyze
+from scaffold.imaging.volume import LazyVolume, Volume
+
+ROOT = Path(__file__).resolve().parents[1]
+SHREW = ROOT / "scaffold/data/shrew/shrew_trabecular_4.1um.tif"
+IBSI = ROOT / "tests/data/ibsi-phantom"
+
+
+def plates(n=28):
+    m = np.zeros((n, n, n), bool)
+    for z0 in range(2, n - 3, 7):
+        m[z0 : z0 + 3] = True
+    return m
+
+
+def rods(n=30, period=10, r=2.2):
+    z, y, x = np.indices((n, n, n))
+    m = np.zeros((n, n, n), bool)
+    for a, b in ((z, y), (y, x), (z, x)):  # rods along x, z and y
+        m |= ((a % period - period / 2) ** 2 + (b % period - period / 2) ** 2) <= r * r
+    return m
+
+
+def spheres(n=32, seed=3):
+    rng = np.random.default_rng(seed)
+    z, y, x = np.indices((n, n, n))
+    m = np.zeros((n, n, n), bool)
+    for _ in range(9):
+        c = rng.uniform(4, n - 4, 3)
+        r = rng.uniform(2, 5)
+        m |= (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 <= r * r
+    return m
+
+
+def box_frame(n=30, t=3):
+    m = np.zeros((n, n, n), bool)
+    lo, hi = 4, n - 4
+    e = [slice(lo, lo + t), slice(hi - t, hi)]
+    full = slice(lo, hi)
+    for a in e:
+        for b in e:
+            m[full, a, b] = m[a, full, b] = m[a, b, full] = True
+    return m
+
+
+PHANTOMS = {"plates": plates, "rods": rods, "spheres": spheres, "box-frame": box_frame}
+
+VOLATILE = {"timings_s", "versions", "bricks", "brick_plan", "thickness_bricks"}
+
+
+def _same_report(a: dict, b: dict):
+    a = {k: v for k, v in a.items() if k not in VOLATILE}
+    b = {k: v for k, v in b.items() if k not in VOLATILE}
+    for r in (a, b):
+        r["parameters"] = {k: v for k, v in r["parameters"].items() if k != "max_memory_gb"}
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key] == b[key], key
+
+
+def _volume(mask, vox=1.0, noise=0):
+    grey = mask.astype(np.uint8) * 200 + 20
+    if noise:
+        rng = np.random.default_rng(0)
+        grey = (grey + rng.integers(0, noise, grey.shape)).astype(np.uint8)
+    return Volume(data=grey, voxel_size_mm=vox)
+
+
+def _pair(volume, slices, **opts):
+    options = AnalysisOptions(window_mm=opts.pop("window_mm", 3.0), **opts)
+    whole = analyze(volume, options)
+    parts = analyze(volume, options, brick_slices=slices)
+    return whole, parts
+
+
+@pytest.mark.parametrize("name", PHANTOMS)
+@pytest.mark.parametrize("slices", [1, 4, 9])
+def test_bricks_give_the_whole_volumes_report(name, slices):
+    whole, parts = _pair(_volume(PHANTOMS[name](), noise=30), slices)
+    assert whole.report["bricks"] == 1
+    assert parts.report["bricks"] == -(-whole.volume.shape[0] // slices)
+    _same_report(whole.report, parts.report)
+    np.testing.assert_array_equal(whole.porosity_map.porosity, parts.porosity_map.porosity)
+    np.testing.assert_array_equal(whole.porosity_slices.porosity, parts.porosity_slices.porosity)
+    np.testing.assert_array_equal(whole.slice_thickness_mm, parts.slice_thickness_mm)
+    np.testing.assert_array_equal(whole.slice_spacing_mm, parts.slice_spacing_mm)
+
+
+def test_bricks_with_smoothing_an_roi_and_anisotropic_voxels():
+    m = rods(n=26)
+    vol = _volume(m, vox=(0.05, 0.03, 0.04), noise=60)
+    roi = np.zeros(m.shape, bool)
+    roi[2:-3, 3:-2, 1:] = True
+    roi[10:14, 5:9, 5:9] = False  # a hole: its rim is "outside" for the pores
+    options = AnalysisOptions(window_mm=0.3, smooth_sigma=0.8)
+    whole = analyze(vol, options, roi=roi)
+    for slices in (2, 5):
+        parts = analyze(vol, options, roi=roi, brick_slices=slices)
+        _same_report(whole.report, parts.report)
+        np.testing.assert_array_equal(whole.porosity_map.porosity, parts.porosity_map.porosity)
+
+
+def test_brick_measures_match_the_whole_volume_references():
+    """The sums over bricks against the whole-volume library functions."""
+    from skimage.measure import euler_number
+
+    m = spheres(n=30) | rods(n=30, r=1.5)
+    vol = _volume(m)
+    a = analyze(vol, AnalysisOptions(thickness=False), brick_slices=4).report
+    assert a["euler_number"] == euler_number(np.pad(m, 1), connectivity=3)
+    assert a["bone_components"] == M.bone_components(m)
+    assert a["pore_interconnectivity"] == M.pore_connectivity(m)
+    bs, bv = M.bone_surface(m, 1.0)
+    assert a["bs_mm2"] == pytest.approx(bs, rel=1e-9)
+    assert a["bs_bv_per_mm"] == pytest.approx(bs / bv, rel=1e-6)  # BV there sums float32
+    da = M.degree_of_anisotropy(m, 1.0)
+    assert a["da"] == pytest.approx(da["da"], rel=1e-12)
+    assert a["tn"]["per_slice"] == M.trabecular_number(m, 1.0)["per_slice"]
+    assert a["mtpt_mm"]["mean"] == pytest.approx(M.mtpt(m, 1.0)["mean"], rel=1e-12)
+
+
+@pytest.mark.parametrize("phase", ["bone", "pores"])
+def test_brick_thickness_maps_equal_the_whole_volume_map(phase):
+    m = spheres(n=30) | plates(n=30)
+    vox = (0.02, 0.025, 0.02)
+    lazy = LazyVolume.from_volume(_volume(m, vox=vox))
+    inp = bk.SlabInput(
+        volume=lazy, roi=None, smooth_sigma=0.0, threshold=100.0, bone_above=True,
+        grey_range=(20.0, 220.0), glcm_levels=8, glcm_distances=(1,), glcm_angles=(0.0,),
+        map_half=None,
+    )  # fmt: skip
+    target = m if phase == "bone" else ~m
+    want = M.local_thickness(target, vox)
+    for slices in (3, 7):
+        bricks = bk.plan_bricks(m.shape, budget_bytes=1e9, bytes_per_voxel=1, halo=0,
+                                core_slices=slices)  # fmt: skip
+        radius = max(th.max_radius_brick(b, inp=inp, phase=phase)[0] for b in bricks)
+        got = np.concatenate(
+            [th.thickness_brick(b, inp=inp, phase=phase, radius_mm=radius, keep=True).core_map
+             for b in bricks]
+        )  # fmt: skip
+        np.testing.assert_array_equal(got, want)
+
+
+def test_value_table_statistics_equal_numpys():
+    rng = np.random.default_rng(1)
+    values = rng.choice(np.float32([0.1, 0.2, 0.25, 0.7, 1.3]), size=1001)
+    parts = [th.ValueCounts.of(values[:300]), th.ValueCounts.of(values[300:])]
+    s = th.thickness_stats(th.ValueCounts.merge(parts))
+    v64 = values.astype(np.float64)
+    assert s["mean_mm"] == pytest.approx(v64.mean(), rel=1e-12)
+    assert s["sd_mm"] == pytest.approx(v64.std(), rel=1e-12)
+    for q, key in ((10, "d10_mm"), (50, "d50_mm"), (90, "d90_mm")):
+        assert s[key] == pytest.approx(float(np.percentile(values, q)), rel=1e-6)
+    counts, _ = np.histogram(values, bins=20, range=(0, values.max()))
+    np.testing.assert_allclose(s["histogram"]["volume_fraction"], counts / values.size)
+
+
+def test_window_tables_against_scikit_image():
+    from skimage.measure import euler_number, marching_cubes, mesh_surface_area
+
+    rng = np.random.default_rng(5)
+    vox = (0.7, 1.1, 0.9)
+    for p in (0.3, 0.5, 0.8):
+        m = rng.random((12, 13, 11)) > p
+        codes = np.bincount(bk.window_codes(np.pad(m, 1)).ravel(), minlength=256)
+        assert codes @ bk.euler_table() == euler_number(np.pad(m, 1), connectivity=3)
+        cells = np.bincount(bk.window_codes(m).ravel(), minlength=256)
+        v, f, _, _ = marching_cubes(m.astype(np.float32), 0.5, spacing=vox, allow_degenerate=False)
+        assert cells @ bk.surface_table(vox) == pytest.approx(mesh_surface_area(v, f), rel=1e-9)
+
+
+def test_shrew_scan_in_bricks_equals_one_brick():
+    from scaffold.io.images import load_volume
+
+    vol = load_volume(SHREW)
+    whole, parts = _pair(vol, 29, window_mm=0.1)
+    assert parts.report["bricks"] == 4
+    _same_report(whole.report, parts.report)
+    np.testing.assert_array_equal(whole.porosity_map.porosity, parts.porosity_map.porosity)
+    np.testing.assert_array_equal(whole.slice_spacing_mm, parts.slice_spacing_mm)
+    # the values measured elsewhere for this scan (../shared/data/README.md)
+    assert parts.report["euler_number"] == -19
+    assert parts.report["tb_th_mm"] == pytest.approx(0.0611, abs=0.001)
+
+
+def test_ibsi_phantom_in_bricks_equals_one_brick():
+    from scaffold.io.images import load_volume
+
+    files = sorted(IBSI.glob("*.npz")) + sorted(IBSI.glob("*.nii*"))
+    if not files:
+        pytest.skip(f"no IBSI phantom under {IBSI}")
+    vol = load_volume(files[0])
+    options = AnalysisOptions(threshold="multi-otsu:3", window_mm=4 * max(vol.voxel_size_mm))
+    whole = analyze(vol, options)
+    parts = analyze(vol, options, brick_slices=3)
+    _same_report(whole.report, parts.report)
+
+
+def test_budget_too_small_for_one_brick_is_refused():
+    vol = _volume(plates())
+    with pytest.raises(ValueError, match="too small for one brick.*--max-memory"):
+        analyze(vol, AnalysisOptions(window_mm=3.0), max_memory=1e3)
+
+
+def test_a_small_budget_gives_several_bricks_with_the_same_answer():
+    vol = _volume(rods(n=40), noise=20)
+    options = AnalysisOptions(thickness=False)
+    one = analyze(vol, options)
+    slab = 40 * 40 * bk.MEASURE_BYTES_PER_VOXEL
+    few = analyze(vol, options, max_memory=12 * slab)
+    assert few.report["bricks"] > 1
+    _same_report(one.report, few.report)

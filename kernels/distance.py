@@ -58,7 +58,7 @@ def nearest_feature_x(
         a = r // ny
         b = r % ny
         # Forward sweep: offset to the last feature at or before x (as a float; +inf if none).
-        last = int(-1)
+        last = int(-1)  # noqa: UP018
         for x in range(nx):
             if features[a, b, x] != wp.uint8(0):
                 last = x
@@ -67,7 +67,7 @@ def nearest_feature_x(
             else:
                 sq[a, b, x] = wp.inf
         # Backward sweep: the nearer of that and the first feature at or after x.
-        nxt = int(-1)
+        nxt = int(-1)  # noqa: UP018
         for xr in range(nx):
             x = nx - 1 - xr
             if features[a, b, x] != wp.uint8(0):
@@ -133,7 +133,7 @@ def envelope_pass_kernel(axis: int):
             a = r // nb
             b = r % nb
             # Lower envelope of the parabolas of the finite sites (a stack in the scratch).
-            top = int(-1)
+            top = int(-1)  # noqa: UP018
             for c in range(n):
                 gc = get(sq, a, b, c)
                 if gc < wp.inf:
@@ -157,7 +157,7 @@ def envelope_pass_kernel(axis: int):
                     heights[top, t] = gc
             if top < 0:
                 continue  # no finite value on the line: it stays +inf
-            k = int(0)
+            k = int(0)  # noqa: UP018
             for i in range(n):
                 best = candidate(heights[k, t], int(sites[k, t]), i, h2)
                 while k < top:

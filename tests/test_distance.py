@@ -164,6 +164,25 @@ def test_slab_equals_whole_bitwise(device, vox):
         assert checked > 0.3 * f.size
 
 
+@pytest.mark.parametrize("vox", [1.0, (3.0, 1.0, 2.0)], ids=["unit", "integer aniso"])
+def test_slab_equals_whole_with_ties(device, vox):
+    """Integer voxel sizes: exact arithmetic, so a tie with a feature outside changes nothing."""
+    rng = np.random.default_rng(8)
+    f = rng.random((30, 14, 16)) < 0.01
+    whole = ours(f, vox, device)
+    ties = 0
+    for z0, z1 in [(0, 7), (4, 19), (11, 12), (20, 30)]:
+        slab = ours(np.ascontiguousarray(f[z0:z1]), vox, device)
+        inside = np.zeros_like(f)
+        inside[z0:z1] = f[z0:z1]
+        d_in = exact_sq(inside, vox)[z0:z1] if inside.any() else np.inf
+        d_out = exact_sq(f & ~inside, vox)[z0:z1]
+        sel = d_in <= d_out
+        ties += int(np.count_nonzero(d_in == d_out))
+        np.testing.assert_array_equal(slab[sel], whole[z0:z1][sel])
+    assert ties > 0
+
+
 def test_brick_with_halo_equals_whole(device):
     """The caller's use: bricks of a z-slab size with a halo as wide as the largest distance."""
     rng = np.random.default_rng(11)
@@ -206,7 +225,7 @@ def test_warp_array_input_and_out(device):
     vox = (0.7, 0.5, 0.3)
     ref = ours(f, vox, "cpu")
     for arr in (
-        wp.array(f.astype(np.uint8), dtype=wp.uint8, device=device),
+        wp.array(f.astype(np.uint8) * 255, dtype=wp.uint8, device=device),
         wp.array(f, dtype=wp.bool, device=device),
     ):
         res = distance_transform_sq(arr, vox)

@@ -171,13 +171,14 @@ def _run_lines(kernel, head, out, *, lines: int, n: int, dev: str) -> None:
 
     threads = _cpu_threads(lines)
     bounds = [lines * i // threads for i in range(threads + 1)]
+    buffers = [scratch(1) for _ in range(threads)]
 
     def run(i):
         line0, count = bounds[i], bounds[i + 1] - bounds[i]
         wp.launch(
             kernel,
             dim=1,
-            inputs=[*head, line0, count, *scratch(1)],
+            inputs=[*head, line0, count, *buffers[i]],
             outputs=[out],
             device="cpu",
         )

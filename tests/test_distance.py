@@ -210,6 +210,19 @@ def test_cpu_threads_do_not_change_values(monkeypatch):
         np.testing.assert_array_equal(r, results[0])
 
 
+def test_per_line_launches_on_cpu(monkeypatch):
+    """The CUDA launch layout (one thread per line, chunks sharing a scratch), run on the CPU."""
+    f = random_mask((11, 13, 17), 0.02, 10)
+    vox = (0.7, 0.5, 0.3)
+    ref = ours(f, vox, "cpu")
+
+    def per_line(kernel, head, out, *, lines, n, dev):
+        dist_mod._launch_per_line(kernel, head, out, lines=lines, n=n, dev=dev, chunk=23)
+
+    monkeypatch.setattr(dist_mod, "_run_lines", per_line)
+    np.testing.assert_array_equal(ours(f, vox, "cpu"), ref)
+
+
 def test_device_matches_cpu_bitwise(device):
     f = random_mask((17, 19, 23), 0.01, 12)
     vox = (0.7, 0.5, 0.3)

@@ -101,7 +101,7 @@ def distance_transform_sq(features, voxel_size_mm, *, out=None, device=None):
         ``0`` on feature voxels, ``min |p - f|^2`` elsewhere (``p``, ``f`` voxel centres in mm);
         :data:`NO_FEATURE` (``+inf``) everywhere when there is no feature at all. Each value
         is the float64 candidate ``g + h^2 k^2`` of each pass rounded to float32 (integers
-        exactly, for integer voxel sizes); ``out`` when given.
+        exactly below 2^24, for integer voxel sizes); ``out`` when given.
 
     Raises
     ------
@@ -140,38 +140,34 @@ def distance_transform_sq(features, voxel_size_mm, *, out=None, device=None):
     return out
 
 
+def _scratch(n: int, threads: int, dev: str) -> list:
+    """Envelope scratch ``(n, threads)`` int32 sites and float32 heights (none for ``n = 0``)."""
+    wp = warp()
+    if not n:
+        return []
+    return [
+        wp.empty((n, threads), dtype=wp.int32, device=dev),
+        wp.empty((n, threads), dtype=wp.float32, device=dev),
+    ]
+
+
 def _run_lines(kernel, head, out, *, lines: int, n: int, dev: str) -> None:
     """Launch ``kernel(*head, line0, lines_per_thread, [sites, heights,] out)`` over all lines.
 
-    ``n`` is the line length of an envelope pass (scratch ``(n, threads)``), 0 for none.
+    ``n`` is the line length of an envelope pass, 0 for the first pass (no scratch). On CUDA
+    one thread per line (:func:`_launch_per_line`); on the CPU one launch per core, each over
+    a contiguous range of lines, in threads.
     """
-    wp = warp()
-
-    def scratch(threads):
-        if not n:
-            return []
-        return [
-            wp.empty((n, threads), dtype=wp.int32, device=dev),
-            wp.empty((n, threads), dtype=wp.float32, device=dev),
-        ]
-
     if dev != "cpu":
-        chunk = max(1, min(lines, CUDA_SCRATCH_BYTES // (8 * max(n, 1))))
-        buffers = scratch(chunk)
-        for line0 in range(0, lines, chunk):
-            wp.launch(
-                kernel,
-                dim=min(chunk, lines - line0),
-                inputs=[*head, line0, 1, *buffers],
-                outputs=[out],
-                device=dev,
-            )
+        chunk = max(1, CUDA_SCRATCH_BYTES // (8 * max(n, 1)))
+        _launch_per_line(kernel, head, out, lines=lines, n=n, dev=dev, chunk=chunk)
         return
     from concurrent.futures import ThreadPoolExecutor
 
+    wp = warp()
     threads = _cpu_threads(lines)
     bounds = [lines * i // threads for i in range(threads + 1)]
-    buffers = [scratch(1) for _ in range(threads)]
+    buffers = [_scratch(n, 1, dev) for _ in range(threads)]
 
     def run(i):
         line0, count = bounds[i], bounds[i + 1] - bounds[i]
@@ -180,7 +176,7 @@ def _run_lines(kernel, head, out, *, lines: int, n: int, dev: str) -> None:
             dim=1,
             inputs=[*head, line0, count, *buffers[i]],
             outputs=[out],
-            device="cpu",
+            device=dev,
         )
 
     if threads == 1:
@@ -188,6 +184,21 @@ def _run_lines(kernel, head, out, *, lines: int, n: int, dev: str) -> None:
     else:
         with ThreadPoolExecutor(threads) as pool:
             list(pool.map(run, range(threads)))
+
+
+def _launch_per_line(kernel, head, out, *, lines: int, n: int, dev: str, chunk: int) -> None:
+    """One thread per line, ``chunk`` lines a launch sharing one ``(n, chunk)`` scratch."""
+    wp = warp()
+    chunk = max(1, min(lines, chunk))
+    buffers = _scratch(n, chunk, dev)
+    for line0 in range(0, lines, chunk):
+        wp.launch(
+            kernel,
+            dim=min(chunk, lines - line0),
+            inputs=[*head, line0, 1, *buffers],
+            outputs=[out],
+            device=dev,
+        )
 
 
 def distance_transform(features, voxel_size_mm, *, device=None) -> np.ndarray:

@@ -86,7 +86,9 @@ def test_integer_voxels_bitwise_scipy(device, name, vox):
 
 
 @pytest.mark.parametrize("name", list(CASES))
-@pytest.mark.parametrize("vox", [(0.7, 0.5, 0.3), (0.0041, 0.0123, 0.0087)], ids=["a", "b"])
+@pytest.mark.parametrize(
+    "vox", [(0.7, 0.5, 0.3), (0.0041, 0.0123, 0.0087), (100.0, 0.001, 1.0)], ids=["a", "b", "c"]
+)
 def test_anisotropic_against_scipy(device, name, vox):
     f = CASES[name]
     got = ours(f, vox, device)

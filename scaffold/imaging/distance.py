@@ -6,13 +6,17 @@ in mm. It is exact (the lower envelope of parabolas of Felzenszwalb & Huttenloch
 per axis; see :mod:`kernels.distance`), not a chamfer or a propagated approximation, and it
 is what :func:`scipy.ndimage.distance_transform_edt` returns for ``~features`` (squared).
 
-**Slabs give the whole volume's values.** A voxel's value is a function of its nearest
-feature's offset and of nothing else about the volume: passes 1 and 2 run inside z-planes,
-and pass 3 evaluates every candidate from its integer z-offset, so the transform of a z-slab
-``features[z0:z1]`` equals, bitwise, the transform of the whole volume at every voxel of the
-slab whose nearest features all lie inside the slab (every feature outside strictly farther).
-A brick with a halo of ``H`` planes on each side therefore has the whole volume's values at
-every voxel whose distance is below ``(H + 1) h_z``.
+**Slabs give the whole volume's values.** Passes 1 and 2 run inside z-planes, so a z-slab
+``features[z0:z1]`` has the whole volume's values after them; pass 3 evaluates every candidate
+from its integer z-offset (never from a position along the line) and keeps the smallest, so the
+transform of the slab equals, bitwise, the whole volume's at every voxel of the slab whose
+nearest features lie inside the slab and every feature outside is farther. A brick with a halo
+of ``H`` planes on each side therefore has the whole volume's values at every voxel whose
+distance is below ``(H + 1) h_z`` (the features outside are then at least a plane farther).
+With integer voxel sizes the arithmetic is exact, so ties with features outside change nothing
+either. The values do not depend on how lines are split among CPU threads or CUDA launches,
+and the CPU and CUDA results are the same bits (every product is exact in float64, so a fused
+multiply-add rounds like a multiply and an add).
 
 On the CPU each pass runs as one Warp launch per core over disjoint ranges of lines (Warp
 runs a CPU launch on one thread and releases the GIL), on CUDA as one thread per line, in
@@ -23,11 +27,16 @@ input, the float32 output (the passes run in place on it) and the scratch.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from scaffold.device import resolve_device, warp
 from scaffold.imaging.volume import voxel_triple
+
+if TYPE_CHECKING:
+    import warp as wp
 
 MAX_LINE = 1 << 14
 """Longest axis (voxels) for which every candidate's ``h^2 k^2`` is exact in float64."""
@@ -79,7 +88,13 @@ def _as_features(features, device):
     return wp.array(arr, dtype=wp.uint8, device=dev), dev
 
 
-def distance_transform_sq(features, voxel_size_mm, *, out=None, device=None):
+def distance_transform_sq(
+    features: np.ndarray | wp.array,
+    voxel_size_mm: float | Sequence[float],
+    *,
+    out: wp.array | None = None,
+    device: str | None = None,
+) -> wp.array:
     """Squared Euclidean distance from each voxel centre to the nearest feature voxel centre.
 
     Parameters
@@ -100,8 +115,9 @@ def distance_transform_sq(features, voxel_size_mm, *, out=None, device=None):
     sq : (Z, Y, X) float32 wp.array [mm^2]
         ``0`` on feature voxels, ``min |p - f|^2`` elsewhere (``p``, ``f`` voxel centres in mm);
         :data:`NO_FEATURE` (``+inf``) everywhere when there is no feature at all. Each value
-        is the float64 candidate ``g + h^2 k^2`` of each pass rounded to float32 (integers
-        exactly below 2^24, for integer voxel sizes); ``out`` when given.
+        is the float64 candidate ``g + h^2 k^2`` of each pass rounded to float32, with ``h^2``
+        taken to float32 precision (within about 2e-7 of the exact value; integers exactly
+        below 2^24, for integer voxel sizes); ``out`` when given.
 
     Raises
     ------
@@ -201,7 +217,12 @@ def _launch_per_line(kernel, head, out, *, lines: int, n: int, dev: str, chunk: 
         )
 
 
-def distance_transform(features, voxel_size_mm, *, device=None) -> np.ndarray:
+def distance_transform(
+    features: np.ndarray | wp.array,
+    voxel_size_mm: float | Sequence[float],
+    *,
+    device: str | None = None,
+) -> np.ndarray:
     """Euclidean distance [mm] from each voxel centre to the nearest feature voxel centre.
 
     The square root of :func:`distance_transform_sq`, as a NumPy array on the host.

@@ -198,6 +198,7 @@ def _run_lines(kernel, head, out, *, lines: int, n: int, dev: str) -> None:
     if threads == 1:
         run(0)
     else:
+        wp.load_module(kernel.module, device=dev)  # compile or load once, before the threads
         with ThreadPoolExecutor(threads) as pool:
             list(pool.map(run, range(threads)))
 

@@ -128,7 +128,7 @@ def test_brick_measures_match_the_whole_volume_references():
     assert a["bone_components"] == M.bone_components(m)
     assert a["pore_interconnectivity"] == M.pore_connectivity(m)
     bs, bv = M.bone_surface(m, 1.0)
-    assert a["bs_mm2"] == pytest.approx(bs, rel=1e-9)
+    assert a["bs_mm2"] == pytest.approx(bs, rel=1e-6)  # scikit-image sums float32 vertices
     assert a["bs_bv_per_mm"] == pytest.approx(bs / bv, rel=1e-6)  # BV there sums float32
     da = M.degree_of_anisotropy(m, 1.0)
     assert a["da"] == pytest.approx(da["da"], rel=1e-12)
@@ -184,7 +184,8 @@ def test_window_tables_against_scikit_image():
         assert codes @ bk.euler_table() == euler_number(np.pad(m, 1), connectivity=3)
         cells = np.bincount(bk.window_codes(m).ravel(), minlength=256)
         v, f, _, _ = marching_cubes(m.astype(np.float32), 0.5, spacing=vox, allow_degenerate=False)
-        assert cells @ bk.surface_table(vox) == pytest.approx(mesh_surface_area(v, f), rel=1e-9)
+        # scikit-image's vertices are float32; the table sums each cell in float64
+        assert cells @ bk.surface_table(vox) == pytest.approx(mesh_surface_area(v, f), rel=1e-6)
 
 
 def test_shrew_scan_in_bricks_equals_one_brick():
@@ -201,6 +202,7 @@ def test_shrew_scan_in_bricks_equals_one_brick():
     assert parts.report["tb_th_mm"] == pytest.approx(0.0611, abs=0.001)
 
 
+@pytest.mark.filterwarnings("ignore:Tb.Th .* is under 4 voxels")
 def test_ibsi_phantom_in_bricks_equals_one_brick():
     from scaffold.io.images import load_volume
 

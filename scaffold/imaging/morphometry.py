@@ -151,16 +151,16 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
 
     Notes
     -----
-    The Euclidean distance transform (SciPy) gives each voxel's sphere; spheres contained in a
+    The exact Euclidean distance transform (:mod:`scaffold.imaging.distance`, Warp kernels)
+    gives each voxel's sphere; spheres contained in a
     neighbour's sphere (as voxel sets) are dropped -- they change no maximum -- leaving the
     distance ridge. On a GPU a Warp kernel paints the ridge spheres in parallel with an atomic
     maximum; on the CPU (one thread) they are painted largest first and each voxel only once,
     skipping painted runs of a row (``kernels.imaging.paint_spheres_sorted``). Both equal the
     maximum over every voxel's own sphere, the brute-force definition.
     """
-    from scipy import ndimage
-
     from kernels.imaging import distance_ridge, paint_spheres
+    from scaffold.imaging.distance import distance_transform
 
     phase, vox, roi = _prepare(phase, voxel_size_mm, roi)
     wp = warp()
@@ -171,7 +171,7 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     other = ~phase & roi
     if not other.any():
         raise ValueError("the region holds only one phase; local thickness needs both")
-    dist = ndimage.distance_transform_edt(~other, sampling=vox).astype(np.float32)
+    dist = distance_transform(other, vox, device=dev)
     del other
     dist[~target] = 0.0  # spheres are centred in the phase, inside the ROI
     spacing = wp.vec3(*vox)

@@ -29,9 +29,9 @@ import numpy as np
 
 from scaffold.device import resolve_device, warp
 
-THICKNESS_BYTES_PER_VOXEL = 36
-"""Host memory of the thickness pass per slab voxel: masks, distances (float32 and SciPy's
-float64), the ridge, the painter's row links (int32) and the radius map."""
+THICKNESS_BYTES_PER_VOXEL = 24
+"""Host memory of the thickness pass per slab voxel: masks, the distances (float32) and their
+ridge, the painter's row links (int32) and the radius map."""
 
 FIRST_HALO = 16
 """Slices of halo the first distance pass starts with (doubled where a core is not exact)."""
@@ -104,14 +104,12 @@ def thickness_stats(table: ValueCounts, *, bins: int = 20) -> dict:
     }
 
 
-def distance_to_other(other: np.ndarray, voxel_size_mm) -> np.ndarray:
-    """Euclidean distance [mm] (float32) from each voxel centre to the nearest ``other`` voxel
-    centre; +inf everywhere when ``other`` is empty."""
-    from scipy import ndimage
+def distance_to_other(other: np.ndarray, voxel_size_mm, *, device="cpu") -> np.ndarray:
+    """Euclidean distance [mm] (float32, exact; Warp kernels on ``device``) from each voxel
+    centre to the nearest ``other`` voxel centre; +inf everywhere when ``other`` is empty."""
+    from scaffold.imaging.distance import distance_transform
 
-    if not other.any():
-        return np.full(other.shape, np.inf, dtype=np.float32)
-    return ndimage.distance_transform_edt(~other, sampling=voxel_size_mm).astype(np.float32)
+    return distance_transform(other, voxel_size_mm, device=device)
 
 
 def exact_rows(dist: np.ndarray, a: int, b: int, nz: int, hz: float) -> np.ndarray:
@@ -154,7 +152,7 @@ def max_radius_brick(brick, *, inp, phase: str) -> tuple[float, int, bool, bool]
         target = s.target[core]
         if not target.any():
             return 0.0, halo, False, bool(s.other.any())
-        dist = distance_to_other(s.other, inp.volume.voxel_size_mm)
+        dist = distance_to_other(s.other, inp.volume.voxel_size_mm, device=inp.device)
         exact = exact_rows(dist, a, b, nz, hz)[core]
         if (exact | ~target).all() or (a == 0 and b == nz):
             d = dist[core][target]
@@ -203,7 +201,7 @@ def thickness_brick(
         inside = shown is not None and brick.z0 <= shown < brick.z1
         view = zero[shown - brick.z0] if inside else None
         return BrickThickness(ValueCounts.of(zero[:0]), view, 0, zero if keep else None)
-    dist = distance_to_other(s.other, vox)
+    dist = distance_to_other(s.other, vox, device=dev)
     dist[~s.target] = 0.0
     # centres that can reach the core, and the ridge test on them
     p0, p1 = max(0, c0 - reach), min(b - a, c1 + reach)

@@ -333,3 +333,87 @@ def paint_spheres_sorted(
                                         nxt[a, b, k] = k + 1
                                         free[bz, by, bx] = free[bz, by, bx] - 1
                                         k = next_free(nxt, a, b, k + 1)
+
+
+@wp.func
+def row_half_width(rem: float, hx: float) -> int:
+    """Largest ``m >= 0`` with ``(m hx)^2 < rem`` (``rem > 0``): a sphere's row half-width."""
+    mx = int(wp.floor(wp.sqrt(rem) / hx))
+    if float(mx) * hx * float(mx) * hx >= rem:
+        mx = mx - 1
+    return mx
+
+
+@wp.kernel
+def paint_spheres_shells(
+    centres: wp.array(dtype=wp.vec3i),
+    radii: wp.array(dtype=float),
+    parents: wp.array(dtype=wp.vec3i),
+    parent_radii: wp.array(dtype=float),
+    spacing: wp.vec3,
+    z_lo: int,
+    z_hi: int,
+    radius_map: wp.array3d(dtype=float),
+):
+    """Sequential sphere painting, largest sphere first, visiting only what a parent left.
+
+    Same result as :func:`paint_spheres` (launch with ``dim=1``; spheres sorted by decreasing
+    radius; ``radius_map`` starts at 0). A sphere's *parent* is a 26-neighbour centre whose
+    distance is larger than the sphere's radius (``parent_radii[t] = 0`` where there is none):
+    every voxel of the parent's sphere is already painted with a larger radius (it lies in
+    ridge spheres at least that large, painted before), so on each row of the sphere only the
+    voxels outside the parent's row span are looked at -- one or two voxels a row for a
+    neighbour, instead of the whole row. Only planes ``z_lo .. z_hi`` are painted, so slabs
+    can run concurrently (one CPU thread each).
+    """
+    ny = radius_map.shape[1]
+    nx = radius_map.shape[2]
+    hz = spacing[0]
+    hy = spacing[1]
+    hx = spacing[2]
+    for t in range(centres.shape[0]):
+        c = centres[t]
+        r = radii[t]
+        r2 = r * r * SHRINK
+        q = parents[t]
+        rq = parent_radii[t]
+        q2 = rq * rq * SHRINK
+        mz = int(wp.floor(r / hz))
+        my = int(wp.floor(r / hy))
+        z0 = wp.max(c[0] - mz, z_lo)
+        z1 = wp.min(c[0] + mz, z_hi)
+        y0 = wp.max(c[1] - my, 0)
+        y1 = wp.min(c[1] + my, ny - 1)
+        for a in range(z0, z1 + 1):
+            rz = float(a - c[0]) * hz
+            qz = float(a - q[0]) * hz
+            for b in range(y0, y1 + 1):
+                ry = float(b - c[1]) * hy
+                rem = r2 - rz * rz - ry * ry
+                if rem > 0.0:
+                    mx = row_half_width(rem, hx)
+                    i0 = c[2] - mx
+                    i1 = c[2] + mx
+                    # the parent's span on this row is painted already: skip it
+                    j0 = i1 + 1
+                    j1 = i1
+                    if rq > 0.0:
+                        qy = float(b - q[1]) * hy
+                        remq = q2 - qz * qz - qy * qy
+                        if remq > 0.0:
+                            mq = row_half_width(remq, hx)
+                            j0 = q[2] - mq
+                            j1 = q[2] + mq
+                    lo = wp.max(i0, 0)
+                    hi = wp.min(i1, nx - 1)
+                    if j0 <= j1:
+                        for k in range(lo, wp.min(hi, j0 - 1) + 1):
+                            if radius_map[a, b, k] == 0.0:
+                                radius_map[a, b, k] = r
+                        for k in range(wp.max(lo, j1 + 1), hi + 1):
+                            if radius_map[a, b, k] == 0.0:
+                                radius_map[a, b, k] = r
+                    else:
+                        for k in range(lo, hi + 1):
+                            if radius_map[a, b, k] == 0.0:
+                                radius_map[a, b, k] = r

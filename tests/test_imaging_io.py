@@ -87,13 +87,15 @@ def test_png_series_natural_order_and_voxel_size_required(tmp_path):
 
     folder = tmp_path / "png"
     folder.mkdir()
-    for n in (1, 2, 10):
+    for n in range(1, 11):
         iio.imwrite(folder / f"slice{n}.png", np.full((6, 7), n * 20, dtype=np.uint8))
     with pytest.raises(ValueError, match="does not record a voxel size; give it with --voxel-size"):
         load_volume(folder)
     v = load_volume(folder, voxel_size=0.05)
-    assert v.shape == (3, 6, 7)
-    np.testing.assert_array_equal(v.data[:, 0, 0], [20, 40, 200])  # 1, 2, 10 -- not 1, 10, 2
+    assert v.shape == (10, 6, 7)
+    np.testing.assert_array_equal(
+        v.data[:, 0, 0], np.arange(1, 11) * 20
+    )  # 1, 2, .. 10, not 1, 10, 2
     g = load_volume(str(folder / "slice*.png"), voxel_size=0.05)
     np.testing.assert_array_equal(g.data, v.data)
 

@@ -1,6 +1,7 @@
 """Image loaders (TIFF, PNG series, DICOM, NRRD, NumPy) and porosity-map files."""
 
 import copy
+import pickle
 from importlib.resources import files
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 import tifffile
 
 from scaffold.imaging.porosity_map import PorosityMap
-from scaffold.io.images import load_volume
+from scaffold.io.images import load_volume, open_volume
 from scaffold.io.maps import load_porosity_map, save_porosity_map
 
 CT_SMALL = pydicom.data.get_testdata_file("CT_small.dcm")
@@ -157,3 +158,158 @@ def test_porosity_map_round_trip(tmp_path):
     with pytest.raises(ValueError, match="written as .npz"):
         save_porosity_map(tmp_path / "m.txt", pm)
     assert not (tmp_path / "m.txt").exists()
+
+
+# --- open_volume: lazy, slab by slab, the same array as load_volume for every format ---
+
+
+def _same_lazily(path, expected=None, **kw):
+    """open_volume's slabs (any range, and after pickling) equal load_volume's (and expected)."""
+    lazy = open_volume(path, **kw)
+    whole = load_volume(path, **kw)
+    assert lazy.shape == whole.shape and lazy.dtype == whole.data.dtype
+    assert lazy.voxel_size_mm == whole.voxel_size_mm and lazy.meta == whole.meta
+    nz = lazy.shape[0]
+    ranges = {(0, nz), (0, 1), (nz - 1, nz), (nz // 2, nz), (1, max(2, nz - 1))}
+    again = pickle.loads(pickle.dumps(lazy))
+    for z0, z1 in sorted(r for r in ranges if 0 <= r[0] < r[1] <= nz):
+        np.testing.assert_array_equal(lazy.slab(z0, z1), whole.data[z0:z1])
+        np.testing.assert_array_equal(again.slab(z0, z1), whole.data[z0:z1])
+    if expected is not None:
+        expected = np.asarray(expected)
+        np.testing.assert_array_equal(whole.data, expected.reshape(whole.shape))
+    return lazy
+
+
+STACK = np.random.default_rng(5).integers(0, 60000, (6, 5, 7)).astype(np.uint16)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"imagej": True, "metadata": {"axes": "ZYX"}},  # contiguous: memory-mapped
+        {"photometric": "minisblack"},
+        {"photometric": "minisblack", "byteorder": ">"},
+        {"photometric": "minisblack", "compression": "lzw"},  # page by page
+        {"photometric": "minisblack", "compression": "zlib", "tile": (16, 16)},
+    ],
+)
+def test_open_volume_tiff_stack(tmp_path, options):
+    tifffile.imwrite(tmp_path / "s.tif", STACK, **options)
+    lazy = _same_lazily(tmp_path / "s.tif", STACK, voxel_size=0.1)
+    assert lazy.dtype == np.uint16
+
+
+def test_open_volume_tiff_memory_maps_contiguous_and_pages_compressed(tmp_path):
+    from scaffold.io.slabs import RawSlabs
+    from scaffold.io.tiff import TiffPageSlabs, WholeTiffSlabs
+
+    tifffile.imwrite(tmp_path / "raw.tif", STACK, imagej=True)
+    tifffile.imwrite(tmp_path / "lzw.tif", STACK, compression="lzw", photometric="minisblack")
+    # four slices in one page (planar samples): nothing to read per slice
+    tifffile.imwrite(tmp_path / "planes.tif", STACK[:4], compression="lzw", photometric="rgb")
+    assert isinstance(open_volume(tmp_path / "raw.tif", voxel_size=1).reader, RawSlabs)
+    assert isinstance(open_volume(tmp_path / "lzw.tif", voxel_size=1).reader, TiffPageSlabs)
+    planes = _same_lazily(tmp_path / "planes.tif", STACK[:4], voxel_size=1)
+    assert isinstance(planes.reader, WholeTiffSlabs)
+
+
+def test_open_volume_single_images_and_rgb(tmp_path):
+    import imageio.v3 as iio
+
+    grey = STACK[0].astype(np.uint8)
+    tifffile.imwrite(tmp_path / "g.tif", grey)
+    _same_lazily(tmp_path / "g.tif", grey, voxel_size=1)
+    rgb = np.stack([grey, grey // 2, grey // 3], axis=-1)
+    tifffile.imwrite(tmp_path / "rgb.tif", rgb, photometric="rgb")
+    luma = rgb.astype(np.float64) @ np.array([0.2125, 0.7154, 0.0721])
+    assert _same_lazily(tmp_path / "rgb.tif", luma, voxel_size=1).dtype == np.float64
+    iio.imwrite(tmp_path / "rgb.png", rgb)
+    _same_lazily(tmp_path / "rgb.png", luma, voxel_size=1)
+
+
+@pytest.mark.parametrize("ext", [".png", ".bmp", ".tif"])
+def test_open_volume_slice_folders_and_globs(tmp_path, ext):
+    import imageio.v3 as iio
+
+    folder = tmp_path / "slices"
+    folder.mkdir()
+    stack = (STACK // 256).astype(np.uint8)
+    for k, img in enumerate(stack):
+        if ext == ".tif":
+            tifffile.imwrite(folder / f"s{k + 1}{ext}", img)
+        else:
+            iio.imwrite(folder / f"s{k + 1}{ext}", img)
+    _same_lazily(folder, stack, voxel_size=0.1)
+    _same_lazily(str(folder / f"s*{ext}"), stack, voxel_size=0.1)
+
+
+def test_open_volume_dicom(tmp_path):
+    _series(tmp_path / "ser", [-75.0, -72.5, -70.0, -67.5])
+    raw = pydicom.dcmread(CT_SMALL).pixel_array.astype(np.int32)
+    lazy = _same_lazily(tmp_path / "ser", [raw + 10 * i - 1024 for i in range(4)])
+    assert lazy.dtype == np.int32  # 16 stored bits - 1024 can leave int16: exact in int32
+    assert lazy.meta["units"] == "HU"
+    one = _same_lazily(CT_SMALL, raw - 1024)
+    assert one.shape == (1, 128, 128)
+
+
+def test_dicom_series_headers_only_until_a_slab_is_read(tmp_path, monkeypatch):
+    _series(tmp_path / "ser", [0.0, 1.0, 2.0])
+    calls = []
+    real = pydicom.dcmread
+
+    def spy(path, *args, **kwargs):
+        calls.append(bool(kwargs.get("stop_before_pixels")))
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(pydicom, "dcmread", spy)
+    lazy = open_volume(tmp_path / "ser")
+    assert calls and all(calls)  # every file opened so far without its pixels
+    assert lazy.slab(1, 2).shape == (1, 128, 128)
+
+
+@pytest.mark.parametrize("encoding", ["raw", "gzip", "bzip2", "ascii"])
+def test_open_volume_nrrd(tmp_path, encoding):
+    import nrrd
+
+    data = STACK.astype(np.int16) if encoding != "ascii" else STACK[:2]
+    header = {"spacings": [0.1, 0.2, 0.3], "encoding": encoding, "endian": "big"}
+    nrrd.write(str(tmp_path / "v.nrrd"), data, header, index_order="C")
+    lazy = _same_lazily(tmp_path / "v.nrrd", data)
+    assert lazy.voxel_size_mm == pytest.approx((0.3, 0.2, 0.1))
+    nrrd.write(str(tmp_path / "d.nhdr"), data, header, detached_header=True, index_order="C")
+    _same_lazily(tmp_path / "d.nhdr", data)
+
+
+def test_open_volume_nifti(tmp_path):
+    import nibabel
+
+    xyz = STACK.astype(np.int16).transpose(2, 1, 0)
+    for name in ("v.nii", "v.nii.gz"):
+        nibabel.save(nibabel.Nifti1Image(xyz, np.diag([-0.5, -0.5, 0.25, 1.0])), tmp_path / name)
+        lazy = _same_lazily(tmp_path / name, STACK.astype(np.int16))
+        assert lazy.voxel_size_mm == pytest.approx((0.25, 0.5, 0.5))
+    nibabel.save(nibabel.Nifti1Image(xyz[:, :, 0], np.eye(4)), tmp_path / "flat.nii")
+    assert open_volume(tmp_path / "flat.nii").shape == (1, 5, 7)
+
+
+def test_open_volume_numpy(tmp_path):
+    np.save(tmp_path / "v.npy", STACK)
+    np.save(tmp_path / "f.npy", np.asfortranarray(STACK))
+    np.save(tmp_path / "b.npy", STACK.astype(">u2"))
+    np.save(tmp_path / "two.npy", STACK[0])
+    for name in ("v.npy", "f.npy", "b.npy"):
+        lazy = _same_lazily(tmp_path / name, STACK, voxel_size=0.1)
+        assert lazy.dtype == np.dtype("=u2")
+    _same_lazily(tmp_path / "two.npy", STACK[0], voxel_size=0.1)
+    np.savez_compressed(
+        tmp_path / "v.npz", volume=STACK, voxel_size_mm=[1, 2, 3], origin_mm=[4, 5, 6]
+    )
+    lazy = _same_lazily(tmp_path / "v.npz", STACK)
+    assert lazy.voxel_size_mm == (1.0, 2.0, 3.0) and lazy.origin_mm == (4.0, 5.0, 6.0)
+
+
+def test_open_volume_real_files():
+    lazy = _same_lazily(SHREW)
+    assert lazy.dtype == np.uint8 and lazy.shape == (115, 114, 114)

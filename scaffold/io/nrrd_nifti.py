@@ -199,11 +199,15 @@ class CompressedSlabs:
     def __call__(self, z0: int, z1: int) -> np.ndarray:
         plane = self.shape[1] * self.shape[2] * self.dtype.itemsize
         want = (z1 - z0) * plane
-        opener = gzip.GzipFile if self.codec == "gz" else bz2.BZ2File
         try:
             with open(self.path, "rb") as raw:
                 raw.seek(self.start)
-                with opener(fileobj=raw, mode="rb") as stream:
+                stream = (
+                    gzip.GzipFile(fileobj=raw, mode="rb")
+                    if self.codec == "gz"
+                    else bz2.BZ2File(raw, mode="rb")
+                )
+                with stream:
                     stream.seek(self.skip + z0 * plane)
                     buf = stream.read(want)
         except (OSError, EOFError, zlib.error) as exc:

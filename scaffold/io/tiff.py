@@ -41,7 +41,7 @@ Z_ASSUMED = "assumed equal to x (not in the file)"
 """``meta['z_spacing']`` of a stack whose file records an x/y pixel size but no slice spacing."""
 
 # tifffile logs (does not raise) when the chain of pages runs past the end of the file
-_TRUNCATION_LOGS = ("invalid page offset", "invalid tag list", "corrupted tag list")
+_TRUNCATION_LOGS = ("invalid page offset", "corrupted", "failed to reshape")
 
 
 def unit_mm(unit) -> float | None:
@@ -56,7 +56,7 @@ def unit_mm(unit) -> float | None:
 
 class _LogCatcher(logging.Handler):
     def __init__(self):
-        super().__init__(logging.ERROR)
+        super().__init__(logging.WARNING)
         self.messages: list[str] = []
 
     def emit(self, record):
@@ -145,8 +145,9 @@ def open_tiff(path) -> Opened:
             voxel, meta = _calibration(tif, nz, path)
     except (tifffile.TiffFileError, ValueError, KeyError, IndexError, OSError) as exc:
         raise ValueError(f"{path}: not a readable TIFF ({exc})") from None
-    if any(m.startswith(_TRUNCATION_LOGS) or "failed to reshape" in m for m in errors):
-        raise ValueError(f"{path}: the TIFF is truncated or damaged ({errors[0]})")
+    damage = [m for m in errors if any(t in m for t in _TRUNCATION_LOGS)]
+    if damage:
+        raise ValueError(f"{path}: the TIFF is truncated or damaged ({damage[0]})")
     written = tuple(int(n) for n in shaped[0].get("shape", ())) if shaped else ()
     if written and _squeezed(written) != _squeezed(shape):
         raise ValueError(
@@ -158,13 +159,14 @@ def open_tiff(path) -> Opened:
             f"{path}: the TIFF is truncated: its pages' data end at byte {extent} but the file "
             f"has {size}"
         )
-    if ij_images is not None and offset is None and int(ij_images) > npages and nz > 1:
+    held = int(np.prod(shape[:-2])) if not rgb else 1
+    if ij_images is not None and int(ij_images) > held:
         raise ValueError(
             f"{path}: the TIFF is truncated: ImageJ recorded {ij_images} images, the file holds "
-            f"{npages}"
+            f"{held}"
         )
     if rgb:
-        shape3, dtype = (1, *shape[:2]), np.dtype(np.float64)
+        shape3 = (1, *shape[:2])
         reader = WholeTiffSlabs(path, grey=True)
     elif len(shape) == 2:
         shape3 = (1, *shape)
@@ -187,9 +189,10 @@ def open_tiff(path) -> Opened:
             "colour or multi-channel stacks are not supported"
         )
     if offset is not None:
-        check_length(path, int(offset), int(np.prod(shape3)) * dtype.itemsize)
+        check_length(path, int(offset), int(np.prod(shape)) * dtype.itemsize)
     meta = {"format": "tiff", **meta}
-    return Opened(shape3, native(dtype), reader, voxel, meta)
+    out = np.dtype(np.float64) if rgb else native(dtype)  # RGB -> luma
+    return Opened(shape3, out, reader, voxel, meta)
 
 
 class TiffPageSlabs:

@@ -1,6 +1,7 @@
 """Scanner exports as users bring them (issue 16, items 1-7), and bad input; each on such a file."""
 
 import copy
+import pickle
 import tomllib
 import warnings
 from pathlib import Path
@@ -114,6 +115,8 @@ def test_enhanced_multiframe_dicom_voxel_size_and_frame_order(tmp_path):
     assert lazy.meta["units"] == "HU" and lazy.meta["frames"] == 5
     np.testing.assert_array_equal(lazy.load().data, raw.astype(np.int32) - 1024)
     np.testing.assert_array_equal(lazy.slab(1, 3), raw[1:3].astype(np.int32) - 1024)
+    again = pickle.loads(pickle.dumps(lazy))
+    np.testing.assert_array_equal(again.slab(4, 5), raw[4:5].astype(np.int32) - 1024)
 
 
 def test_enhanced_dicom_frames_unevenly_spaced_are_named(tmp_path):
@@ -171,6 +174,7 @@ def test_skyscan_folder_slices_and_log_voxel_size(tmp_path):
     assert lazy.meta["format"] == "skyscan bmp" and lazy.meta["skyscan_log"] == "bone_rec.log"
     np.testing.assert_array_equal(lazy.load().data, stack)
     np.testing.assert_array_equal(lazy.slab(2, 4), stack[2:4])
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(lazy)).slab(1, 2), stack[1:2])
 
 
 def test_skyscan_folder_without_log_needs_a_voxel_size(tmp_path):

@@ -131,7 +131,8 @@ def _open_picture(path: Path) -> Opened:
 # --- NumPy ---
 
 
-def _npy_header(fh, path) -> tuple[tuple[int, ...], bool, np.dtype]:
+def _npy_header(fh) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """(shape, fortran order, dtype) from a ``.npy`` header; ``fh`` left at the data."""
     fmt = np.lib.format
     version = fmt.read_magic(fh)
     if version == (1, 0):
@@ -179,7 +180,7 @@ class NpySlabs:
 def _open_npy(path: Path) -> Opened:
     try:
         with open(path, "rb") as fh:
-            shape, _, dtype = _npy_header(fh, path)
+            shape, _, dtype = _npy_header(fh)
             offset = fh.tell()
     except (ValueError, OSError, EOFError) as exc:
         raise ValueError(f"{path}: not a readable .npy file ({exc})") from None
@@ -214,7 +215,7 @@ def _open_npz(path: Path) -> Opened:
             for name in zf.namelist():
                 if name.endswith(".npy"):
                     with zf.open(name) as fh:
-                        headers[name[:-4]] = _npy_header(fh, path)
+                        headers[name[:-4]] = _npy_header(fh)
         with np.load(path, allow_pickle=False) as npz:
             small = {
                 k: npz[k]
@@ -493,7 +494,9 @@ def _open(path, voxel_size) -> tuple[LazyVolume, list[str]]:
     return lazy, notes
 
 
-def open_volume(path, *, voxel_size=None) -> LazyVolume:
+def open_volume(
+    path: str | os.PathLike, *, voxel_size: float | tuple[float, float, float] | None = None
+) -> LazyVolume:
     """Open a CT image (file, folder of slices or glob pattern) without reading its pixels.
 
     Parameters
@@ -533,7 +536,9 @@ def open_volume(path, *, voxel_size=None) -> LazyVolume:
     return lazy
 
 
-def load_volume(path, *, voxel_size=None) -> Volume:
+def load_volume(
+    path: str | os.PathLike, *, voxel_size: float | tuple[float, float, float] | None = None
+) -> Volume:
     """Read a CT image (file, folder of slices or glob pattern) as a :class:`Volume`.
 
     The whole volume in memory: ``open_volume(path, voxel_size=voxel_size).load()``.

@@ -86,7 +86,8 @@ def _grey(img: np.ndarray, name: str) -> np.ndarray:
     return img
 
 
-def _calibration(tif, nz: int, path) -> tuple[tuple | None, dict]:
+def _calibration(tif) -> tuple[tuple | None, dict]:
+    """(voxel size (z, y, x) mm or None, meta) from ImageJ metadata or resolution tags."""
     ij = tif.imagej_metadata or {}
     page = tif.pages[0]
     xres = page.tags.get("XResolution")
@@ -141,8 +142,7 @@ def open_tiff(path) -> Opened:
             shaped = tif.shaped_metadata
             ij_images = (tif.imagej_metadata or {}).get("images")
             rgb = len(shape) == 3 and shape[-1] in (3, 4) and len(tif.pages) == 1
-            nz = 1 if len(shape) == 2 or rgb else shape[0]
-            voxel, meta = _calibration(tif, nz, path)
+            voxel, meta = _calibration(tif)
     except (tifffile.TiffFileError, ValueError, KeyError, IndexError, OSError) as exc:
         raise ValueError(f"{path}: not a readable TIFF ({exc})") from None
     damage = [m for m in errors if any(t in m for t in _TRUNCATION_LOGS)]

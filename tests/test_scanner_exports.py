@@ -175,6 +175,9 @@ def test_skyscan_folder_slices_and_log_voxel_size(tmp_path):
     np.testing.assert_array_equal(lazy.load().data, stack)
     np.testing.assert_array_equal(lazy.slab(2, 4), stack[2:4])
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(lazy)).slab(1, 2), stack[1:2])
+    for pattern in ("bone_rec0*.bmp", "bone_rec*.bmp"):  # a glob of the slices (or with _spr)
+        g = open_volume(str(folder / pattern))
+        assert g.voxel_size_mm == pytest.approx((0.0045,) * 3) and g.shape == (4, 6, 7)
 
 
 def test_skyscan_folder_without_log_needs_a_voxel_size(tmp_path):
@@ -397,6 +400,23 @@ def test_dicom_slices_with_other_orientation_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"differ in orientation .*im002\.dcm is") as err:
         open_volume(tmp_path / "o")
     assert "im000" not in str(err.value)
+
+
+def test_dicom_slices_of_another_size_or_pixel_spacing_are_named(tmp_path):
+    _tiny_series(tmp_path / "s", [0.0, 1.0, 2.0])
+    ds = pydicom.dcmread(tmp_path / "s" / "im001.dcm")
+    small = ds.pixel_array[:4, :4].copy()
+    ds.Rows = ds.Columns = 4
+    ds.PixelData = small.tobytes()
+    ds.save_as(tmp_path / "s" / "im001.dcm")
+    with pytest.raises(ValueError, match=r"differ in size: most are 8 x 8 .*im001\.dcm is 4 x 4"):
+        open_volume(tmp_path / "s")
+    _tiny_series(tmp_path / "p", [0.0, 1.0, 2.0])
+    ds = pydicom.dcmread(tmp_path / "p" / "im002.dcm")
+    ds.PixelSpacing = [0.5, 0.5]
+    ds.save_as(tmp_path / "p" / "im002.dcm")
+    with pytest.raises(ValueError, match=r"differ in PixelSpacing: .*im002\.dcm is 0\.5 x 0\.5"):
+        open_volume(tmp_path / "p")
 
 
 def test_dicom_slices_with_uneven_spacing_are_named(tmp_path):

@@ -336,7 +336,12 @@ def _refuse_mixed_sizes(names, shapes, label) -> None:
 
 
 def _skyscan(files: list[Path]):
-    """``(slices, log or None, ignored)`` of a SkyScan/NRecon reconstruction folder, else None."""
+    """``(slices, log or None, ignored)`` of a SkyScan/NRecon reconstruction, else None.
+
+    The reconstruction is recognised by ``*_rec*`` slices beside SkyScan's other files (the
+    ``_spr`` preview, ``.log``, ``.csv``, ``.txt``), or, for a glob matching the slices only,
+    by a ``*.log`` beside them that records ``Pixel Size (um)``.
+    """
     slice_ext = IMAGE_EXTENSIONS + TIFF_EXTENSIONS
     rec = [
         f
@@ -347,16 +352,17 @@ def _skyscan(files: list[Path]):
     ]
     rest = [f for f in files if f not in rec]
     sidecar = [f for f in rest if f.suffix.lower() in SKYSCAN_SIDECARS or "_spr" in f.stem.lower()]
-    if not rec or not rest or len(sidecar) != len(rest):
+    if not rec or len(sidecar) != len(rest):
         return None
-    logs = sorted(
-        (f for f in rest if f.suffix.lower() == ".log"),
-        key=lambda f: ("_rec" not in f.stem.lower(), f.name),
-    )
+    logs = [f for f in rest if f.suffix.lower() == ".log"]
+    folders = {f.parent for f in rec}
+    if not logs and len(folders) == 1:  # a glob of the slices: look beside them
+        logs = [f for f in next(iter(folders)).glob("*.log") if f.is_file()]
+    logs.sort(key=lambda f: ("_rec" not in f.stem.lower(), f.name))
     for log in logs:
         if _skyscan_pixel_mm(log) is not None:
             return rec, log, rest
-    return rec, None, rest
+    return (rec, None, rest) if rest else None
 
 
 def _skyscan_pixel_mm(log: Path) -> float | None:

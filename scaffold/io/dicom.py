@@ -319,7 +319,7 @@ class DicomSlabs:
     """
 
     def __init__(self, files, frames, slopes, intercepts, dtype):
-        self.files = [os.fspath(f) for f in files]
+        self.files = [os.path.abspath(f) for f in files]
         self.frames = list(frames)
         self.slopes = [float(s) for s in slopes]
         self.intercepts = [float(b) for b in intercepts]

@@ -103,7 +103,7 @@ class PictureSlabs:
     """The one slice of a PNG/BMP/JPEG file, as a grey image (RGB(A) -> luma)."""
 
     def __init__(self, path):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
 
     def __call__(self, z0: int, z1: int) -> np.ndarray:
         import imageio.v3 as iio
@@ -163,7 +163,7 @@ class NpySlabs:
     """Slices of a ``.npy`` file through ``np.load(mmap_mode='r')``."""
 
     def __init__(self, path):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
 
     def __call__(self, z0: int, z1: int) -> np.ndarray:
         try:
@@ -194,7 +194,7 @@ class NpzSlabs:
     """Slices of one array of an ``.npz`` file (the array is read whole on each call)."""
 
     def __init__(self, path, key: str):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
         self.key = key
 
     def __call__(self, z0: int, z1: int) -> np.ndarray:

@@ -189,7 +189,7 @@ class CompressedSlabs:
     """Slices of gzip or bzip2 NRRD data, decompressed as a stream up to the slices asked for."""
 
     def __init__(self, path, start: int, skip: int, codec: str, shape, dtype):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
         self.start = int(start)
         self.skip = int(skip)
         self.codec = codec
@@ -227,7 +227,7 @@ class AsciiSlabs:
     """Slices of ASCII NRRD data (the whole text parsed on each call)."""
 
     def __init__(self, path, start: int, shape, dtype):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
         self.start = int(start)
         self.shape = tuple(int(n) for n in shape)
         self.dtype = np.dtype(dtype)
@@ -309,7 +309,7 @@ class NiftiSlabs:
     """Slices ``[z0:z1]`` of a NIfTI image (nibabel reads only those), as ``(z, y, x)``."""
 
     def __init__(self, path, ndim: int, stored_ndim: int, dtype):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
         self.ndim = int(ndim)
         self.stored_ndim = int(stored_ndim)
         self.dtype = np.dtype(dtype)

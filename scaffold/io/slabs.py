@@ -67,7 +67,7 @@ class RawSlabs:
     """
 
     def __init__(self, path, offset: int, shape, dtype):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
         self.offset = int(offset)
         self.shape = tuple(int(n) for n in shape)
         self.dtype = np.dtype(dtype)

@@ -199,7 +199,7 @@ class TiffPageSlabs:
     """Slices of a TIFF stack stored one page per slice (compressed pages decoded one by one)."""
 
     def __init__(self, path):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
 
     def __call__(self, z0: int, z1: int) -> np.ndarray:
         import tifffile
@@ -216,7 +216,7 @@ class WholeTiffSlabs:
     """Slices of a TIFF read whole on each call (one page holding all slices, or one RGB image)."""
 
     def __init__(self, path, *, grey: bool = False):
-        self.path = os.fspath(path)
+        self.path = os.path.abspath(path)  # workers may run elsewhere
         self.grey = grey
 
     def __call__(self, z0: int, z1: int) -> np.ndarray:

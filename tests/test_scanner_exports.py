@@ -464,3 +464,21 @@ def test_truncated_nrrd_and_npy(tmp_path):
     _truncate(tmp_path / "v.npy")
     with pytest.raises(ValueError, match=r"v\.npy: the file is truncated"):
         open_volume(tmp_path / "v.npy", voxel_size=1.0)
+
+
+def test_truncated_nifti(tmp_path):
+    import nibabel
+
+    xyz = np.random.default_rng(4).integers(-1000, 3000, (16, 16, 16)).astype(np.int16)
+    for name in ("t.nii", "t.nii.gz", "h.nii.gz"):
+        nibabel.save(nibabel.Nifti1Image(xyz, np.eye(4)), tmp_path / name)
+    _truncate(tmp_path / "t.nii")
+    _truncate(tmp_path / "t.nii.gz")
+    _truncate(tmp_path / "h.nii.gz", 0.01)  # cut inside the header
+    with pytest.raises(ValueError, match=r"t\.nii: the file is truncated"):
+        open_volume(tmp_path / "t.nii")
+    lazy = open_volume(tmp_path / "t.nii.gz")  # compressed: found when the data is read
+    with pytest.raises(ValueError, match=r"t\.nii\.gz: the NIfTI data is truncated"):
+        lazy.load()
+    with pytest.raises(ValueError, match=r"h\.nii\.gz: the file is truncated"):
+        open_volume(tmp_path / "h.nii.gz")

@@ -244,6 +244,17 @@ class AsciiSlabs:
         return np.array(words[:n], dtype=float).astype(self.dtype).reshape(self.shape)[z0:z1]
 
 
+def _gzip_complete(path) -> bool:
+    """Whether a gzip file decompresses to its end (read through; for error messages only)."""
+    try:
+        with gzip.open(path, "rb") as fh:
+            while fh.read(1 << 20):
+                pass
+    except (OSError, EOFError, zlib.error):
+        return False
+    return True
+
+
 # NIfTI spatial units (nibabel's names) -> mm
 _NIFTI_UNITS = {"mm": 1.0, "micron": 1e-3, "meter": 1000.0}
 
@@ -275,6 +286,10 @@ def open_nifti(path) -> Opened:
         slope, inter = float(img.dataobj.slope), float(img.dataobj.inter)
         offset = int(img.dataobj.offset)
     except Exception as exc:  # nibabel raises ImageFileError, ValueError, OSError, ...
+        if str(path).lower().endswith(".gz") and not _gzip_complete(path):
+            raise ValueError(
+                f"{path}: the file is truncated (its gzip stream ends early)"
+            ) from None
         raise ValueError(f"{path}: not a readable NIfTI file ({exc})") from None
     if raw_dtype.fields is not None or not (
         np.issubdtype(raw_dtype, np.integer) or np.issubdtype(raw_dtype, np.floating)

@@ -102,27 +102,32 @@ def test_glcm_matches_ibsi_consensus_values():
     assert len(g["per_slice"]["contrast"]) == img.shape[0]
 
 
-def test_glcm_features_match_scikit_image_without_a_mask():
+def test_glcm_features_match_scikit_image_where_its_offsets_are_exact():
+    """At d = 1 scikit-image's offsets are IBSI's (its 45 deg, measured towards +row, is the
+    135 deg here, measured towards row 0 as IBSI draws it); at d = 2 only 0 and 90 deg are."""
     from skimage.feature import graycomatrix, graycoprops
 
     rng = np.random.default_rng(3)
     img = rng.integers(0, 6, size=(24, 30))
-    p = glcm_matrices(img, levels=6, distances=(1, 2), angles=(0, 45, 90, 135))
+    p = glcm_matrices(img, levels=6, distances=(1,), angles=(0, 45, 90, 135))
     ref = graycomatrix(
         img.astype(np.uint8),
-        [1, 2],
-        np.deg2rad([0, 45, 90, 135]),
+        [1],
+        np.deg2rad([0, 135, 90, 45]),
         levels=6,
         symmetric=True,
         normed=True,
     )
     np.testing.assert_allclose(p, ref, atol=1e-12)
-    g = glcm_features(img, levels=6, distances=(1, 2))
+    g = glcm_features(img, levels=6, distances=(1,))
     np.testing.assert_allclose(g["contrast"], graycoprops(ref, "contrast").mean(), rtol=1e-12)
     np.testing.assert_allclose(g["energy"], (graycoprops(ref, "energy") ** 2).mean(), rtol=1e-12)
     np.testing.assert_allclose(g["correlation"], graycoprops(ref, "correlation").mean(), rtol=1e-10)
     ent = -(ref * np.log2(np.where(ref > 0, ref, 1))).sum(axis=(0, 1)).mean()
     np.testing.assert_allclose(g["entropy"], ent, rtol=1e-12)
+    p2 = glcm_matrices(img, levels=6, distances=(2,), angles=(0, 90))
+    ref2 = graycomatrix(img.astype(np.uint8), [2], np.deg2rad([0, 90]), 6, True, True)
+    np.testing.assert_allclose(p2, ref2, atol=1e-12)
 
 
 def test_glcm_rejects_bad_levels_and_distances():

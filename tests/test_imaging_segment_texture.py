@@ -7,7 +7,13 @@ import pytest
 from scipy import ndimage
 
 from scaffold.imaging.profiles import fit_bezier, mean_profiles, quantize
-from scaffold.imaging.segment import segment
+from scaffold.imaging.segment import (
+    check_threshold,
+    hu_threshold_note,
+    segment,
+    threshold_from_histogram,
+    threshold_histogram,
+)
 from scaffold.imaging.texture import glcm_features, glcm_matrices
 
 DATA = Path(__file__).parent / "data"
@@ -71,6 +77,9 @@ def test_threshold_choices_and_inversion():
         ({"threshold": "multi-otsu:9"}, "K = 2..5"),
         ({"threshold": 1e9}, "segmentation is empty"),
         ({"threshold": -1e9}, "segmentation is all bone"),
+        ({"threshold": 1e9}, r"threshold 1e\+09 is outside the image's grey range .* \(float32\)"),
+        ({"threshold": -1e9, "invert": True}, r"segmentation is empty \(bone is at or below"),
+        ({"threshold": 1e9, "invert": True}, "segmentation is all bone"),
         ({"smooth_sigma": -1}, "smooth_sigma must be >= 0"),
     ],
 )
@@ -83,6 +92,112 @@ def test_segmentation_errors_say_what_is_wrong(kwargs, message):
 def test_constant_image_cannot_be_segmented():
     with pytest.raises(ValueError, match="single grey value"):
         segment(np.full((4, 5, 6), 7.0))
+
+
+def test_bad_dtypes_and_grey_ranges_are_refused_in_one_line():
+    img = np.zeros((3, 4, 5), dtype=bool)
+    img[1] = True
+    with pytest.raises(ValueError, match=r"^multi-otsu:3 needs at least 3 distinct grey values; "):
+        segment(img, threshold="multi-otsu:3")
+    assert segment(img, threshold="otsu").mask.sum() == 20  # Otsu on a boolean image is fine
+    with pytest.raises(ValueError, match=r"must lie in \[0, 1\)"):
+        segment(img, threshold=1)
+    with pytest.raises(ValueError, match="got dtype complex128"):
+        segment(np.ones((2, 3, 3), dtype=complex))
+    nan = np.arange(18, dtype=np.float32).reshape(2, 3, 3)
+    nan[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="holds NaN or infinite values"):
+        segment(nan)
+    u8 = np.arange(60, dtype=np.uint8).reshape(3, 4, 5)
+    with pytest.raises(ValueError, match=r"grey range 0 to 59 \(uint8\)"):
+        segment(u8, threshold=300)
+    # the same checks for a caller that streams the volume and knows only dtype and range
+    assert check_threshold("otsu", dtype=np.uint16, value_range=(0, 4000)) == "otsu"
+    with pytest.raises(ValueError, match="outside the image's grey range"):
+        check_threshold(-1200, dtype=np.int16, value_range=(-1024, 3071))
+    for message in (
+        "a histogram needs B counts and B \\+ 1 edges",
+        "needs the gradient magnitude of every voxel",
+    ):
+        with pytest.raises(ValueError, match=message):
+            method = "gradient" if "gradient" in message else "otsu"
+            edges = np.arange(4.0) if "gradient" in message else np.arange(3.0)
+            threshold_from_histogram(method, np.ones(3, int), edges)
+
+
+def streamed_histogram(img, roi, n_slabs=3):
+    """Summed slab histograms of an image as segment() sees it (float32, ROI voxels)."""
+    f = img.astype(np.float32)
+    inside = f if roi is None else f[roi]
+    value_range = (inside.min(), inside.max())
+    total = None
+    for z in np.array_split(np.arange(img.shape[0]), n_slabs):
+        part = f[z] if roi is None else f[z][roi[z]]
+        counts, edges = threshold_histogram(part, value_range=value_range)
+        total = counts if total is None else total + counts
+    return total, edges
+
+
+def hu_phantom(fractions, values, n=(12, 30, 40), sigma=1.0, noise=30.0, seed=0):
+    """Bands of tissues along x in HU (int16, like a CT export), blurred and noisy: the first
+    ``fractions[0]`` of the columns take ``values[0]``, and so on."""
+    rng = np.random.default_rng(seed)
+    stops = np.round(np.cumsum(fractions) * n[2]).astype(int)
+    labels = np.searchsorted(stops, np.arange(n[2]), side="right")
+    img = np.broadcast_to(np.asarray(values, np.float32)[labels], n)
+    img = ndimage.gaussian_filter(img, sigma)
+    img += rng.normal(0, noise, img.shape).astype(np.float32)
+    return np.round(img).astype(np.int16)
+
+
+@pytest.mark.parametrize("method", ["otsu", "multi-otsu:3", "multi-otsu:4", 250.0])
+@pytest.mark.parametrize("case", ["ball", "hu", "uint8", "roi"])
+def test_threshold_from_streamed_histogram_equals_segment(case, method):
+    roi = None
+    if case == "ball":
+        img, _ = blurred_ball(n=24, radius=6, noise=15.0)
+    elif case == "hu":
+        img = hu_phantom([0.4, 0.45, 0.15], [-1000.0, 40.0, 700.0])
+    elif case == "uint8":
+        rng = np.random.default_rng(2)
+        img = ndimage.gaussian_filter(rng.integers(0, 256, size=(12, 30, 30)), 1.5)
+        img = img.astype(np.uint8)
+    else:
+        img, _ = blurred_ball(n=24, radius=6, noise=15.0)
+        roi = np.zeros(img.shape, bool)
+        roi[3:20, 2:22, 4:23] = True
+    if method == 250.0 and case == "uint8":
+        method = 120.0
+    counts, edges = streamed_histogram(img, roi)
+    t = threshold_from_histogram(method, counts, edges)
+    assert t == segment(img, threshold=method, roi=roi).threshold  # exactly
+
+
+def test_hu_note_only_when_soft_tissue_was_called_bone():
+    # air and bone: Otsu lands far below +150 HU, and rightly so: no note
+    air_bone = hu_phantom([0.6, 0.4], [-1000.0, 1000.0])
+    seg = segment(air_bone, threshold="otsu")
+    assert seg.threshold < 150
+    assert hu_threshold_note(*streamed_histogram(air_bone, None), seg.threshold) is None
+    # air, soft tissue and bone: Otsu separates air from the rest, mostly soft tissue
+    three = hu_phantom([0.4, 0.45, 0.15], [-1000.0, 40.0, 700.0], seed=1)
+    seg = segment(three, threshold="otsu")
+    note = hu_threshold_note(*streamed_histogram(three, None), seg.threshold)
+    assert note is not None and "separates air from soft tissue" in note
+    assert "soft-tissue band -200..+150 HU" in note
+    # multi-Otsu's upper threshold lies between soft tissue and bone: no note
+    seg3 = segment(three, threshold="multi-otsu:3")
+    assert seg3.threshold > 150
+    assert hu_threshold_note(*streamed_histogram(three, None), seg3.threshold) is None
+    # any binning will do: one bin per HU from -1100 to 1200
+    counts, edges = np.histogram(three, bins=np.arange(-1100, 1201))
+    assert hu_threshold_note(counts, edges, seg.threshold) is not None
+    # bone taken as the dark phase (value <= threshold): soft tissue below it makes the note
+    counts, edges = np.array([10, 80, 10]), np.array([-1000.0, -150.0, 100.0, 1000.0])
+    assert "at or below the threshold 200 HU" in hu_threshold_note(counts, edges, 200, True)
+    assert hu_threshold_note(counts, edges, -400.0, inverted=True) is None
+    # a bin's count is spread over its width: half of the middle bin lies above -25 HU
+    assert hu_threshold_note(counts, edges, -25.0) is not None  # about 41 of 50 in soft tissue
 
 
 def ibsi_phantom():

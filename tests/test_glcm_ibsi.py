@@ -280,3 +280,16 @@ def test_features_match_pyradiomics_at_distance_one(force2d, aggregation):
     names["correlation"] = "Correlation"
     for ours, theirs in names.items():
         assert g[ours] == pytest.approx(float(ref[theirs]), rel=1e-9), ours
+
+
+@pytest.mark.parametrize("mode", ["2d", "3d"])
+def test_counting_in_blocks_of_slices_changes_nothing(monkeypatch, mode):
+    from scaffold.imaging import texture
+
+    rng = np.random.default_rng(9)
+    img = rng.integers(0, 4, size=(7, 6, 5))
+    mask = rng.random(img.shape) > 0.2
+    whole = glcm_counts(img, levels=4, distances=(1, 2), mask=mask, mode=mode, halo=1)
+    monkeypatch.setattr(texture, "_BLOCK_VOXELS", 1)  # one slice per block
+    blocked = glcm_counts(img, levels=4, distances=(1, 2), mask=mask, mode=mode, halo=1)
+    np.testing.assert_array_equal(blocked.counts, whole.counts)

@@ -56,6 +56,9 @@ DIRECTIONS_3D = (
 )
 """The 13 unit lattice directions ``(dz, dy, dx)`` of a 3-D GLCM (one of each +-pair)."""
 
+_BLOCK_VOXELS = 1 << 22
+"""Source voxels counted at once (bounds the int64 temporaries to tens of MB)."""
+
 MODES = ("2d", "3d")
 """Kinds of counts: per slice with in-plane directions, or over the volume in 13 directions."""
 
@@ -169,27 +172,30 @@ def _check_levels(img: np.ndarray, levels: int) -> int:
     return levels
 
 
-def _pair_counts(q, mask, offset, levels, n_src, per_slice):
+def _pair_counts(q, offset, levels, n_src, per_slice):
     """Ordered counts of pairs (source, source + offset) whose source slice is below ``n_src``.
 
-    ``q`` is (Z, Y, X) int64, ``mask`` (Z, Y, X) bool or None; ``offset`` has ``dz >= 0``.
-    Returns (n_src, L, L) when ``per_slice`` (pairs within a slice), else (L, L).
+    ``q`` is (Z, Y, X) int64 with ``levels`` marking voxels outside the mask (an extra grey
+    level whose row and column are dropped); ``offset`` has ``dz >= 0``. Returns
+    (n_src, L, L) when ``per_slice`` (pairs within a slice), else (L, L).
     """
     nz, ny, nx = q.shape
     dz, dy, dx = (int(c) for c in offset)
-    shape = (n_src, levels, levels) if per_slice else (levels, levels)
+    n = levels + 1
+    shape = (n_src, n, n) if per_slice else (n, n)
     z_stop = min(n_src, nz - dz)
     y0, y1 = max(0, -dy), ny - max(0, dy)
     x0, x1 = max(0, -dx), nx - max(0, dx)
     if z_stop <= 0 or y1 <= y0 or x1 <= x0:
-        return np.zeros(shape, dtype=np.int64)
+        return np.zeros(shape, dtype=np.int64)[..., :levels, :levels]
     src = (slice(0, z_stop), slice(y0, y1), slice(x0, x1))
     dst = (slice(dz, z_stop + dz), slice(y0 + dy, y1 + dy), slice(x0 + dx, x1 + dx))
-    code = q[src] * levels + q[dst]
+    code = q[src] * n
+    code += q[dst]
     if per_slice:
-        code += (np.arange(z_stop, dtype=np.int64) * (levels * levels))[:, None, None]
-    code = code.ravel() if mask is None else code[mask[src] & mask[dst]]
-    return np.bincount(code, minlength=int(np.prod(shape))).reshape(shape)
+        code += (np.arange(z_stop, dtype=np.int64) * (n * n))[:, None, None]
+    counts = np.bincount(code.ravel(), minlength=int(np.prod(shape))).reshape(shape)
+    return counts[..., :levels, :levels]
 
 
 def glcm_counts(
@@ -254,13 +260,23 @@ def glcm_counts(
         if mask.size != img.size:
             raise ValueError(f"mask shape {mask.shape} does not match the image {img.shape}")
         mask = mask.reshape(img.shape)
-    q = img.astype(np.int64, copy=False)
     n_src = img.shape[0] - halo
     per_slice = mode == "2d"
-    mats = [
-        [_pair_counts(q, mask, off, levels, n_src, per_slice) for off in row] for row in offsets
-    ]
-    counts = np.stack([np.stack(row, axis=-3) for row in mats], axis=-4)
+    # Blocks of source slices bound the temporaries; each reads dz_max slices past its end.
+    block = max(1, _BLOCK_VOXELS // max(1, img.shape[1] * img.shape[2]))
+    dz_max = int(offsets[..., 0].max())
+    blocks = []
+    for z0 in range(0, n_src, block):
+        z1 = min(z0 + block, n_src)
+        z2 = min(z1 + dz_max, img.shape[0])
+        q = img[z0:z2].astype(np.int64)
+        if mask is not None:
+            q[~mask[z0:z2]] = levels  # outside: an extra level, dropped from the counts
+        mats = [
+            [_pair_counts(q, off, levels, z1 - z0, per_slice) for off in row] for row in offsets
+        ]
+        blocks.append(np.stack([np.stack(row, axis=-3) for row in mats], axis=-4))
+    counts = np.concatenate(blocks, axis=0) if per_slice else np.sum(blocks, axis=0)
     counts = counts + np.swapaxes(counts, -1, -2)
     return GlcmCounts(
         counts=counts,

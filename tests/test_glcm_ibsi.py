@@ -16,6 +16,7 @@ from scaffold.imaging.texture import (
     glcm_features_from_counts,
     glcm_offsets,
     merge_glcm_counts,
+    merge_glcm_features,
 )
 
 DATA = Path(__file__).parent / "data"
@@ -293,3 +294,25 @@ def test_counting_in_blocks_of_slices_changes_nothing(monkeypatch, mode):
     monkeypatch.setattr(texture, "_BLOCK_VOXELS", 1)  # one slice per block
     blocked = glcm_counts(img, levels=4, distances=(1, 2), mask=mask, mode=mode, halo=1)
     np.testing.assert_array_equal(blocked.counts, whole.counts)
+
+
+@pytest.mark.parametrize("aggregation", ["2d-averaged", "2d-slice-merged"])
+def test_per_slice_results_of_slabs_merge_to_the_whole_volume(aggregation):
+    rng = np.random.default_rng(8)
+    img = rng.integers(0, 4, size=(9, 8, 7))
+    mask = rng.random(img.shape) > 0.3
+    mask[4] = False  # a slice without pairs: NaN, left out of the means
+    kw = {"levels": 4, "distances": (1, 2), "aggregation": aggregation}
+    whole = glcm_features(img, mask=mask, **kw)
+    parts = [glcm_features(img[a:b], mask=mask[a:b], **kw) for a, b in slabs(9, [2, 3, 7])]
+    merged = merge_glcm_features(parts)
+    assert merged.keys() == whole.keys()
+    for key, value in whole.items():
+        if key == "per_slice":
+            np.testing.assert_array_equal(
+                [merged[key][f] for f in FEATURES], [value[f] for f in FEATURES]
+            )
+        else:
+            assert merged[key] == value or (value != value and merged[key] != merged[key]), key
+    with pytest.raises(ValueError, match="merge their counts with merge_glcm_counts"):
+        merge_glcm_features([glcm_features(img, levels=4, aggregation="2.5d-merged")])

@@ -34,8 +34,9 @@ a registry (:data:`AGGREGATIONS`) named after IBSI's six methods; the default,
 
 Counts add: :func:`glcm_counts` of slabs of whole slices, merged with
 :func:`merge_glcm_counts`, give exactly the counts of the whole volume, so the features of
-:func:`glcm_features_from_counts` are the whole volume's. See :func:`glcm_counts` for what a
-slab must hold.
+:func:`glcm_features_from_counts` are the whole volume's (for the per-slice aggregations,
+:func:`merge_glcm_features` merges the slabs' results instead, in less memory). See
+:func:`glcm_counts` for what a slab must hold.
 """
 
 from __future__ import annotations
@@ -494,6 +495,52 @@ def glcm_features_from_counts(counts: GlcmCounts, *, aggregation: str | None = N
             "(dz, dy, dx) along lattice directions (Chebyshev distance d)"
         ),
     )
+    return out
+
+
+def merge_glcm_features(parts) -> dict:
+    """Whole-volume features from the results of consecutive slabs, per-slice aggregations only.
+
+    For ``'2d-averaged'`` and ``'2d-slice-merged'`` a slice's value depends on that slice alone,
+    so a slab's :func:`glcm_features_from_counts` result can be kept instead of its per-slice
+    counts (``Z * n_distances * n_angles * levels^2`` int64 values, 2 MB a slice and direction
+    at 256 levels). The result equals the whole volume's exactly.
+
+    Parameters
+    ----------
+    parts : sequence of dict
+        :func:`glcm_features` or :func:`glcm_features_from_counts` results of consecutive slabs,
+        in slice order, with the same aggregation, levels, distances and angles.
+
+    Returns
+    -------
+    dict
+        As :func:`glcm_features`.
+    """
+    parts = list(parts)
+    if not parts:
+        raise ValueError("no GLCM results to merge")
+    keys = ("aggregation_name", "levels", "distances", "angles_deg")
+    first = parts[0]
+    for p in parts:
+        if p["per_slice"] is None:
+            raise ValueError(
+                f"GLCM results in the {p['aggregation_name']!r} aggregation have no per-slice "
+                "values; merge their counts with merge_glcm_counts instead"
+            )
+        if any(p[k] != first[k] for k in keys):
+            raise ValueError(
+                f"GLCM results to merge differ: {[first[k] for k in keys]} and "
+                f"{[p[k] for k in keys]} ({', '.join(keys)})"
+            )
+    per = [
+        {f: p["per_slice"][f][k] for f in FEATURES}
+        for p in parts
+        for k in range(len(p["per_slice"][FEATURES[0]]))
+    ]
+    means, per_slice = _slice_means(per)
+    out = dict(first)
+    out.update(means, per_slice=per_slice, pairs=sum(p["pairs"] for p in parts))
     return out
 
 

@@ -92,6 +92,8 @@ def test_segmentation_errors_say_what_is_wrong(kwargs, message):
 def test_constant_image_cannot_be_segmented():
     with pytest.raises(ValueError, match="single grey value"):
         segment(np.full((4, 5, 6), 7.0))
+    with pytest.raises(ValueError, match=r"single grey value \(7\)"):
+        segment(np.full((4, 5, 6), 7, dtype=np.uint8), threshold=7)
 
 
 def test_bad_dtypes_and_grey_ranges_are_refused_in_one_line():

@@ -201,9 +201,9 @@ def check_threshold(threshold, *, dtype, value_range, invert: bool = False) -> s
     ------
     ValueError
         One line saying what was received and what is allowed: a dtype that is not bool,
-        integer or float; non-finite grey values; a single grey value with an automatic
-        method; a boolean image with ``multi-otsu:K`` for K >= 3; a number outside the grey
-        range (the segmentation would be empty or all bone).
+        integer or float; non-finite grey values; a single grey value; a boolean image with
+        ``multi-otsu:K`` for K >= 3; a number outside the grey range (the segmentation would
+        be empty or all bone).
     """
     method, choose = parse_threshold(threshold)
     dtype = np.dtype(dtype)
@@ -217,12 +217,11 @@ def check_threshold(threshold, *, dtype, value_range, invert: bool = False) -> s
             f"the grey values run {lo:g} to {hi:g}: the image holds NaN or infinite values; "
             "only finite grey values can be thresholded"
         )
+    if lo == hi:
+        raise ValueError(
+            f"the image has a single grey value ({lo:g}); nothing to separate into bone and pores"
+        )
     if method != "number":
-        if lo == hi:
-            raise ValueError(
-                f"the image has a single grey value ({lo:g}); "
-                "nothing to separate into bone and pores"
-            )
         if method.startswith("multi-otsu") and dtype.kind == "b":
             k = int(method.split(":")[1])
             if k > 2:

@@ -1,11 +1,12 @@
 """Grey-level co-occurrence (GLCM) texture features, IBSI definitions (Shi et al. eqs. 4-7).
 
-Co-occurrences are counted here in NumPy (shifted pairs of voxels, ``np.bincount`` on
-``i * levels + j``), symmetric (each pair counted in both orders), with the Image Biomarker
+Co-occurrences are counted here in NumPy (shifted copies of the volume, ``np.bincount`` on the
+pair code ``i * n + j``), symmetric (each pair counted in both orders), with the Image Biomarker
 Standardisation Initiative's offsets (IBSI, Zwanenburg et al. 2020, "Grey level co-occurrence
 based features"): a distance ``d`` is taken along each lattice direction, ``d * (dz, dy, dx)``,
-so that every offset lies at Chebyshev distance ``d`` (at ``d = 2`` the 45-degree offset is
-``(-2, 2)``, not the rounded ``(-1, 1)`` of :func:`skimage.feature.graycomatrix`).
+so that every offset lies at Chebyshev distance ``d``. At ``d = 2`` the 45-degree offset is
+``(dy, dx) = (-2, 2)``; :func:`skimage.feature.graycomatrix` rounds ``2 sin 45`` and
+``2 cos 45`` to one pixel each, which made contrast at ``d >= 2`` too low.
 
 Directions, in array indices ``[z, y, x]`` with row 0 of a slice drawn at the top (as IBSI's
 figure of the four 2-D matrices and scikit-image draw it):

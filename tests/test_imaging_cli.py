@@ -122,10 +122,10 @@ def test_threshold_below_bone_in_hu_is_warned_about():
     from scaffold.io.images import load_volume
 
     v = load_volume(CT_SMALL)
-    with pytest.warns(UserWarning, match="lies below bone"):
+    with pytest.warns(UserWarning, match="soft-tissue band"):
         a = analyze(v, AnalysisOptions(threshold="gradient"))
     assert a.report["segmentation"]["threshold"] < 0  # the air / soft-tissue edge
-    assert "lies below bone" in a.report["warnings"][0]
+    assert "soft-tissue band" in a.report["warnings"][0]
 
 
 def test_roi_box_and_mask(tmp_path):

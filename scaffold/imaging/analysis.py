@@ -85,6 +85,9 @@ class AnalysisOptions:
             )
         if not self.glcm_angles or not all(math.isfinite(float(a)) for a in self.glcm_angles):
             raise ValueError(f"--glcm-angles must be finite degrees, got {list(self.glcm_angles)}")
+        from scaffold.imaging.texture import glcm_offsets
+
+        glcm_offsets(distances=tuple(self.glcm_distances), angles=tuple(self.glcm_angles))
         if not (math.isfinite(float(self.bezier_mse)) and float(self.bezier_mse) > 0):
             raise ValueError(f"--bezier-mse (E_thr) must be > 0, got {self.bezier_mse}")
 
@@ -131,9 +134,6 @@ class Analysis:
     porosity_map: PorosityMap | None = None
     porosity_slices: PorosityMap | None = None
 
-
-BONE_HU_MIN = 150
-"""Lower end of bone in CT Hounsfield units (cancellous bone is roughly +150 to +1000 HU)."""
 
 SKIP_2D = {
     "tb_th_mm": "Tb.Th (local thickness by inscribed spheres)",
@@ -294,19 +294,44 @@ def _roi_source(roi, shape) -> LazyVolume | None:
 
 
 def _threshold(opt, inp, bricks, parts, client):
-    """The segmentation threshold from the brick statistics (the whole volume's)."""
+    """(method, threshold, grey range, histogram (counts, edges) or None) from the bricks'
+    statistics: the whole volume's threshold (:func:`segment.threshold_from_histogram`)."""
     from scaffold.imaging import bricks as bk
-    from scaffold.imaging.segment import parse_threshold
+    from scaffold.imaging.segment import (
+        HISTOGRAM_BINS,
+        check_threshold,
+        parse_threshold,
+        threshold_from_histogram,
+    )
 
-    method, choose = parse_threshold(opt.threshold)
     lo = min(p.smooth_min for p in parts)
     hi = max(p.smooth_max for p in parts)
+    method = check_threshold(
+        opt.threshold, dtype=inp.volume.dtype, value_range=(lo, hi), invert=opt.invert
+    )
+    _, choose = parse_threshold(opt.threshold)
+    hist = None
+    if method not in ("number", "gradient") or inp.volume.meta.get("units") == "HU":
+        lo32, hi32 = np.float32(lo), np.float32(hi)
+        if all(p.uniques is not None for p in parts):
+            vals = np.concatenate([p.uniques[0] for p in parts])
+            cnts = np.concatenate([p.uniques[1] for p in parts])
+            counts, edges = np.histogram(
+                vals, bins=HISTOGRAM_BINS, range=(lo32, hi32), weights=cnts
+            )
+        else:
+            counts = sum(
+                bk.run_tasks(
+                    bk.histogram_brick, bricks, client=client, inp=inp, lo=lo32, hi=hi32,
+                    bins=HISTOGRAM_BINS,
+                )
+            )  # fmt: skip
+            edges = np.histogram_bin_edges(
+                np.array([lo32, hi32]), bins=HISTOGRAM_BINS, range=(lo32, hi32)
+            )
+        hist = (np.asarray(counts).astype(np.int64), edges)
     if method == "number":
-        return method, choose(None, None), (lo, hi)
-    if lo == hi:
-        raise ValueError(
-            f"the image has a single grey value ({lo:g}); nothing to separate into bone and pores"
-        )
+        return method, choose(None, None), (lo, hi), hist
     if method == "gradient":
         if len(bricks) > 1:
             raise ValueError(
@@ -316,36 +341,8 @@ def _threshold(opt, inp, bricks, parts, client):
             )
         img, _ = inp.grey(0, inp.volume.shape[0])
         roi = None if inp.roi is None else inp.roi_slab(0, inp.volume.shape[0])
-        return method, choose(img, roi), (lo, hi)
-    lo32, hi32 = np.float32(lo), np.float32(hi)
-    if all(p.uniques is not None for p in parts):
-        vals = np.concatenate([p.uniques[0] for p in parts])
-        cnts = np.concatenate([p.uniques[1] for p in parts])
-        counts, edges = np.histogram(vals, bins=256, range=(lo32, hi32), weights=cnts)
-    else:
-        counts = sum(
-            bk.run_tasks(
-                bk.histogram_brick, bricks, client=client, inp=inp, lo=lo32, hi=hi32, bins=256
-            )
-        )
-        edges = np.histogram_bin_edges(np.array([lo32, hi32]), bins=256, range=(lo32, hi32))
-    return method, _threshold_from_histogram(method, np.asarray(counts), edges), (lo, hi)
-
-
-def _threshold_from_histogram(method: str, counts: np.ndarray, edges: np.ndarray) -> float:
-    from skimage.filters import threshold_multiotsu, threshold_otsu
-
-    centres = (edges[:-1] + edges[1:]) / 2.0
-    hist = (np.asarray(counts, dtype=np.int64), centres)
-    if method == "otsu":
-        return float(threshold_otsu(hist=hist))
-    classes = int(method.split(":", 1)[1])
-    if np.count_nonzero(counts) < classes:
-        raise ValueError(
-            f"multi-otsu:{classes} needs at least {classes} distinct grey values, "
-            f"the image has {np.count_nonzero(counts)}"
-        )
-    return float(threshold_multiotsu(classes=classes, hist=hist)[-1])
+        return method, choose(img, roi), (lo, hi), hist
+    return method, threshold_from_histogram(method, *hist), (lo, hi), hist
 
 
 def analyze(
@@ -395,7 +392,8 @@ def analyze(
     from scaffold.imaging import thickness as th
     from scaffold.imaging.porosity_map import window_half_widths
     from scaffold.imaging.profiles import fit_bezier, mean_profiles, quantize
-    from scaffold.imaging.segment import parse_threshold
+    from scaffold.imaging.segment import hu_threshold_note, parse_threshold
+    from scaffold.imaging.texture import merge_glcm_features
 
     opt = options or AnalysisOptions()
     tell = progress or (lambda stage, done, total: None)
@@ -466,7 +464,7 @@ def analyze(
     if roi_voxels == 0:
         raise ValueError("the region of interest is empty")
     t0 = clock()
-    method, threshold, (lo, hi) = _threshold(opt, inp, bricks, parts, client)
+    method, threshold, (lo, hi), hist = _threshold(opt, inp, bricks, parts, client)
     timings["threshold"] = round(clock() - t0, 4)
     inp.threshold = float(threshold)
     inp.grey_range = (
@@ -485,12 +483,10 @@ def analyze(
             f"the segmentation is {what} {side} the threshold {threshold:g} "
             f"(grey values {lo:g} to {hi:g}); check --threshold / --invert"
         )
-    if lazy.meta.get("units") == "HU" and not opt.invert and threshold < BONE_HU_MIN:
-        notes.append(
-            f"the threshold {threshold:.0f} HU lies below bone (about {BONE_HU_MIN} HU and "
-            "up): it separates air from soft tissue; for bone try --threshold multi-otsu:3 "
-            "or a value in HU"
-        )
+    if lazy.meta.get("units") == "HU" and hist is not None:
+        note = hu_threshold_note(*hist, float(threshold), opt.invert)
+        if note:
+            notes.append(note)
     tv_mm3 = float(roi_voxels) * float(np.prod(vox))
     report = {
         "input": {
@@ -610,7 +606,8 @@ def analyze(
             for key in ("tb_th_mm", "tb_sp_mm", "tb_n_per_mm", "pore_size_mm"):
                 skipped[key] = "local thickness not requested (--no-thickness)"
 
-    report["glcm"] = _glcm_report([m.glcm for m in ms], inp)
+    report["glcm"] = merge_glcm_features(m.glcm for m in ms)
+    report["glcm"]["quantization"] = "equal-width bins between the ROI's min and max grey value"
 
     t0 = clock()
     tell("profiles", 0, 1)
@@ -733,25 +730,3 @@ def _pore_report(ms) -> dict:
         "closed_pores": int(n - np.count_nonzero(comp_open)),
         "connectivity": 6,
     }
-
-
-def _glcm_report(per_brick: list, inp) -> dict:
-    """GLCM features averaged over all slices (the bricks' per-slice values, in order)."""
-    from scaffold.imaging.texture import FEATURES
-
-    per = {f: [v for part in per_brick for v in part[f]] for f in FEATURES}
-    out = {}
-    for f in FEATURES:
-        v = np.asarray(per[f], float)
-        out[f] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
-    out.update(
-        per_slice=per,
-        levels=inp.glcm_levels,
-        distances=list(inp.glcm_distances),
-        angles_deg=list(inp.glcm_angles),
-        symmetric=True,
-        aggregation="per slice: mean over directions and distances; volume: mean over slices",
-        definitions="IBSI: energy = angular second moment = sum P^2; entropy in log2",
-        quantization="equal-width bins between the ROI's min and max grey value",
-    )
-    return out

@@ -273,7 +273,7 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
         distances=inp.glcm_distances,
         angles=inp.glcm_angles,
         mask=roi[c0:c1],
-    )["per_slice"]
+    )
     del raw, q
     if inp.map_half is not None:
         from scaffold.imaging.porosity_map import window_fraction

@@ -233,15 +233,12 @@ def thickness_brick(
     centres = np.argwhere(ridge).astype(np.int32)
     del ridge
     radii = sub[tuple(centres.T)].astype(np.float32)
+    del sub
+    centres[:, 0] += h0 - c0  # into core coordinates
     radius = wp.zeros(target_core.shape, dtype=float, device=dev)
     if radius.device.is_cpu:
-        parents, parent_radii = sphere_parents(sub, centres, radii)
-        del sub
-        shift = np.array([h0 - c0, 0, 0], np.int32)  # into core coordinates
-        paint_shells_cpu(centres + shift, radii, parents + shift, parent_radii, vox, radius)
+        morph._paint_sorted_cpu(centres, radii, target_core, vox, radius)
     else:
-        del sub
-        centres[:, 0] += h0 - c0
         wp.launch(
             paint_spheres,
             dim=len(centres),
@@ -261,89 +258,3 @@ def thickness_brick(
     return BrickThickness(
         ValueCounts.of(thick[target_core]), view, len(centres), thick if keep else None
     )
-
-
-def sphere_parents(dist: np.ndarray, centres: np.ndarray, radii: np.ndarray):
-    """For each centre, the 26-neighbour with the largest distance, if larger than its radius.
-
-    Returns
-    -------
-    parents : (N, 3) int32
-        Index of the parent (the centre itself where there is none).
-    parent_radii : (N,) float32
-        Its distance; 0 where there is none.
-    """
-    best = np.zeros(len(centres), np.float32)
-    parents = centres.copy()
-    shape = np.asarray(dist.shape)
-    for off in np.ndindex(3, 3, 3):
-        o = np.asarray(off, np.int32) - 1
-        if not o.any():
-            continue
-        q = centres + o
-        ok = np.all((q >= 0) & (q < shape), axis=1)
-        d = np.zeros(len(centres), np.float32)
-        d[ok] = dist[q[ok, 0], q[ok, 1], q[ok, 2]]
-        take = d > best
-        best[take] = d[take]
-        parents[take] = q[take]
-    none = best <= radii
-    parents[none] = centres[none]
-    best[none] = 0.0
-    return parents, best
-
-
-PAINT_THREADS = 2
-"""Most CPU threads (z-slabs of the core) the painter uses."""
-
-
-def paint_shells_cpu(centres, radii, parents, parent_radii, vox, radius_map) -> None:
-    """Largest-first painting with parents (:func:`kernels.imaging.paint_spheres_shells`),
-    z-slabs of ``radius_map`` in parallel CPU threads (Warp runs a CPU launch on one thread
-    and releases the GIL)."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
-    from kernels.imaging import paint_spheres_shells
-
-    wp = warp()
-    order = np.lexsort((np.arange(len(radii)), -radii))
-    centres, radii = centres[order], radii[order]
-    parents, parent_radii = parents[order], parent_radii[order]
-    nz = radius_map.shape[0]
-    slabs = max(1, min(os.cpu_count() or 1, PAINT_THREADS, nz // 8 or 1))
-    step = -(-nz // slabs)
-    reach = np.floor(radii / vox[0]).astype(np.int64)
-    spacing = wp.vec3(*vox)
-    jobs = []
-    for z_lo in range(0, nz, step):
-        z_hi = min(z_lo + step, nz) - 1
-        sel = (centres[:, 0] + reach >= z_lo) & (centres[:, 0] - reach <= z_hi)
-        if sel.any():
-            jobs.append((z_lo, z_hi, sel))
-
-    def paint(job):
-        z_lo, z_hi, sel = job
-        wp.launch(
-            paint_spheres_shells,
-            dim=1,
-            inputs=[
-                wp.array(centres[sel], dtype=wp.vec3i, device="cpu"),
-                wp.array(radii[sel], dtype=float, device="cpu"),
-                wp.array(parents[sel], dtype=wp.vec3i, device="cpu"),
-                wp.array(parent_radii[sel], dtype=float, device="cpu"),
-                spacing,
-                z_lo,
-                z_hi,
-            ],
-            outputs=[radius_map],
-            device="cpu",
-        )
-
-    if len(jobs) <= 1:
-        for job in jobs:
-            paint(job)
-    else:
-        wp.load_module(paint_spheres_shells.module, device="cpu")
-        with ThreadPoolExecutor(len(jobs)) as pool:
-            list(pool.map(paint, jobs))

@@ -168,9 +168,13 @@ def distance_ridge(
     ball_keys: wp.array(dtype=float),
     ball_reach: wp.array2d(dtype=float),
     hood: int,
+    z_offset: int,
     ridge: wp.array3d(dtype=wp.uint8),
 ):
     """Flag the spheres not contained in a 26-neighbour's sphere (the distance ridge).
+
+    Launched over ``(planes, Y, X)``: thread ``(i, j, k)`` tests voxel ``(i + z_offset, j, k)``,
+    so disjoint z-slabs can run concurrently (one CPU thread each).
 
     ``dist`` is the Euclidean distance (mm) from each phase voxel to the nearest voxel centre of
     the other phase (0 outside the phase). The sphere of ``p`` is the voxel set
@@ -185,6 +189,7 @@ def distance_ridge(
     ``4 a + 2 b + c' - 1`` (the ball is symmetric, so signs do not matter).
     """
     i, j, k = wp.tid()
+    i = i + z_offset
     d = dist[i, j, k]
     ridge[i, j, k] = wp.uint8(0)
     if d <= 0.0:

@@ -130,6 +130,42 @@ def ball_reach_table(
     return key[last].astype(np.float32), np.stack(cols, axis=1).astype(np.float32)
 
 
+def distance_ridge_flags(dist_w, radius_mm: float, voxel_size_mm, *, hood: int = RIDGE_HOOD):
+    """The distance ridge (``uint8`` Warp array on ``dist_w``'s device) of a distance map.
+
+    See :func:`kernels.imaging.distance_ridge`; ``radius_mm`` bounds the distances (it sizes
+    the lookup table). On the CPU the planes are split into z-slabs, one thread each.
+    """
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    from kernels.imaging import distance_ridge
+
+    wp = warp()
+    dev = dist_w.device
+    vox = voxel_triple(voxel_size_mm)
+    keys, reach = ball_reach_table(float(radius_mm), vox, hood)
+    ridge_w = wp.empty(dist_w.shape, dtype=wp.uint8, device=dev)
+    head = [dist_w, wp.vec3(*vox), wp.array(keys, dtype=float, device=dev),
+            wp.array(reach, dtype=float, device=dev), hood]  # fmt: skip
+    nz, ny, nx = dist_w.shape
+    threads = min(os.cpu_count() or 1, PAINT_THREADS, nz) if dev.is_cpu else 1
+    if threads <= 1:
+        wp.launch(distance_ridge, dim=(nz, ny, nx), inputs=[*head, 0], outputs=[ridge_w],
+                  device=dev)  # fmt: skip
+        return ridge_w
+    wp.load_module(distance_ridge.module, device=dev)
+    step = -(-nz // threads)
+
+    def run(z0):
+        wp.launch(distance_ridge, dim=(min(step, nz - z0), ny, nx), inputs=[*head, z0],
+                  outputs=[ridge_w], device=dev)  # fmt: skip
+
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(run, range(0, nz, step)))
+    return ridge_w
+
+
 def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarray:
     """Local thickness map of a phase (Hildebrand & Ruegsegger), as a diameter.
 
@@ -159,7 +195,7 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     skipping painted runs of a row (``kernels.imaging.paint_spheres_sorted``). Both equal the
     maximum over every voxel's own sphere, the brute-force definition.
     """
-    from kernels.imaging import distance_ridge, paint_spheres
+    from kernels.imaging import paint_spheres
     from scaffold.imaging.distance import distance_transform
 
     phase, vox, roi = _prepare(phase, voxel_size_mm, roi)
@@ -176,22 +212,7 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     dist[~target] = 0.0  # spheres are centred in the phase, inside the ROI
     spacing = wp.vec3(*vox)
     dist_w = wp.array(dist, dtype=float, device=dev)
-    keys, reach = ball_reach_table(float(dist.max()), vox, RIDGE_HOOD)
-    del dist
-    ridge_w = wp.empty(dist_w.shape, dtype=wp.uint8, device=dev)
-    wp.launch(
-        distance_ridge,
-        dim=dist_w.shape,
-        inputs=[
-            dist_w,
-            spacing,
-            wp.array(keys, dtype=float, device=dev),
-            wp.array(reach, dtype=float, device=dev),
-            RIDGE_HOOD,
-        ],
-        outputs=[ridge_w],
-        device=dev,
-    )
+    ridge_w = distance_ridge_flags(dist_w, float(dist.max()), vox)
     ridge = ridge_w.numpy()
     del ridge_w
     centres = np.argwhere(ridge).astype(np.int32)

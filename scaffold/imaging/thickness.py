@@ -183,7 +183,7 @@ def thickness_brick(
 
     ``keep`` returns the core's whole map too (``core_map``).
     """
-    from kernels.imaging import distance_ridge, paint_spheres
+    from kernels.imaging import paint_spheres
     from scaffold.imaging import morphometry as morph
 
     wp = warp()
@@ -211,21 +211,7 @@ def thickness_brick(
     del dist
     spacing = wp.vec3(*vox)
     dist_w = wp.array(sub, dtype=float, device=dev)
-    keys, table = morph.ball_reach_table(float(radius_mm), vox, morph.RIDGE_HOOD)
-    ridge_w = wp.empty(dist_w.shape, dtype=wp.uint8, device=dev)
-    wp.launch(
-        distance_ridge,
-        dim=dist_w.shape,
-        inputs=[
-            dist_w,
-            spacing,
-            wp.array(keys, dtype=float, device=dev),
-            wp.array(table, dtype=float, device=dev),
-            morph.RIDGE_HOOD,
-        ],
-        outputs=[ridge_w],
-        device=dev,
-    )
+    ridge_w = morph.distance_ridge_flags(dist_w, float(radius_mm), vox)
     ridge = ridge_w.numpy()
     del ridge_w, dist_w
     ridge[: p0 - h0] = 0

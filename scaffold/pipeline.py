@@ -297,11 +297,15 @@ def run_pipeline(
     scale = print_scale(volume, size_mm=spec.size_mm, scale=spec.scale)
     window = spec.window_mm if spec.window_mm is not None else spec.cell_size / scale
     window = max(window, max(volume.voxel_size_mm))
+    # the map is sampled every quarter window (the window resolves no finer): a big scan's
+    # map then has a few hundred points a side, not the scan's thousands of voxels
+    stride = max(1, int(window / (4.0 * max(volume.voxel_size_mm))))
     options = AnalysisOptions(
         threshold=spec.threshold,
         smooth_sigma=spec.smooth_sigma,
         invert=spec.invert,
         window_mm=window,
+        map_stride=stride,
         thickness=spec.thickness and not volume.is_2d,
         device=spec.device,
     )

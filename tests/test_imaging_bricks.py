@@ -230,3 +230,19 @@ def test_a_small_budget_gives_several_bricks_with_the_same_answer():
     few = analyze(vol, options, max_memory=12 * slab)
     assert few.report["bricks"] > 1
     _same_report(one.report, few.report)
+
+
+@pytest.mark.parametrize("slices", [None, 5])
+def test_map_stride_keeps_every_nth_voxel_of_the_full_map(slices):
+    vol = _volume(spheres(n=30), vox=0.1, noise=20)
+    full = analyze(vol, AnalysisOptions(window_mm=0.5, thickness=False))
+    strided = analyze(vol, AnalysisOptions(window_mm=0.5, thickness=False, map_stride=3),
+                      brick_slices=slices)  # fmt: skip
+    np.testing.assert_array_equal(
+        strided.porosity_map.porosity, full.porosity_map.porosity[::3, ::3, ::3]
+    )
+    np.testing.assert_array_equal(
+        strided.porosity_slices.porosity, full.porosity_slices.porosity[::3, ::3, ::3]
+    )
+    assert strided.porosity_map.voxel_size_mm == pytest.approx((0.3, 0.3, 0.3))
+    assert strided.porosity_map.origin_mm == full.porosity_map.origin_mm

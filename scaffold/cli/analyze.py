@@ -114,6 +114,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="write the moving-window porosity map (needs --window)",
     )
     o.add_argument(
+        "--map-stride",
+        type=int,
+        default=1,
+        metavar="N",
+        help="keep every N-th voxel of the porosity map along each axis (default 1)",
+    )
+    o.add_argument(
         "--window",
         type=float,
         nargs="+",
@@ -252,6 +259,7 @@ def run(args) -> int:
         glcm_levels=args.glcm_levels,
         glcm_distances=tuple(args.glcm_distances),
         glcm_angles=tuple(args.glcm_angles),
+        map_stride=args.map_stride,
         quantize_levels=args.quantize_levels,
         bezier_points=args.bezier_points,
         bezier_mse=args.bezier_mse,

@@ -162,7 +162,8 @@ def _run_toolpath(args, volume, scale: float, folder: Path, threshold) -> dict:
         source = args.input
         if args.roi_box is not None or args.voxel_size is not None:
             source = str(Path(tmp) / "scan.npz")  # exactly the voxels (and size) analysed
-            np.savez(source, data=volume.data, voxel_size_mm=np.asarray(volume.voxel_size_mm))
+            data = volume.load().data
+            np.savez(source, data=data, voxel_size_mm=np.asarray(volume.voxel_size_mm))
         argv = _toolpath_argv(args, source, scale, folder, threshold)
         sub = argparse.ArgumentParser(prog="scaffold toolpath")
         toolpath.add_arguments(sub)
@@ -265,7 +266,7 @@ def run(args) -> int:
     from scaffold.imaging.analysis import crop_box
     from scaffold.io.figures import write_figures
     from scaffold.io.files import atomic_write, write_json
-    from scaffold.io.images import load_volume
+    from scaffold.io.images import open_volume
     from scaffold.io.maps import save_porosity_map
     from scaffold.io.mesh import export_mesh
     from scaffold.pipeline import PipelineSpec, run_pipeline
@@ -307,7 +308,7 @@ def run(args) -> int:
     voxel = None
     if args.voxel_size is not None:
         voxel = args.voxel_size[0] if len(args.voxel_size) == 1 else tuple(args.voxel_size)
-    volume = load_volume(args.input, voxel_size=voxel)
+    volume = open_volume(args.input, voxel_size=voxel)
     if args.roi_box is not None:
         volume = crop_box(volume, args.roi_box)
     threshold = _threshold(args.threshold)

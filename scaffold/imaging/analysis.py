@@ -32,6 +32,9 @@ class AnalysisOptions:
         Bone is the dark phase.
     window_mm : float or (3,) float [mm], optional
         Moving window of the porosity map; None = no map.
+    map_stride : int
+        The map keeps every ``map_stride``-th voxel along each axis (1 = every voxel; a big
+        scan's map at its window's scale needs far fewer points than the scan has voxels).
     glcm_levels : int
         Grey levels the image is quantised to for the GLCM.
     glcm_distances : tuple of int [pixels]
@@ -53,6 +56,7 @@ class AnalysisOptions:
     smooth_sigma: float = 0.0
     invert: bool = False
     window_mm: float | tuple[float, float, float] | None = None
+    map_stride: int = 1
     glcm_levels: int = 8
     glcm_distances: tuple = (1,)
     glcm_angles: tuple = (0.0, 45.0, 90.0, 135.0)
@@ -76,6 +80,7 @@ class AnalysisOptions:
             ("--glcm-levels", self.glcm_levels, 2, 256),
             ("--quantize-levels", self.quantize_levels, 2, 256),
             ("--bezier-points", self.bezier_points, 2, 64),
+            ("--map-stride", self.map_stride, 1, 4096),
         ):
             if int(value) != value or not lo <= int(value) <= hi:
                 raise ValueError(f"{name} must be an integer {lo}..{hi}, got {value}")
@@ -430,6 +435,7 @@ def analyze(
         glcm_angles=tuple(float(a) for a in opt.glcm_angles),
         map_half=map_half,
         device=device,
+        map_stride=int(opt.map_stride),
     )
     halo = inp.smooth_reach + max(1, map_half[0] if map_half else 0)
     bricks = bk.plan_bricks(
@@ -636,15 +642,16 @@ def analyze(
         from scaffold.imaging.porosity_map import PorosityMap
 
         used = tuple((2 * h + 1) * v for h, v in zip(map_half, vox, strict=True))
+        map_vox = tuple(v * opt.map_stride for v in vox)
         pmap = PorosityMap(
             porosity=np.concatenate([m.porosity_map for m in ms]),
-            voxel_size_mm=vox,
+            voxel_size_mm=map_vox,
             origin_mm=lazy.origin_mm,
             window_mm=used if three_d else (0.0, used[1], used[2]),
         )
         pslices = PorosityMap(
             porosity=np.concatenate([m.porosity_slices for m in ms]),
-            voxel_size_mm=vox,
+            voxel_size_mm=map_vox,
             origin_mm=lazy.origin_mm,
             window_mm=(0.0, used[1], used[2]),
         )
@@ -658,6 +665,8 @@ def analyze(
             "min": float(values.min()),
             "max": float(values.max()),
             "method": "moving-window pore fraction (box window clipped to the volume and ROI)",
+            "stride_voxels": int(opt.map_stride),
+            "shape_zyx": list(pmap.porosity.shape),
         }
         if max(pmap.window_mm) <= max(vox) * 1.0001:
             notes.append("the porosity window is one voxel: the map is the segmentation itself")
@@ -679,6 +688,7 @@ def analyze(
         "smooth_sigma_voxels": opt.smooth_sigma,
         "invert": opt.invert,
         "window_mm": opt.window_mm,
+        "map_stride": opt.map_stride,
         "glcm_levels": opt.glcm_levels,
         "glcm_distances": list(opt.glcm_distances),
         "glcm_angles_deg": list(opt.glcm_angles),

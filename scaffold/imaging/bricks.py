@@ -178,6 +178,7 @@ class SlabInput:
     glcm_angles: tuple
     map_half: tuple[int, int, int] | None
     device: str = "cpu"
+    map_stride: int = 1
 
     @property
     def smooth_reach(self) -> int:
@@ -278,11 +279,15 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
     if inp.map_half is not None:
         from scaffold.imaging.porosity_map import window_fraction
 
-        out.porosity_map = window_fraction(~mask, inp.map_half, roi=roi, device=inp.device)[c0:c1]
+        s = inp.map_stride
+        first = (-z0) % s  # the map keeps the slices z % s == 0, every s-th row and column
+        out.porosity_map = window_fraction(~mask, inp.map_half, roi=roi, device=inp.device)[
+            c0 + first : c1 : s, ::s, ::s
+        ].copy()
         planar = (0, inp.map_half[1], inp.map_half[2])
         out.porosity_slices = window_fraction(
-            ~mask[c0:c1], planar, roi=roi[c0:c1], device=inp.device
-        )
+            ~mask[c0 + first : c1 : s], planar, roi=roi[c0 + first : c1 : s], device=inp.device
+        )[:, ::s, ::s].copy()
     if not three_d:
         return out
     bone = mask & roi

@@ -131,13 +131,16 @@ def _profiles(a, folder: Path) -> Path:
 def _porosity(a, folder: Path) -> Path:
     plt = _pyplot()
     k = a.slice_index
-    ext = _extent(a.slice_mask.shape, a.volume.voxel_size_mm[1:])
     maps = [(a.porosity_map, "3-D window")]
     if a.porosity_slices is not None and not a.volume.is_2d:
         maps.append((a.porosity_slices, "in-plane window"))
     fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 5), squeeze=False)
     for ax, (pm, name) in zip(axes[0], maps, strict=True):
-        im = ax.imshow(pm.porosity[k], cmap="magma", vmin=0, vmax=1, extent=ext)
+        # a map kept every s-th voxel: its sample nearest the shown slice
+        stride = pm.voxel_size_mm[0] / a.volume.voxel_size_mm[0]
+        row = min(pm.porosity.shape[0] - 1, int(round(k / stride)))
+        ext = _extent(pm.porosity.shape[1:], pm.voxel_size_mm[1:])
+        im = ax.imshow(pm.porosity[row], cmap="magma", vmin=0, vmax=1, extent=ext)
         fig.colorbar(im, ax=ax, label="porosity (void fraction)", shrink=0.8)
         win = " x ".join(f"{w:.3g}" for w in pm.window_mm if w > 0)
         ax.set_title(f"slice {k}, {name} {win} mm")

@@ -1,25 +1,26 @@
-"""Benchmark of ``scaffold analyze`` on a large volume, against plain SciPy / scikit-image.
+"""Benchmark of ``scaffold analyze`` on big scans: brick-wise, from a folder of TIFF slices.
 
-The volume is the shrew micro-CT (``scaffold/data/shrew``, 114 x 114 x 115, 4.1 um) mirror-tiled
-to N^3 voxels (default 512^3): real trabecular structure at its real voxel scale. Every case runs
-in its own child process, so each peak resident memory (``ru_maxrss``) is its own; Warp's kernel
-cache is warmed first (a small run) so no case pays for compiling.
+The volume is the shrew micro-CT (``scaffold/data/shrew``, 115 x 114 x 114, 4.1 um) mirror-tiled
+to N^3 voxels: real trabecular structure at its real voxel scale (Tb.Th ~15 voxels, Tb.Sp ~40).
+Every case runs in its own child process, so each peak resident memory (``ru_maxrss``) is its
+own, input included; Warp's kernel cache is warmed first (a small run).
 
 Cases:
 
-* ``analyze`` -- :func:`scaffold.imaging.analysis.analyze`, everything the command computes
-  (segmentation, BV/TV, MTPT, TN, Euler, components, pore connectivity, BS/BV, DA, local thickness
-  of bone and pores, GLCM over every slice, profiles, porosity map with a 0.1 mm window);
-* ``plain`` -- the baseline a user would script with SciPy / scikit-image alone, in the same run:
-  Otsu threshold, BV/TV, ``skimage.measure.euler_number``, ``scipy.ndimage.label``, marching-cubes
-  BS, a Euclidean distance transform of each phase (2 x its mean on the ridge as the usual quick
-  thickness proxy -- not a local thickness) and a ``scipy.ndimage.uniform_filter`` porosity map;
-* ``porosity-warp`` vs ``porosity-scipy`` -- the moving-window map alone, Warp kernels vs SciPy;
-* ``thickness-numpy`` vs ``thickness-warp`` (at 128^3) -- the same local thickness (same ridge
-  spheres) painted sphere by sphere with NumPy slicing, against the Warp kernels; the maps must
-  be identical.
+* ``tiff`` -- what a user runs: ``scaffold analyze SLICES/ --max-memory M`` on the volume
+  written as a folder of N uint8 TIFF slices (read lazily, slab by slab), everything the
+  command computes (segmentation, BV/TV, MTPT, TN, Euler, components, pore connectivity, BS/BV,
+  DA, local thickness of bone and pores, GLCM on every slice, profiles, porosity maps);
+* ``whole`` -- the same analysis of the volume held in memory as one brick (no budget), the
+  whole-volume path;
+* ``porespy`` -- the pair an outside user would reach for: ``porespy.filters.local_thickness``
+  of bone and of pores (its default, integer radii) plus ``skimage.measure.euler_number``;
+* ``plain`` -- the quick script with SciPy / scikit-image alone: Otsu, BV/TV, Euler,
+  ``ndimage.label``, marching-cubes BS, and "2 x mean EDT on its ridge" as a thickness proxy
+  (not a local thickness).
 
-Usage: ``python bench/bench_analyze.py [--size 512] [--json out.json]``; prints a Markdown table.
+Usage: ``python bench/bench_analyze.py --size 512 --max-memory 1.5 [--device cuda]
+[--only tiff whole] [--json out.json]``; prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from datetime import date
 from pathlib import Path
@@ -38,39 +40,106 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+SHREW = ROOT / "scaffold/data/shrew/shrew_trabecular_4.1um.tif"
+VOXEL_MM = 0.0041
 
 
 def phantom(n: int) -> tuple[np.ndarray, tuple[float, float, float]]:
     """The shrew scan mirror-tiled to ``n^3`` (uint8 0/255) and its voxel size (mm)."""
-    from scaffold.io.images import load_volume
+    import tifffile
 
-    v = load_volume(ROOT / "scaffold/data/shrew/shrew_trabecular_4.1um.tif")
-    data = v.data
+    data = tifffile.imread(SHREW)
     reps = [int(np.ceil(n / s)) for s in data.shape]
     tiles = data
     for axis, r in enumerate(reps):
         parts = [tiles if i % 2 == 0 else np.flip(tiles, axis) for i in range(r)]
         tiles = np.concatenate(parts, axis=axis)
-    return np.ascontiguousarray(tiles[:n, :n, :n]), v.voxel_size_mm
+    return np.ascontiguousarray(tiles[:n, :n, :n]), (VOXEL_MM,) * 3
 
 
-def case_analyze(n):
+def write_slices(n: int, folder: Path) -> Path:
+    """The phantom as ``folder/slice0000.tif`` ... (one uint8 TIFF per slice), written once."""
+    import tifffile
+
+    folder.mkdir(parents=True, exist_ok=True)
+    if len(list(folder.glob("slice*.tif"))) != n:
+        data, _ = phantom(n)
+        for z in range(n):
+            tifffile.imwrite(folder / f"slice{z:04d}.tif", data[z])
+    return folder
+
+
+def _values(r: dict) -> dict:
+    keys = ("bv_tv", "euler_number", "bone_components", "tb_th_mm", "tb_sp_mm", "bs_bv_per_mm")
+    return {k: r.get(k) for k in keys}
+
+
+def case_tiff(n, opts):
+    folder = write_slices(n, Path(opts["tmp"]) / f"slices{n}")
+    report = Path(opts["tmp"]) / f"report{n}.json"
+    cmd = [
+        sys.executable, "-m", "scaffold", "analyze", str(folder),
+        "--voxel-size", str(VOXEL_MM), "--window", "0.1", "--map-stride", "4",
+        "--porosity-map", str(Path(opts["tmp"]) / f"map{n}.npz"),
+        "--device", opts["device"], "--report", str(report), "-q",
+    ]  # fmt: skip
+    if opts["max_memory"]:
+        cmd += ["--max-memory", str(opts["max_memory"])]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    seconds = time.perf_counter() - t0
+    r = json.loads(report.read_text())
+    return {
+        "seconds": seconds,
+        "stages_s": r["timings_s"],
+        "bricks": r["bricks"],
+        "thickness_bricks": r.get("thickness_bricks"),
+        "values": _values(r),
+        "rss_includes": "the scaffold analyze process (its child)",
+    }
+
+
+def case_whole(n, opts):
     from scaffold.imaging.analysis import AnalysisOptions, analyze
     from scaffold.imaging.volume import Volume
 
     data, vox = phantom(n)
     t0 = time.perf_counter()
-    a = analyze(Volume(data=data, voxel_size_mm=vox), AnalysisOptions(window_mm=0.1))
-    total = time.perf_counter() - t0
-    r = a.report
+    a = analyze(
+        Volume(data=data, voxel_size_mm=vox),
+        AnalysisOptions(window_mm=0.1, map_stride=4, device=opts["device"]),
+        max_memory=1e15,
+    )
     return {
-        "seconds": total,
-        "stages_s": r["timings_s"],
-        "values": {k: r.get(k) for k in ("bv_tv", "tb_th_mm", "tb_sp_mm", "euler_number")},
+        "seconds": time.perf_counter() - t0,
+        "stages_s": a.report["timings_s"],
+        "bricks": a.report["bricks"],
+        "values": _values(a.report),
     }
 
 
-def case_plain(n):
+def case_porespy(n, opts):
+    import porespy
+    from skimage.measure import euler_number
+
+    data, vox = phantom(n)
+    bone = data > 127
+    t0 = time.perf_counter()
+    stages = {}
+    t = time.perf_counter()
+    chi = int(euler_number(np.pad(bone, 1), connectivity=3))
+    stages["euler"] = time.perf_counter() - t
+    values = {"bv_tv": float(bone.mean()), "euler_number": chi}
+    for name, phase in (("tb_th_mm", bone), ("tb_sp_mm", ~bone)):
+        t = time.perf_counter()
+        lt = porespy.filters.local_thickness(phase)
+        values[name] = float(2 * lt[phase].mean() * vox[0])  # porespy gives radii in voxels
+        stages[name] = time.perf_counter() - t
+        del lt
+    return {"seconds": time.perf_counter() - t0, "stages_s": stages, "values": values}
+
+
+def case_plain(n, opts):
     from scipy import ndimage
     from skimage.filters import threshold_otsu
     from skimage.measure import euler_number, marching_cubes, mesh_surface_area
@@ -78,14 +147,10 @@ def case_plain(n):
     data, vox = phantom(n)
     stages = {}
     t0 = time.perf_counter()
-    t = time.perf_counter()
     bone = data > threshold_otsu(data)
-    stages["segment"] = time.perf_counter() - t
-    t = time.perf_counter()
-    bv_tv = float(bone.mean())
     chi = int(euler_number(bone, connectivity=3))
     ndimage.label(bone, structure=np.ones((3, 3, 3)))
-    stages["topology"] = time.perf_counter() - t
+    stages["segment + topology"] = time.perf_counter() - t0
     t = time.perf_counter()
     verts, faces, _, _ = marching_cubes(bone.astype(np.float32), 0.5, spacing=vox)
     bs = mesh_surface_area(verts, faces)
@@ -99,219 +164,105 @@ def case_plain(n):
         proxies.append(2 * float(d[ridge].mean()))
         del d, ridge
     stages["edt proxy"] = time.perf_counter() - t
-    t = time.perf_counter()
-    w = int(round(0.1 / vox[0] / 2)) * 2 + 1
-    ndimage.uniform_filter((~bone).astype(np.float32), size=w, mode="constant")
-    stages["porosity map"] = time.perf_counter() - t
     return {
         "seconds": time.perf_counter() - t0,
         "stages_s": stages,
         "values": {
-            "bv_tv": bv_tv,
+            "bv_tv": float(bone.mean()),
             "euler_number": chi,
             "bs_mm2": float(bs),
-            "edt_ridge_thickness_mm": proxies[0],
-            "edt_ridge_spacing_mm": proxies[1],
+            "edt_proxy_tb_th_mm": proxies[0],
+            "edt_proxy_tb_sp_mm": proxies[1],
         },
     }
 
 
-def case_porosity_warp(n):
-    from scaffold.imaging.porosity_map import porosity_map
-
-    data, vox = phantom(n)
-    bone = data > 127
-    t0 = time.perf_counter()
-    pm = porosity_map(bone, vox, window_mm=0.1)
-    return {"seconds": time.perf_counter() - t0, "values": {"mean": float(np.nanmean(pm.porosity))}}
+CASES = {"tiff": case_tiff, "whole": case_whole, "porespy": case_porespy, "plain": case_plain}
 
 
-def case_porosity_scipy(n):
-    from scipy import ndimage
-
-    data, vox = phantom(n)
-    bone = data > 127
-    t0 = time.perf_counter()
-    w = int(round(0.1 / vox[0] / 2)) * 2 + 1
-    hits = ndimage.uniform_filter((~bone).astype(np.float32), size=w, mode="constant")
-    valid = ndimage.uniform_filter(np.ones(bone.shape, np.float32), size=w, mode="constant")
-    p = hits / valid
-    return {"seconds": time.perf_counter() - t0, "values": {"mean": float(p.mean())}}
+def worker(name: str, n: int, opts: dict) -> None:
+    out = CASES[name](n, opts)
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # the tiff case's command
+    out["peak_rss_gb"] = max(own, child) * 1024 / 1e9
+    print("RESULT " + json.dumps(out))
 
 
-def _ridge_spheres(phase, vox):
-    """The ridge spheres local_thickness paints (same kernels), for the NumPy painter."""
-    from scipy import ndimage
-
-    from kernels.imaging import distance_ridge
-    from scaffold.device import warp
-    from scaffold.imaging.morphometry import RIDGE_HOOD, ball_reach_table
-
-    wp = warp()
-    dist = ndimage.distance_transform_edt(phase, sampling=vox).astype(np.float32)
-    keys, reach = ball_reach_table(float(dist.max()), vox, RIDGE_HOOD)
-    dw = wp.array(dist, dtype=float)
-    rw = wp.empty(dist.shape, dtype=wp.uint8)
-    wp.launch(
-        distance_ridge,
-        dim=dist.shape,
-        inputs=[dw, wp.vec3(*vox), wp.array(keys), wp.array(reach), RIDGE_HOOD],
-        outputs=[rw],
-    )
-    c = np.argwhere(rw.numpy())
-    return c, dist[tuple(c.T)]
-
-
-def case_thickness_numpy(n):
-    data, vox = phantom(n)
-    pores = data <= 127
-    t0 = time.perf_counter()
-    centres, radii = _ridge_spheres(pores, vox)
-    out = np.zeros(pores.shape, np.float32)
-    h = np.asarray(vox)
-    for c, r in zip(centres, radii, strict=True):
-        m = np.floor(r / h).astype(int)
-        lo = np.maximum(c - m, 0)
-        hi = np.minimum(c + m + 1, pores.shape)
-        g = np.ogrid[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-        d2 = sum(((gi - ci) * hi_) ** 2 for gi, ci, hi_ in zip(g, c, h, strict=True))
-        sl = out[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-        np.maximum(sl, np.where(d2 < r * r * (1 - 1e-5), r, 0), out=sl)
-    seconds = time.perf_counter() - t0
-    np.save(Path("/tmp") / f"bench_lt_numpy_{n}.npy", 2 * out)
-    return {
-        "seconds": seconds,
-        "values": {"tb_sp_mm": float(2 * out[pores].mean()), "spheres": len(radii)},
-    }
-
-
-def case_thickness_warp(n):
-    from scaffold.imaging.morphometry import local_thickness
-
-    data, vox = phantom(n)
-    pores = data <= 127
-    t0 = time.perf_counter()
-    th = local_thickness(pores, vox)
-    seconds = time.perf_counter() - t0
-    ref = Path("/tmp") / f"bench_lt_numpy_{n}.npy"
-    same = bool(np.allclose(np.load(ref), th, rtol=1e-6)) if ref.exists() else None
-    return {
-        "seconds": seconds,
-        "values": {"tb_sp_mm": float(th[pores].mean()), "identical_to_numpy": same},
-    }
-
-
-CASES = {
-    "analyze": case_analyze,
-    "plain": case_plain,
-    "porosity-warp": case_porosity_warp,
-    "porosity-scipy": case_porosity_scipy,
-    "thickness-numpy": case_thickness_numpy,
-    "thickness-warp": case_thickness_warp,
-}
-
-
-def worker(name: str, n: int) -> None:
-    from scaffold.device import warp
-
-    warp()
-    result = CASES[name](n)
-    result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    print(json.dumps(result, default=float))
-
-
-def run_case(name: str, n: int, timeout: int) -> dict:
+def run_case(name: str, n: int, opts: dict, timeout: int) -> dict:
+    """One case in a child process: its result, with the peak RSS of its largest process."""
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(
-            [sys.executable, __file__, "--worker", name, "--size", str(n)],
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-        )
+            [sys.executable, __file__, "--worker", name, "--size", str(n),
+             "--opts", json.dumps(opts)],
+            capture_output=True, text=True, timeout=timeout, check=False,
+        )  # fmt: skip
     except subprocess.TimeoutExpired:
-        return {"case": name, "size": n, "error": f"over {timeout} s"}
-    if proc.returncode != 0:
-        return {"case": name, "size": n, "error": proc.stderr.strip().splitlines()[-1]}
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    out.update(case=name, size=n, wall_s=time.perf_counter() - t0)
+        return {"case": name, "size": n, "error": f"timed out after {timeout} s"}
+    wall = time.perf_counter() - t0
+    lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        return {"case": name, "size": n, "error": proc.stderr.strip()[-600:]}
+    out = json.loads(lines[-1][len("RESULT ") :])
+    out.update(case=name, size=n, wall_s=wall)
     return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--size", type=int, default=512)
-    p.add_argument("--small", type=int, default=128, help="size of the NumPy painting baseline")
+    p.add_argument("--size", type=int, nargs="+", default=[512])
+    p.add_argument("--max-memory", type=float, default=1.5, help="GB, the tiff case's budget")
+    p.add_argument("--device", default="cpu")
     p.add_argument("--timeout", type=int, default=3600)
     p.add_argument("--json", help="write all results here")
-    p.add_argument("--worker", help=argparse.SUPPRESS)
     p.add_argument("--only", nargs="+", choices=list(CASES), help="run only these cases")
+    p.add_argument("--tmp", help="folder for the TIFF slices (default a temporary one)")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    p.add_argument("--opts", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
-        worker(args.worker, args.size)
+        worker(args.worker, args.size[0], json.loads(args.opts))
         return
-    import scipy
-    import skimage
+    import warp
 
-    from scaffold.device import warp
+    from scaffold import __version__
 
-    # warm the Warp kernel cache (compiles once, outside every timed case)
-    subprocess.run(
-        [sys.executable, __file__, "--worker", "analyze", "--size", "24"],
-        capture_output=True,
-        check=True,
-    )
-    plan = [
-        ("thickness-numpy", args.small),
-        ("thickness-warp", args.small),
-        ("porosity-scipy", args.size),
-        ("porosity-warp", args.size),
-        ("plain", args.size),
-        ("analyze", args.size),
-    ]
-    if args.only:
-        plan = [(c, n) for c, n in plan if c in args.only]
+    tmp = args.tmp or tempfile.mkdtemp(prefix="bench-analyze-")
+    opts = {"tmp": tmp, "max_memory": args.max_memory, "device": args.device}
+    run_case("whole", 64, opts, args.timeout)  # warm Warp's kernel cache
     results = []
-    for name, n in plan:
-        r = run_case(name, n, args.timeout)
-        results.append(r)
-        print(json.dumps(r, default=float), file=sys.stderr, flush=True)
-    info = {
-        "date": date.today().isoformat(),
-        "device": "CPU, 2 cores, this dev machine",
-        "cpu": platform.processor() or platform.machine(),
-        "versions": {
-            "warp": warp().config.version,
-            "numpy": np.__version__,
-            "scipy": scipy.__version__,
-            "scikit-image": skimage.__version__,
-            "python": platform.python_version(),
-        },
+    for n in args.size:
+        for name in args.only or list(CASES):
+            r = run_case(name, n, opts, args.timeout)
+            results.append(r)
+            print(json.dumps(r), file=sys.stderr, flush=True)
+    meta = {
+        "date": str(date.today()),
+        "python": platform.python_version(),
+        "warp": warp.config.version,
+        "numpy": np.__version__,
+        "warp-scaffold": __version__,
+        "machine": platform.machine(),
+        "device": args.device,
+        "max_memory_gb": args.max_memory,
     }
-    print(
-        f"{info['date']}, {info['device']}; "
-        + ", ".join(f"{k} {v}" for k, v in info["versions"].items())
-    )
-    print("\n| case | voxels | time [s] | peak RSS [GB] | result |\n|---|---|---|---|---|")
+    print("| case | voxels | bricks | time [s] | peak RSS [GB] | BV/TV | Euler | Tb.Th [um] | "
+          "Tb.Sp [um] |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         if "error" in r:
-            print(f"| {r['case']} | {r['size']}^3 | - | - | {r['error']} |")
+            print(f"| {r['case']} | {r['size']}^3 | | error: {r['error'][:80]} | | | | | |")
             continue
-        vals = ", ".join(
-            f"{k} {v:.5g}" if isinstance(v, float) else f"{k} {v}" for k, v in r["values"].items()
-        )
+        v = r["values"]
+        th = v.get("tb_th_mm") or v.get("edt_proxy_tb_th_mm")
+        sp = v.get("tb_sp_mm") or v.get("edt_proxy_tb_sp_mm")
         print(
-            f"| {r['case']} | {r['size']}^3 | {r['seconds']:.1f} | {r['peak_rss_gb']:.2f} "
-            f"| {vals} |"
+            f"| {r['case']} | {r['size']}^3 | {r.get('bricks', '')} | {r['seconds']:.1f} | "
+            f"{r['peak_rss_gb']:.2f} | {v['bv_tv']:.5f} | {v['euler_number']} | "
+            f"{th * 1000:.1f} | {sp * 1000:.1f} |"
         )
-    for r in results:
-        if "stages_s" in r:
-            stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stages_s"].items())
-            print(f"\n{r['case']} stages [s]: {stages}")
     if args.json:
-        Path(args.json).write_text(
-            json.dumps({"info": info, "results": results}, indent=2, default=float)
-        )
+        Path(args.json).write_text(json.dumps({"meta": meta, "results": results}, indent=2))
 
 
 if __name__ == "__main__":

@@ -246,3 +246,20 @@ def test_map_stride_keeps_every_nth_voxel_of_the_full_map(slices):
     )
     assert strided.porosity_map.voxel_size_mm == pytest.approx((0.3, 0.3, 0.3))
     assert strided.porosity_map.origin_mm == full.porosity_map.origin_mm
+
+
+@pytest.mark.parametrize("paint_on_device", [True, False])
+def test_bricks_on_each_device_give_the_cpu_whole_volume_report(
+    device, paint_on_device, monkeypatch
+):
+    """The same report (every measure) on the CPU and on each CUDA device, whole or in bricks;
+    on CUDA with the spheres painted on the GPU or by the host's sorted painter."""
+    monkeypatch.setattr(th, "PAINT_ON_DEVICE", paint_on_device)
+    vol = _volume(spheres(n=30) | rods(n=30, r=1.5), vox=(0.02, 0.025, 0.02), noise=30)
+    ref = analyze(vol, AnalysisOptions(window_mm=0.2, device="cpu"))
+    for slices in (None, 7):
+        got = analyze(vol, AnalysisOptions(window_mm=0.2, device=device), brick_slices=slices)
+        want = {**ref.report, "parameters": {**ref.report["parameters"], "device": device}}
+        _same_report(want, got.report)
+        np.testing.assert_array_equal(ref.porosity_map.porosity, got.porosity_map.porosity)
+        np.testing.assert_array_equal(ref.slice_spacing_mm, got.slice_spacing_mm)

@@ -93,8 +93,9 @@ RIDGE_HOOD = 2
 PAINT_BLOCK = 8
 """Edge (voxels) of the blocks whose unpainted voxels the CPU sphere painter counts."""
 
-PAINT_THREADS = 2
-"""Most CPU threads (z-slabs) the sphere painter uses (this machine has 2 cores)."""
+PAINT_THREADS = 64
+"""Most CPU threads (z-slabs) the sphere painter and the ridge kernel use (one per core, up to
+this many)."""
 
 
 def ball_reach_table(

@@ -33,6 +33,11 @@ THICKNESS_BYTES_PER_VOXEL = 24
 """Host memory of the thickness pass per slab voxel: masks, the distances (float32) and their
 ridge, the painter's row links (int32) and the radius map."""
 
+PAINT_ON_DEVICE = True
+"""On CUDA, paint the spheres on the GPU (every sphere in parallel, an atomic maximum per voxel)
+rather than with the CPU's sorted painter (each voxel once, largest sphere first); the GPU
+visits every voxel of every ridge sphere, so a host with many cores can be faster."""
+
 FIRST_HALO = 16
 """Slices of halo the first distance pass starts with (doubled where a core is not exact)."""
 
@@ -221,7 +226,8 @@ def thickness_brick(
     radii = sub[tuple(centres.T)].astype(np.float32)
     del sub
     centres[:, 0] += h0 - c0  # into core coordinates
-    radius = wp.zeros(target_core.shape, dtype=float, device=dev)
+    on_device = PAINT_ON_DEVICE and not wp.get_device(dev).is_cpu
+    radius = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
     if radius.device.is_cpu:
         morph._paint_sorted_cpu(centres, radii, target_core, vox, radius)
     else:

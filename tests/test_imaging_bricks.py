@@ -263,3 +263,46 @@ def test_bricks_on_each_device_give_the_cpu_whole_volume_report(
         _same_report(want, got.report)
         np.testing.assert_array_equal(ref.porosity_map.porosity, got.porosity_map.porosity)
         np.testing.assert_array_equal(ref.slice_spacing_mm, got.slice_spacing_mm)
+
+
+def test_bricks_on_a_local_dask_cluster_of_two_workers(tmp_path):
+    """``--scheduler local:2``: the bricks of a scan read lazily from TIFF slices run as tasks
+    on two worker processes, with the same report as one brick here."""
+    pytest.importorskip("distributed")
+    import json
+
+    import tifffile
+
+    from scaffold.cli import main
+
+    m = rods(n=24) | spheres(n=24)
+    grey = (m * 200 + 20).astype(np.uint8)
+    folder = tmp_path / "slices"
+    folder.mkdir()
+    for z in range(grey.shape[0]):
+        tifffile.imwrite(folder / f"s{z:03d}.tif", grey[z])
+    want = analyze(Volume(data=grey, voxel_size_mm=0.01), AnalysisOptions(window_mm=0.05))
+    rep = tmp_path / "r.json"
+    argv = ["analyze", str(folder), "--voxel-size", "0.01", "--window", "0.05",
+            "--porosity-map", str(tmp_path / "p.npz"), "--report", str(rep), "-q",
+            "--brick-slices", "5", "--scheduler", "local:2"]  # fmt: skip
+    assert main(argv) == 0
+    got = json.loads(rep.read_text())
+    assert got["bricks"] > 1 and got["brick_plan"]["scheduler"] == "dask"
+    for key in (
+        "bv_tv",
+        "euler_number",
+        "bone_components",
+        "pore_interconnectivity",
+        "bs_mm2",
+        "da",
+        "tb_th_mm",
+        "tb_sp_mm",
+        "pore_size_mm",
+        "glcm",
+        "tn",
+        "mtpt_mm",
+    ):
+        assert got[key] == want.report[key], key  # fmt: skip
+    with np.load(tmp_path / "p.npz") as z:
+        np.testing.assert_array_equal(z["porosity"], want.porosity_map.porosity)

@@ -136,6 +136,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "the whole volume's answers (default a quarter of the available memory)",
     )
     b.add_argument(
+        "--brick-slices",
+        type=int,
+        metavar="N",
+        help="bricks of N core slices whatever the budget (tuning; the answers do not change)",
+    )
+    b.add_argument(
         "--scheduler",
         metavar="ADDRESS",
         help="run the bricks on a Dask cluster: tcp://host:port, or local[:N] for a local "
@@ -272,6 +278,8 @@ def run(args) -> int:
         voxel = args.voxel_size[0] if len(args.voxel_size) == 1 else tuple(args.voxel_size)
     if args.max_memory is not None and not args.max_memory > 0:
         raise ValueError(f"--max-memory must be a positive number of GB, got {args.max_memory:g}")
+    if args.brick_slices is not None and args.brick_slices < 1:
+        raise ValueError(f"--brick-slices must be at least 1 slice, got {args.brick_slices}")
     volume = open_volume(args.input, voxel_size=voxel)
     roi = None
     if args.roi_box is not None:
@@ -291,6 +299,7 @@ def run(args) -> int:
             max_memory=None if args.max_memory is None else args.max_memory * 1e9,
             client=client,
             progress=bars,
+            brick_slices=args.brick_slices,
         )
     finally:
         bars.close()

@@ -90,8 +90,9 @@ def bone_volume_fraction(mask, *, roi=None) -> float:
 RIDGE_HOOD = 2
 """Neighbourhood (voxels each way) searched for a containing sphere by the ridge kernel."""
 
-PAINT_BLOCK = 8
-"""Edge (voxels) of the blocks whose unpainted voxels the CPU sphere painter counts."""
+PAINT_BLOCK = 4
+"""Edge (voxels) of the blocks whose unpainted voxels the CPU sphere painter counts (4 measured
+2-3x faster than 8 or 16 on the shrew scan: fewer partly painted blocks to walk row by row)."""
 
 PAINT_THREADS = 64
 """Most CPU threads (z-slabs) the sphere painter and the ridge kernel use (one per core, up to

@@ -20,8 +20,10 @@ stayed under ``E_thr`` is kept (the text's "grown while the error stays under E_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+from scipy.special import gammaln, xlog1py, xlogy
 
 
 def quantize(image, levels: int = 8, *, mask=None, value_range=None) -> np.ndarray:
@@ -75,12 +77,33 @@ def mean_profiles(image2d) -> tuple[np.ndarray, np.ndarray]:
     return img.mean(axis=0), img.mean(axis=1)
 
 
-def _bernstein(n: int, u: np.ndarray) -> np.ndarray:
-    """Bernstein basis ``B_{i,n}(u)``, shape ``(len(u), n + 1)`` (stable for large ``n``)."""
-    from scipy.stats import binom
+@lru_cache(maxsize=4096)
+def _log_binomial(n: int) -> np.ndarray:
+    """``log C(n, i)`` for ``i = 0 .. n`` (read-only, one array per degree)."""
+    i = np.arange(n + 1, dtype=np.float64)
+    out = gammaln(n + 1.0) - gammaln(i + 1.0) - gammaln(n - i + 1.0)
+    out.setflags(write=False)
+    return out
 
-    u = np.asarray(u, dtype=np.float64)
-    return binom.pmf(np.arange(n + 1)[None, :], n, u[:, None])
+
+def _bernstein(n: int, u: np.ndarray) -> np.ndarray:
+    """Bernstein basis ``B_{i,n}(u)``, shape ``(len(u), n + 1)``.
+
+    Evaluated in log space, ``exp(log C(n, i) + i log u + (n - i) log(1 - u))``, so it stays
+    finite for large ``n`` (where ``C(n, i)`` overflows and ``u^i`` underflows); ``0 log 0 = 0``
+    gives the exact end values at ``u = 0`` and ``u = 1``.
+    """
+    u = np.asarray(u, dtype=np.float64)[:, None]
+    i = np.arange(n + 1, dtype=np.float64)[None, :]
+    return np.exp(_log_binomial(n)[None, :] + xlogy(i, u) + xlog1py(n - i, -u))
+
+
+@lru_cache(maxsize=4096)
+def _bernstein_nodes(n: int) -> np.ndarray:
+    """The basis at the control points' parameters ``u_i = i / n``: one matrix per degree."""
+    out = _bernstein(n, np.arange(n + 1) / n)
+    out.setflags(write=False)
+    return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -121,7 +144,7 @@ def _segment(profile: np.ndarray, start: int, stop: int) -> BezierSegment:
     n = stop - start
     if n == 0:
         return BezierSegment(start=start, stop=stop, control_points=pts, mse=0.0)
-    curve = _bernstein(n, np.arange(n + 1) / n) @ pts
+    curve = _bernstein_nodes(n) @ pts
     mse = float(np.mean(np.sum((pts - curve) ** 2, axis=1)))
     return BezierSegment(start=start, stop=stop, control_points=pts, mse=mse)
 

@@ -293,3 +293,207 @@ def variational_spacing(
             stacklevel=2,
         )
     return np.asarray(positions, dtype=np.float64), np.asarray(spacings, dtype=np.float64)
+
+
+def solid_factor(*, diameter: float, theta: float = 90.0) -> float:
+    """``k = pi D (1 + 1/sin theta) / 16`` [mm]: eq. (4) is ``1 - p = k (1/La + 1/Lb)``.
+
+    A bi-layer's solid fraction is additive in its two layers' strand densities ``1/L``, so the
+    solid fraction a pair of layers gives a point is the sum of one function of the position
+    along each walk direction: what :func:`fit_separable_density` fits.
+    """
+    return math.pi * _check_diameter(diameter) * _cell_factor(theta) / 16.0
+
+
+def _weighted_l1(residual: np.ndarray, weight: np.ndarray) -> float:
+    return float(np.sum(weight * np.abs(residual)))
+
+
+def fit_separable_density(
+    solid,
+    weight,
+    index_a,
+    index_b,
+    *,
+    size: tuple[int, int],
+    factor: float,
+    density_range: tuple[float, float],
+    start: tuple[np.ndarray, np.ndarray] | None = None,
+    fixed_b: bool = False,
+    iterations: int = 40,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Strand densities of two layers whose eq.-(4) solid fraction best matches a target.
+
+    The model at sample ``m`` is ``factor * (u[index_a[m]] + v[index_b[m]])`` (``u``, ``v`` the
+    strand densities ``1/L`` [1/mm] of the two layers in bins along their walk directions); the
+    objective is the weighted absolute error ``sum_m weight[m] |model[m] - solid[m]|``, with
+    each density in ``density_range``. With ``weight = 1/p_image`` this is the sum of the
+    relative porosity errors ``|p_design - p_image| / p_image`` (the solid fractions differ by
+    the same amount as the porosities).
+
+    It alternates exact one-block updates of an iteratively reweighted least squares (IRLS)
+    form of the objective: with ``v`` fixed, each ``u_i`` is the weighted mean of
+    ``solid / factor - v`` over its bin with weights ``weight / max(|r|, eps)``, clipped to the
+    bounds (the exact minimiser of a one-dimensional convex quadratic on an interval), and
+    likewise for ``v``. The best iterate by the true objective is returned.
+
+    Parameters
+    ----------
+    solid : (M,) float
+        Target solid fraction ``1 - p`` per sample.
+    weight : (M,) float
+        Non-negative weight per sample.
+    index_a, index_b : (M,) int
+        Bin of each sample along each layer's walk direction (``0 .. size - 1``).
+    size : (2,) int
+        Number of bins of each layer.
+    factor : float [mm]
+        :func:`solid_factor`.
+    density_range : (2,) float [1/mm]
+        ``(1 / largest gap, 1 / D)``.
+    start : (u, v), optional
+        Initial densities (default the constant that best fits the mean solid fraction).
+    fixed_b : bool
+        Keep ``v`` at ``start[1]`` (fit one layer against a fixed partner).
+    iterations : int
+
+    Returns
+    -------
+    u : (size[0],) float64 [1/mm]
+    v : (size[1],) float64 [1/mm]
+    objective : float
+        ``sum weight |model - solid|`` at the returned densities.
+    """
+    s = np.asarray(solid, dtype=np.float64).ravel()
+    w = np.asarray(weight, dtype=np.float64).ravel()
+    ia = np.asarray(index_a, dtype=np.intp).ravel()
+    ib = np.asarray(index_b, dtype=np.intp).ravel()
+    na, nb = (int(v) for v in size)
+    lo, hi = (float(v) for v in density_range)
+    if not (s.shape == w.shape == ia.shape == ib.shape):
+        raise ValueError(
+            f"solid {s.shape}, weight {w.shape} and bin indices {ia.shape}, {ib.shape} must be "
+            "one value per sample"
+        )
+    if not (0 < lo <= hi and math.isfinite(hi)):
+        raise ValueError(f"density range must satisfy 0 < low <= high, got {density_range}")
+    if s.size == 0:
+        raise ValueError("no samples to fit the strand densities to")
+    if ia.min() < 0 or ia.max() >= na or ib.min() < 0 or ib.max() >= nb:
+        raise ValueError(f"bin indices must lie in 0..{na - 1} and 0..{nb - 1}")
+    k = float(factor)
+    if start is None:
+        c = float(np.clip(np.average(s, weights=w + 1e-300) / (2 * k), lo, hi))
+        u, v = np.full(na, c), np.full(nb, c)
+    else:
+        u = np.clip(np.asarray(start[0], dtype=np.float64), lo, hi).copy()
+        v = np.clip(np.asarray(start[1], dtype=np.float64), lo, hi).copy()
+        if u.shape != (na,) or v.shape != (nb,):
+            raise ValueError(f"start densities must have shapes ({na},), ({nb},)")
+    target = s / k
+    eps = 1e-4 / k  # IRLS floor, in density units (1e-4 of solid fraction)
+    model = u[ia] + v[ib]
+    best = (_weighted_l1(k * model - s, w), u.copy(), v.copy())
+    previous = best[0]
+    for _ in range(int(iterations)):
+        c = w / np.maximum(np.abs(model - target), eps)
+        den = np.bincount(ia, c, na)
+        num = np.bincount(ia, c * (target - v[ib]), na)
+        has = den > 0
+        u[has] = np.clip(num[has] / den[has], lo, hi)
+        if not fixed_b:
+            model = u[ia] + v[ib]
+            c = w / np.maximum(np.abs(model - target), eps)
+            den = np.bincount(ib, c, nb)
+            num = np.bincount(ib, c * (target - u[ia]), nb)
+            has = den > 0
+            v[has] = np.clip(num[has] / den[has], lo, hi)
+        model = u[ia] + v[ib]
+        obj = _weighted_l1(k * model - s, w)
+        if obj < best[0]:
+            best = (obj, u.copy(), v.copy())
+        if abs(previous - obj) <= 1e-7 * max(obj, 1e-300):
+            break  # converged (or IRLS stalled): the best iterate stands
+        previous = obj
+    return best[1], best[2], best[0]
+
+
+def strands_from_density(
+    density,
+    *,
+    edges: np.ndarray,
+    start: float,
+    stop: float,
+    diameter: float,
+    max_gap: float,
+    max_gap_change: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Strand positions whose gaps realise a strand density ``u(t)`` [1/mm] along a walk.
+
+    One strand per unit of the density's integral: the first strand lies where
+    ``int_start^x u = 1/2`` (half a gap in from the edge), each next one where the integral has
+    grown by 1, so the gap ``L`` satisfies ``1/L = mean of u over the gap`` (a density within
+    ``[1/max_gap, 1/D]`` gives gaps within ``[D, max_gap]``). With ``max_gap_change`` each gap
+    is then kept within that of the previous one (walking forward).
+
+    Parameters
+    ----------
+    density : (B,) float [1/mm]
+        Density per bin; held at the end values beyond the bins.
+    edges : (B + 1,) float [mm]
+        Bin edges along the walk direction (increasing).
+    start, stop : float [mm]
+        The walk's extent (the region's edges along the direction).
+    diameter, max_gap : float [mm]
+    max_gap_change : float [mm], optional
+
+    Returns
+    -------
+    positions : (K,) float64 [mm]
+    spacings : (K,) float64 [mm]
+        The gap after each strand (the last one repeats the one before it).
+    """
+    d = _check_diameter(diameter)
+    u = np.asarray(density, dtype=np.float64)
+    e = np.asarray(edges, dtype=np.float64)
+    if e.shape != (u.size + 1,):
+        raise ValueError(f"{u.size} densities need {u.size + 1} bin edges, got {e.shape}")
+    start, stop = float(start), float(stop)
+    if not (math.isfinite(start) and math.isfinite(stop)) or stop < start:
+        raise ValueError(f"walk must go from start to a stop at or after it, got {start}..{stop}")
+    lo_e, hi_e = min(e[0], start) - 1.0, max(e[-1], stop) + 1.0
+    grid = np.concatenate([[lo_e], e, [hi_e]])
+    dens = np.concatenate([[u[0]], u, [u[-1]]])
+    cum = np.concatenate([[0.0], np.cumsum(dens * np.diff(grid))])
+    c0 = float(np.interp(start, grid, cum))
+    c1 = float(np.interp(stop, grid, cum))
+    if max_gap_change is None:
+        targets = c0 + 0.5 + np.arange(max(1, int(math.floor(c1 - c0 - 0.5)) + 1))
+        x = np.interp(targets, cum, grid)
+        if x[0] > stop:  # narrower than half a gap: one strand in the middle
+            x = np.array([0.5 * (start + stop)])
+        gaps = np.clip(np.diff(x), d, max_gap)
+        x = x[0] + np.concatenate([[0.0], np.cumsum(gaps)])
+    else:
+        step = float(max_gap_change)
+        if not (math.isfinite(step) and step >= 0):
+            raise ValueError(f"max gap change must be a number of mm >= 0, got {max_gap_change!r}")
+        x0 = float(np.interp(c0 + 0.5, cum, grid))
+        xs = [x0 if x0 <= stop else 0.5 * (start + stop)]
+        gap = None
+        while True:
+            here = xs[-1]
+            want = float(np.interp(np.interp(here, grid, cum) + 1.0, cum, grid)) - here
+            want = min(max(want, d), max_gap)
+            gap = want if gap is None else min(max(want, gap - step), gap + step)
+            if here + gap > stop + 1e-9:
+                break
+            xs.append(here + gap)
+        x = np.asarray(xs)
+        gaps = np.diff(x)
+    if gaps.size:
+        spacings = np.concatenate([gaps, gaps[-1:]])
+    else:
+        edge = float(np.interp(x[0], grid[1:], dens[1:]))
+        spacings = np.array([min(max(1.0 / edge, d), max_gap)])
+    return x, spacings

@@ -390,19 +390,97 @@ def walk_porosity(walk_deg: float, porosity_x: PorosityFn, porosity_y: PorosityF
     return porosity_at
 
 
-def plan_layer(
+def layer_span(outline, *, walk_deg: float, diameter: float):
+    """The region strands are clipped to (the outline shrunk by half a strand) and its extent.
+
+    Returns
+    -------
+    region : shapely.MultiPolygon [mm]
+        Empty when the outline is thinner than a strand.
+    vmin, vmax : float [mm]
+        Extent of ``region`` along the walk direction ``n`` (NaN when empty).
+    """
+    from shapely.geometry import MultiPolygon
+
+    n, _ = _frame(walk_deg)
+    region = outline.buffer(-diameter / 2.0) if not outline.is_empty else outline
+    if region.is_empty:
+        return MultiPolygon(), math.nan, math.nan
+    if region.geom_type == "Polygon":
+        region = MultiPolygon([region])
+    elif region.geom_type != "MultiPolygon":
+        region = MultiPolygon([g for g in region.geoms if g.geom_type == "Polygon"])
+    coords = np.concatenate([np.asarray(p.exterior.coords) for p in region.geoms])
+    v = coords @ n
+    return region, float(v.min()), float(v.max())
+
+
+def paper_offsets(
     outline,
     *,
-    index: int,
-    z_mm: float,
     walk_deg: float,
     porosity_x: PorosityFn,
     porosity_y: PorosityFn,
     diameter: float,
     theta: float = 90.0,
     on_overlap: str = "clamp",
+    span: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Algorithm 2 across a layer: strand positions and spacings from the porosity profiles.
+
+    The first strand lies half a spacing in from the edge of the shrunk outline (so it is not
+    tangent to it), then :func:`~scaffold.printer.spacing.variational_spacing` walks on.
+
+    Parameters
+    ----------
+    outline : shapely Polygon or MultiPolygon [mm]
+    walk_deg : float [deg]
+    porosity_x, porosity_y : callable
+        Target porosity along X and along Y (see :func:`walk_porosity`).
+    diameter : float [mm]
+    theta : float [deg]
+    on_overlap : {'raise', 'clamp'}
+    span : (vmin, vmax), optional
+        The shrunk outline's extent along the walk (from :func:`layer_span`).
+
+    Returns
+    -------
+    offsets, spacings : (K,) float64 [mm]
+    """
+    if span is None:
+        _, vmin, vmax = layer_span(outline, walk_deg=walk_deg, diameter=diameter)
+    else:
+        vmin, vmax = span
+    if not math.isfinite(vmin):
+        return np.zeros(0), np.zeros(0)
+    centre = np.asarray(outline.centroid.coords[0])
+    porosity_at = walk_porosity(walk_deg, porosity_x, porosity_y, centre)
+
+    def scalar(x):
+        return float(porosity_at(np.asarray([x]))[0])
+
+    p0 = max(scalar(vmin), min_porosity(theta=theta))
+    first = vmin + 0.5 * spacing_from_porosity(p0, diameter=diameter, theta=theta)
+    first = min(first, 0.5 * (vmin + vmax))
+    return variational_spacing(
+        scalar, start=first, stop=vmax, diameter=diameter, theta=theta, on_overlap=on_overlap
+    )
+
+
+def plan_layer(
+    outline,
+    *,
+    index: int,
+    z_mm: float,
+    walk_deg: float,
+    porosity_x: PorosityFn | None = None,
+    porosity_y: PorosityFn | None = None,
+    diameter: float,
+    theta: float = 90.0,
+    on_overlap: str = "clamp",
+    offsets: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Layer:
-    """One layer: Algorithm 2 across the outline, strands clipped and joined.
+    """One layer: strands across the outline (Algorithm 2, or given), clipped and joined.
 
     Parameters
     ----------
@@ -410,20 +488,21 @@ def plan_layer(
     index : int
     z_mm : float [mm]
     walk_deg : float [deg]
-    porosity_x, porosity_y : callable
-        Target porosity along X (``x [mm] -> p``) and along Y (``y [mm] -> p``).
+    porosity_x, porosity_y : callable, optional
+        Target porosity along X (``x [mm] -> p``) and along Y (``y [mm] -> p``), for
+        Algorithm 2 (:func:`paper_offsets`); not needed when ``offsets`` is given.
     diameter : float [mm]
     theta : float [deg]
     on_overlap : {'raise', 'clamp'}
+    offsets : ((K,) float, (K,) float) [mm], optional
+        Strand positions along the walk direction and the spacing at each (e.g. from
+        :func:`~scaffold.printer.spacing.strands_from_density`).
 
     Returns
     -------
     Layer
     """
-    from shapely.geometry import MultiPolygon
-
-    n, _ = _frame(walk_deg)
-    region = outline.buffer(-diameter / 2.0) if not outline.is_empty else outline
+    region, vmin, vmax = layer_span(outline, walk_deg=walk_deg, diameter=diameter)
     if region.is_empty:
         return Layer(
             index=index,
@@ -434,26 +513,31 @@ def plan_layer(
             outline=outline,
             paths=(),
         )
-    if region.geom_type == "Polygon":
-        region = MultiPolygon([region])
-    elif region.geom_type != "MultiPolygon":
-        region = MultiPolygon([g for g in region.geoms if g.geom_type == "Polygon"])
-    coords = np.concatenate([np.asarray(p.exterior.coords) for p in region.geoms])
-    v = coords @ n
-    vmin, vmax = float(v.min()), float(v.max())
-    centre = np.asarray(outline.centroid.coords[0])
-    porosity_at = walk_porosity(walk_deg, porosity_x, porosity_y, centre)
-
-    def scalar(x):
-        return float(porosity_at(np.asarray([x]))[0])
-
-    # first strand half a spacing in from the edge, so it is not tangent to the outline
-    p0 = max(scalar(vmin), min_porosity(theta=theta))
-    first = vmin + 0.5 * spacing_from_porosity(p0, diameter=diameter, theta=theta)
-    first = min(first, 0.5 * (vmin + vmax))
-    offsets, spacings = variational_spacing(
-        scalar, start=first, stop=vmax, diameter=diameter, theta=theta, on_overlap=on_overlap
-    )
+    if offsets is None:
+        if porosity_x is None or porosity_y is None:
+            raise ValueError("a layer needs strand offsets or the porosity profiles to walk")
+        offsets, spacings = paper_offsets(
+            outline,
+            walk_deg=walk_deg,
+            porosity_x=porosity_x,
+            porosity_y=porosity_y,
+            diameter=diameter,
+            theta=theta,
+            on_overlap=on_overlap,
+            span=(vmin, vmax),
+        )
+    else:
+        offsets, spacings = (np.asarray(v, dtype=np.float64) for v in offsets)
+        if offsets.shape != spacings.shape or offsets.ndim != 1:
+            raise ValueError(
+                f"strand offsets {offsets.shape} and spacings {spacings.shape} must be two "
+                "equal 1-D arrays"
+            )
+        if offsets.size > 1 and np.any(np.diff(offsets) < diameter * (1 - 1e-9)):
+            raise ValueError(
+                f"strands closer than the diameter {diameter:g} mm would overlap "
+                f"(smallest gap {float(np.diff(offsets).min()):g} mm)"
+            )
     strands = clip_strands(region, walk_deg=walk_deg, offsets=offsets, min_length=diameter)
     paths = join_strands(region, strands, spacings, clearance=diameter)
     return Layer(
@@ -545,7 +629,8 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
     """Target porosity on a ``grid`` x ``grid`` split of each bi-layer (layers 0+1, 2+3, ...).
 
     ``target_porosity`` is eq. 4 on the planned strand spacings (what the G-code must
-    reproduce); ``target_continuous`` is eq. 4 on eq. 3 of the target porosity at each sample
+    reproduce); with the porosity functions given (``porosity`` not None: Algorithm 2's
+    design), ``target_continuous`` is eq. 4 on eq. 3 of the target porosity at each sample
     point (the two differ by Algorithm 2's step-wise spacing).
     """
     out = []
@@ -576,30 +661,31 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
                 sa = local_spacing(la.offsets_mm, pts @ _frame(la.walk_deg)[0])
                 sb = local_spacing(lb.offsets_mm, pts @ _frame(lb.walk_deg)[0])
                 target = cell_porosity(sa, sb, diameter=diameter, theta=theta)
-                continuous = target_cell_porosity(
-                    pts,
-                    (la.walk_deg, lb.walk_deg),
-                    (porosity[a], porosity[a + 1]),
-                    centres,
-                    diameter=diameter,
-                    theta=theta,
-                )
-                out.append(
-                    {
-                        "layers": [a, a + 1],
-                        "bounds": bounds,
-                        "target_porosity": float(np.mean(target)),
-                        "target_continuous": float(np.mean(continuous)),
-                        "samples": len(pts),
-                    }
-                )
+                entry = {
+                    "layers": [a, a + 1],
+                    "bounds": bounds,
+                    "target_porosity": float(np.mean(target)),
+                    "samples": len(pts),
+                }
+                if porosity is not None:
+                    continuous = target_cell_porosity(
+                        pts,
+                        (la.walk_deg, lb.walk_deg),
+                        (porosity[a], porosity[a + 1]),
+                        centres,
+                        diameter=diameter,
+                        theta=theta,
+                    )
+                    entry["target_continuous"] = float(np.mean(continuous))
+                out.append(entry)
     return tuple(out)
 
 
 def plan_toolpath(
     outlines: Sequence,
-    porosity: Sequence[tuple[PorosityFn, PorosityFn]],
+    porosity: Sequence[tuple[PorosityFn, PorosityFn]] | None = None,
     *,
+    offsets: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     diameter: float,
     layer_height: float | None = None,
     theta: float = 90.0,
@@ -614,8 +700,10 @@ def plan_toolpath(
     ----------
     outlines : sequence of shapely (Multi)Polygon [mm]
         One per layer, bottom first.
-    porosity : sequence of (porosity_x, porosity_y)
-        Target porosity functions per layer (see :func:`plan_layer`).
+    porosity : sequence of (porosity_x, porosity_y), optional
+        Target porosity functions per layer, for Algorithm 2 (see :func:`plan_layer`).
+    offsets : sequence of (offsets, spacings), optional
+        Instead of ``porosity``: each layer's strand positions and spacings [mm].
     diameter : float [mm]
         Strand diameter ``D``.
     layer_height : float [mm], optional
@@ -634,9 +722,13 @@ def plan_toolpath(
     -------
     Toolpath
     """
-    if len(outlines) != len(porosity):
+    if (porosity is None) == (offsets is None):
+        raise ValueError("give either the porosity profiles or the strand offsets of each layer")
+    per_layer = porosity if porosity is not None else offsets
+    what = "porosity profiles" if porosity is not None else "strand offsets"
+    if len(outlines) != len(per_layer):
         raise ValueError(
-            f"{len(outlines)} outlines but {len(porosity)} porosity profiles; one of each per layer"
+            f"{len(outlines)} outlines but {len(per_layer)} {what}; one of each per layer"
         )
     if not outlines:
         raise ValueError("no layers to plan (give at least one slice)")
@@ -650,7 +742,8 @@ def plan_toolpath(
             f"({2 * d:g} mm)"
         )
     layers = []
-    for i, (outline, (px, py)) in enumerate(zip(outlines, porosity, strict=True)):
+    for i, outline in enumerate(outlines):
+        px, py = porosity[i] if porosity is not None else (None, None)
         layers.append(
             plan_layer(
                 outline,
@@ -662,6 +755,7 @@ def plan_toolpath(
                 diameter=d,
                 theta=theta,
                 on_overlap=on_overlap,
+                offsets=None if offsets is None else offsets[i],
             )
         )
         if progress is not None:

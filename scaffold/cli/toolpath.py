@@ -62,6 +62,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="porosity of the top grey level (bone) and of level 0 (pore), linear between; "
         "default: fitted to the image's porosity map by least squares",
     )
+    d.add_argument(
+        "--spacing",
+        choices=("fit", "paper", "uniform"),
+        default="fit",
+        help="strand gaps: fit = chosen to minimise the design's porosity error against the "
+        "image (default; never worse than uniform), paper = Algorithm 2 as published, uniform "
+        "= one gap for the image's mean porosity",
+    )
+    d.add_argument(
+        "--max-gap",
+        type=float,
+        metavar="MM",
+        help="largest printable gap of the fitted design (default: eq. 3 at porosity 0.95)",
+    )
+    d.add_argument(
+        "--max-gap-change",
+        type=float,
+        metavar="MM",
+        help="largest change between neighbouring gaps of the fitted design (default: free)",
+    )
+    d.add_argument(
+        "--compare-cells",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also report the mean %% error of K random cells per design (the paper's Table 1)",
+    )
+    d.add_argument("--seed", type=int, default=0, help="seed of --compare-cells (default 0)")
     d.add_argument("--levels", type=int, default=8, help="quantisation levels l (default 8)")
     d.add_argument("--bezier-points", type=int, default=4, help="Algorithm 1 segment size s (4)")
     d.add_argument(
@@ -151,6 +179,8 @@ def _inputs(args, options, d: float):
         data = pmap.porosity.astype(np.float64)
         vox = pmap.voxel_size_mm
         info["input_kind"] = "porosity map"
+        if not np.all(np.isnan(data) | ((data >= 0) & (data < 1))):
+            raise ValueError(f"{path}: porosity map values must lie in [0, 1) (NaN outside)")
         seg_mask = np.isfinite(data)
         pore = data
         grey = None
@@ -183,6 +213,12 @@ def _inputs(args, options, d: float):
         raise ValueError(f"--layers must be at least 1, got {n}")
     idx = np.minimum(nz - 1, ((np.arange(n) + 0.5) * nz / n).astype(int))
     info["slices"] = idx.tolist()
+    info["slice_mapping"] = (
+        f"layer i of {n} takes slice floor((i + 0.5) * {nz} / {n}) of the {nz}-slice stack "
+        "(the slice at its height; a bi-layer is compared with the mean of its two slices)"
+        if nz > 1
+        else "every layer takes the single slice"
+    )
     pixel = (vox[1] * args.scale, vox[2] * args.scale)
     masks = seg_mask[idx]
     if grey is not None:
@@ -206,7 +242,9 @@ def _inputs(args, options, d: float):
     else:
         values = pore[idx]
         image_porosity = pore[idx]
-        part_masks = masks
+        part_masks = np.stack([clean_mask(m, pixel_mm=pixel, options=options) for m in masks])
+        if not part_masks.any():
+            raise ValueError("the porosity map leaves no part to print (all NaN?)")
         info["window_mm"] = None
     return values, part_masks, image_porosity, vox, pixel, info
 
@@ -234,6 +272,15 @@ def run(args) -> int:
     _positive("--scale", args.scale, allow_none=False)
     _positive("--layer-height", args.layer_height)
     _positive("--window", args.window)
+    _positive("--max-gap", args.max_gap)
+    if args.max_gap is not None and args.max_gap < d:
+        raise ValueError(f"--max-gap {args.max_gap:g} mm is below the strand diameter {d:g} mm")
+    if args.max_gap_change is not None and not (
+        math.isfinite(args.max_gap_change) and args.max_gap_change >= 0
+    ):
+        raise ValueError(f"--max-gap-change must be a number of mm >= 0, got {args.max_gap_change}")
+    if args.compare_cells < 0:
+        raise ValueError(f"--compare-cells must be 0 or more cells, got {args.compare_cells}")
     if args.layers is not None and args.layers < 1:
         raise ValueError(f"--layers must be at least 1, got {args.layers}")
     if not str(args.output).lower().endswith((".gcode", ".gco", ".nc", ".g")):
@@ -272,17 +319,19 @@ def run(args) -> int:
 
         from scaffold.printer.contours import slice_outline
 
-        traced = [slice_outline(m, pixel_mm=pixel, options=options) for m in masks]
-        traced = [o for o in traced if not o.is_empty]
-        if not traced:
+        # the masks are cleaned already: trace them once, without closing or filling again
+        trace = dataclasses.replace(options, close_mm=0.0, min_hole_mm2=0.0)
+        traced = [slice_outline(m, pixel_mm=pixel, options=trace) for m in masks]
+        if all(o.is_empty for o in traced):
             raise ValueError("nothing to print: no outline is left after cleaning the slices")
-        bx0, by0, bx1, by1 = shapely.union_all(traced).bounds
+        bx0, by0, bx1, by1 = shapely.union_all([o for o in traced if not o.is_empty]).bounds
         cx, cy = 0.5 * (bx0 + bx1), 0.5 * (by0 + by1)
         at = args.at or (
             0.5 * (profile.bed_x[0] + profile.bed_x[1]),
             0.5 * (profile.bed_y[0] + profile.bed_y[1]),
         )
         origin = (at[1] - cy, at[0] - cx)
+        outlines = [shapely.affinity.translate(o, xoff=origin[1], yoff=origin[0]) for o in traced]
         step("planning strands")
         design = design_from_slices(
             values,
@@ -298,10 +347,16 @@ def run(args) -> int:
             first_walk_deg=args.walk,
             z0=profile.bed_z[0],
             outline_options=options,
+            outlines=outlines,
             profile_scope=args.profile_scope,
             bezier_points=args.bezier_points,
             bezier_mse=args.bezier_mse,
             on_overlap=args.on_overlap,
+            spacing=args.spacing,
+            max_gap=args.max_gap,
+            max_gap_change=args.max_gap_change,
+            compare_cells=args.compare_cells,
+            seed=args.seed,
         )
         tp = design.toolpath
         step("writing G-code")
@@ -314,7 +369,10 @@ def run(args) -> int:
             "porosity_design_mean": f"{dm.mean():.4f}",
             "porosity_design_max": f"{dm.max():.4f}",
             "porosity_image_mean": f"{im.mean():.4f}",
+            "spacing": args.spacing,
             "porosity_error_proposed_pct": f"{design.porosity_error_proposed:.2f}",
+            "porosity_error_fit_pct": f"{design.porosity_error_fit:.2f}",
+            "porosity_error_paper_pct": f"{design.porosity_error_paper:.2f}",
             "porosity_error_uniform_pct": f"{design.porosity_error_uniform:.2f}",
             "mapping": (
                 "porosity map (identity)"
@@ -322,6 +380,11 @@ def run(args) -> int:
                 else f"grey level 0 -> {design.mapping.porosity_max:.4f}, level "
                 f"{args.levels - 1} -> {design.mapping.porosity_min:.4f}, linear"
                 + (" (fitted to the image)" if mapping == "fit" else "")
+                + (
+                    f"; bound active: {'; '.join(design.mapping_bounds)}"
+                    if design.mapping_bounds
+                    else ""
+                )
             ),
         }
         text = to_gcode(tp, profile, metadata=meta)
@@ -349,6 +412,14 @@ def run(args) -> int:
                 design_map=design.design_maps[0],
                 image_map=design.image_maps[0],
                 extent=extent,
+                comparison={
+                    f"{m} ({err:.1f} %)": design.comparison_maps[m]
+                    for m, err in (
+                        ("fit", design.porosity_error_fit),
+                        ("paper", design.porosity_error_paper),
+                        ("uniform", design.porosity_error_uniform),
+                    )
+                },
             )
     finally:
         close()
@@ -365,8 +436,15 @@ def run(args) -> int:
         "paths": tp.path_count,
         "paths_per_layer": [len(layer.paths) for layer in tp.layers],
         "spacing_mm": [np.round(layer.spacings_mm, 5).tolist() for layer in tp.layers],
+        "spacing": args.spacing,
         "porosity_error_proposed": design.porosity_error_proposed,
+        "porosity_error_fit": design.porosity_error_fit,
+        "porosity_error_paper": design.porosity_error_paper,
         "porosity_error_uniform": design.porosity_error_uniform,
+        "fit_choice": list(design.fit_choice),
+        "max_gap_mm": design.max_gap_mm,
+        "max_gap_change_mm": design.max_gap_change_mm,
+        "compare_cells": design.compare_cells,
         "uniform_porosity": design.uniform_porosity,
         "compared_pixels": design.compared_pixels,
         "porosity_design": {
@@ -377,6 +455,7 @@ def run(args) -> int:
         "porosity_image_mean": float(im.mean()),
         "porosity_reachable_min": floor,
         "mapping": meta["mapping"],
+        "mapping_bounds_active": list(design.mapping_bounds),
         "bezier_segments": [[len(fx.segments), len(fy.segments)] for fx, fy in design.fits],
         "deposited_length_mm": tp.deposited_length_mm,
         "material_volume_mm3": tp.material_volume_mm3,
@@ -404,7 +483,8 @@ def run(args) -> int:
             f"{spc.min():.3f}-{spc.max():.3f} mm, theta {tp.theta_deg:g} deg on {profile.name}\n"
             f"porosity  design {dm.mean():.3f} ({dm.min():.3f}-{dm.max():.3f}), image "
             f"{im.mean():.3f}; error vs image {design.porosity_error_proposed:.1f} % "
-            f"(uniform design {design.porosity_error_uniform:.1f} %)\n"
+            f"({args.spacing}; fit {design.porosity_error_fit:.1f} %, paper "
+            f"{design.porosity_error_paper:.1f} %, uniform {design.porosity_error_uniform:.1f} %)\n"
             f"material  {tp.material_volume_mm3:.1f} mm^3, about "
             f"{report['estimated_time_s'] / 60:.1f} min, within X {xmin:.1f}..{xmax:.1f} "
             f"Y {ymin:.1f}..{ymax:.1f} Z {zmin:.2f}..{zmax:.2f} mm\n"

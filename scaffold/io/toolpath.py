@@ -120,6 +120,7 @@ def write_previews(
     design_map=None,
     image_map=None,
     extent=None,
+    comparison: dict | None = None,
 ) -> list[Path]:
     """PNG previews: each layer's paths coloured by strand spacing; porosity maps side by side.
 
@@ -132,6 +133,9 @@ def write_previews(
         Porosity of the design (eq. 4) and of the image, NaN outside (the paper's Fig. 9).
     extent : (4,) float [mm], optional
         ``(xmin, xmax, ymin, ymax)`` of the maps.
+    comparison : dict of str -> (ny, nx) float, optional
+        Other designs' porosity maps, titled by their keys (e.g. ``'paper (31.2 %)'``), drawn
+        beside the image and, with their region-by-region error, in ``porosity_agreement.png``.
 
     Returns
     -------
@@ -205,4 +209,33 @@ def write_previews(
         _save(fig, p)
         plt.close(fig)
         written.append(p)
+    if comparison and image_map is not None:
+        written.append(_agreement_figure(out_dir, plt, comparison, image_map, extent))
     return written
+
+
+def _agreement_figure(out_dir: Path, plt, comparison: dict, image_map, extent) -> Path:
+    """Each design's porosity map over its relative error map against the image."""
+    img = np.asarray(image_map, dtype=np.float64)
+    n = len(comparison)
+    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 7.5), squeeze=False)
+    for j, (title, design) in enumerate(comparison.items()):
+        dm = np.asarray(design, dtype=np.float64)
+        ok = np.isfinite(dm) & np.isfinite(img) & (img > 0)
+        err = np.full(img.shape, np.nan)
+        err[ok] = np.abs(dm[ok] - img[ok]) / img[ok] * 100.0
+        top = axes[0, j].imshow(dm, origin="lower", extent=extent, cmap="magma", vmin=0.0, vmax=1.0)
+        axes[0, j].set_title(f"design: {title}")
+        bottom = axes[1, j].imshow(
+            err, origin="lower", extent=extent, cmap="viridis", vmin=0.0, vmax=100.0
+        )
+        axes[1, j].set_title("|design - image| / image [%]")
+        for ax in axes[:, j]:
+            ax.set_xlabel("x [mm]")
+            ax.set_ylabel("y [mm]")
+    fig.colorbar(top, ax=axes[0].tolist(), shrink=0.8, label="porosity")
+    fig.colorbar(bottom, ax=axes[1].tolist(), shrink=0.8, label="relative error [%]")
+    p = out_dir / "porosity_agreement.png"
+    _save(fig, p)
+    plt.close(fig)
+    return p

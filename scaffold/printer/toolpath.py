@@ -18,6 +18,7 @@ the valve is open along a path and closed between paths.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -793,6 +794,15 @@ def local_spacing(offsets: np.ndarray, v: np.ndarray) -> np.ndarray:
 PROFILE_SCOPES = ("part", "image")
 """Mean profiles over the part's pixels of each column/row, or over the whole image (paper)."""
 
+SPACING_METHODS = ("fit", "paper", "uniform")
+"""Strand gaps fitted to the image's porosity map (eq. 4), Algorithm 2 as published, or constant."""
+
+PORE_CAP = 0.95
+"""Largest porosity the fitted grey mapping gives, and the default largest gap's porosity."""
+
+MIN_COMPARED_POROSITY = 0.05
+"""Pixels of the image less porous than this are left out of the relative error."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class SliceDesign:
@@ -801,28 +811,56 @@ class SliceDesign:
     Attributes
     ----------
     toolpath : Toolpath
+        The printed design (``spacing``'s strands).
+    spacing : {'fit', 'paper', 'uniform'}
     mapping : callable
-        The profile value -> porosity mapping used (fitted or given).
+        The profile value -> porosity mapping used by Algorithm 2 (fitted or given).
+    mapping_bounds : tuple of str
+        Which bounds the fitted grey mapping rests on (empty: none, or a given mapping).
     fits : list of (BezierFit, BezierFit)
         The X and Y profile fits of each layer's slice.
     design_maps, image_maps : (P, ny, nx) float32
-        Per bi-layer ``P``: porosity of the design (eq. 4 on the strand spacings) and of the
-        image, on the slice's pixel grid; NaN outside the part.
-    porosity_error_proposed, porosity_error_uniform : float [%]
-        Mean of ``|p_design - p_image| / p_image`` over pixels where both exist (and
-        ``p_image >= 0.05``), for this design and for a uniform one at the image's mean porosity.
+        Per bi-layer ``P``: porosity of the printed design (eq. 4 on the strand gaps) and of
+        the image (the mean of the bi-layer's two slices' maps), on the slice's pixel grid; NaN
+        outside the part.
+    comparison_maps : dict of str -> (ny, nx) float32
+        The first bi-layer's design map for each of 'fit', 'paper' and 'uniform'.
+    porosity_error_proposed : float [%]
+        The printed design's error: mean of ``|p_design - p_image| / p_image`` over the part's
+        pixels (where ``p_image >= 0.05``).
+    porosity_error_fit, porosity_error_paper, porosity_error_uniform : float [%]
+        The same for the fitted, Algorithm 2 and constant designs, on the same pixels.
+    fit_choice : tuple of str
+        Per bi-layer, which candidate the fit kept ('fit from uniform', 'fit from paper',
+        'paper' or 'uniform': the one with the least error).
     uniform_porosity : float
+        The constant design's porosity (the image's mean, within the reachable range).
+    compared_pixels : int
+    max_gap_mm : float [mm]
+    max_gap_change_mm : float or None [mm]
+    compare_cells : dict or None
+        Table 1 of the paper: mean % error of K random cells per design (see
+        :func:`design_from_slices`).
     """
 
     toolpath: Toolpath
+    spacing: str
     mapping: object
+    mapping_bounds: tuple[str, ...]
     fits: list
     design_maps: np.ndarray
     image_maps: np.ndarray
+    comparison_maps: dict
     porosity_error_proposed: float
+    porosity_error_fit: float
+    porosity_error_paper: float
     porosity_error_uniform: float
+    fit_choice: tuple[str, ...]
     uniform_porosity: float
     compared_pixels: int
+    max_gap_mm: float
+    max_gap_change_mm: float | None
+    compare_cells: dict | None = None
 
 
 def _profile(values: np.ndarray, region: np.ndarray, axis: int, scope: str) -> np.ndarray:
@@ -844,22 +882,63 @@ def _profile(values: np.ndarray, region: np.ndarray, axis: int, scope: str) -> n
     return np.interp(idx, idx[ok], prof[ok])
 
 
+def _box_line_fit(t: np.ndarray, p: np.ndarray, lo: float, hi: float):
+    """Least squares ``p ~ a (1 - t) + b t`` with ``lo <= b <= a <= hi``, exactly.
+
+    The feasible set is a triangle, so the minimum of the convex quadratic is the unconstrained
+    one when feasible, else the best of the one-dimensional minima on its three edges (each
+    clipped to the edge). Returns ``a, b, active`` (the constraints the answer rests on).
+    """
+    basis = np.column_stack([1.0 - t, t])
+    gram = basis.T @ basis
+    rhs = basis.T @ p
+
+    def sse(a, b):
+        r = a * basis[:, 0] + b * basis[:, 1] - p
+        return float(r @ r)
+
+    cands = []
+    if abs(np.linalg.det(gram)) > 1e-12 * max(1.0, float(np.trace(gram)) ** 2):
+        a, b = np.linalg.solve(gram, rhs)
+        if lo <= b <= a <= hi:
+            return float(a), float(b), ()
+    # edge a = hi: b in [lo, hi]; edge b = lo: a in [lo, hi]; edge a = b in [lo, hi]
+    if gram[1, 1] > 0:
+        b = float(np.clip((rhs[1] - gram[0, 1] * hi) / gram[1, 1], lo, hi))
+        cands.append((sse(hi, b), hi, b))
+    if gram[0, 0] > 0:
+        a = float(np.clip((rhs[0] - gram[0, 1] * lo) / gram[0, 0], lo, hi))
+        cands.append((sse(a, lo), a, lo))
+    c = float(np.clip(p.mean(), lo, hi))
+    cands.append((sse(c, c), c, c))
+    _, a, b = min(cands)
+    active = []
+    if a >= hi - 1e-12:
+        active.append(f"level 0 (pore) at the upper bound {hi:.4f}")
+    if b <= lo + 1e-12:
+        active.append(f"top level (bone) at the lower bound {lo:.4f}")
+    if abs(a - b) <= 1e-12:
+        active.append("bone = pore: no decreasing mapping fits better (uniform)")
+    return a, b, tuple(active)
+
+
 def fit_grey_mapping(fits, regions, image_porosity, *, levels: int, theta: float, kind="fit"):
     """The linear grey -> porosity mapping that best matches the image's porosity map.
 
     Eq. (4) makes a bi-layer's solid fraction the mean of its two layers' solid fractions, so
     with a linear mapping the design's porosity at ``(x, y)`` is the mapping of
-    ``g = (C_x(x) + C_y(y)) / 2``, the mean of the two Bezier predictions. A least-squares line
-    ``p_image = a + b g`` over every pixel of every layer gives ``porosity_max = a`` (level 0)
-    and ``porosity_min = a + b (levels - 1)`` (``porosity_max`` capped at 0.95). Porosities
-    below what a bi-layer reaches are left to Algorithm 2 to clamp, with its warning.
+    ``g = (C_x(x) + C_y(y)) / 2``, the mean of the two Bezier predictions. The line
+    ``p_image ~ porosity_max (1 - t) + porosity_min t`` (``t = clip(g, 0, l-1) / (l-1)``) is
+    fitted by least squares over every pixel of every layer, constrained to be physical and
+    reachable: ``min_porosity(theta) <= porosity_min <= porosity_max <= 0.95`` (bone no more
+    porous than pore).
 
     Returns
     -------
-    GreyToPorosity
+    mapping : GreyToPorosity
+    active : tuple of str
+        The bounds the fit rests on, in words (empty when the free fit was inside them).
     """
-    import warnings
-
     from scaffold.printer.spacing import GreyToPorosity
 
     if kind != "fit":
@@ -877,21 +956,232 @@ def fit_grey_mapping(fits, regions, image_porosity, *, levels: int, theta: float
     p = np.concatenate(p_all)
     if g.size < 2:
         raise ValueError("no pixel of the part has an image porosity to fit the mapping to")
-    hi_cap = 0.95
-    if np.ptp(g) < 1e-9:
-        a, b = float(p.mean()), 0.0
-    else:
-        b, a = (float(c) for c in np.polyfit(g, p, 1))
-    if b > 0:
+    t = np.clip(g, 0.0, levels - 1) / (levels - 1)
+    if np.ptp(t) > 1e-9 and np.polyfit(t, p, 1)[0] > 0:
         warnings.warn(
             "brighter grey goes with more pore space in this image (bone should be bright; "
             "use --invert for dark bone): the fitted mapping is uniform at the mean porosity",
             stacklevel=3,
         )
-        a, b = float(p.mean()), 0.0
-    hi = float(min(a, hi_cap))
-    lo = float(min(a + b * (levels - 1), hi))
-    return GreyToPorosity(levels=levels, porosity_min=lo, porosity_max=hi)
+    hi, lo, active = _box_line_fit(t, p, min_porosity(theta=theta), PORE_CAP)
+    return GreyToPorosity(levels=levels, porosity_min=lo, porosity_max=hi), active
+
+
+class _PixelGrid:
+    """Pixel centres of a slice in mm and their positions along walk directions."""
+
+    def __init__(self, shape, pixel_mm, origin_mm):
+        self.ny, self.nx = shape
+        self.py, self.px = pixel_mm
+        self.oy, self.ox = origin_mm
+
+    def along(self, walk_deg: float) -> np.ndarray:
+        """Position of each pixel along the walk direction ``n``, broadcastable to (ny, nx)."""
+        n, _ = _frame(walk_deg)
+        tx = (self.ox + np.arange(self.nx) * self.px) * n[0]
+        ty = (self.oy + np.arange(self.ny) * self.py) * n[1]
+        if abs(n[1]) < 1e-12:
+            return tx[None, :]
+        if abs(n[0]) < 1e-12:
+            return ty[:, None]
+        return tx[None, :] + ty[:, None]
+
+    def pitch(self, t: np.ndarray) -> float:
+        """Sample pitch along a walk (the pixel size in its direction)."""
+        if t.shape[0] == 1:
+            return self.px
+        if t.shape[1] == 1:
+            return self.py
+        return min(self.px, self.py)
+
+
+def _gaps(offsets: np.ndarray, spacings: np.ndarray) -> np.ndarray:
+    if len(offsets) >= 2:
+        return np.diff(offsets)
+    return np.asarray(spacings[:1], dtype=np.float64)
+
+
+def _gap_index(offsets: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Gap of each position: between strands ``j`` and ``j + 1``; the edge gaps held outside."""
+    if len(offsets) < 2:
+        return np.zeros(t.shape, dtype=np.intp)
+    return np.clip(np.searchsorted(offsets, t, side="right") - 1, 0, len(offsets) - 2)
+
+
+def _porosity_map(design_a, design_b, ta, tb, k) -> np.ndarray:
+    """Eq. 4 on each pixel's two gaps (broadcast to the slice)."""
+    ga = _gaps(*design_a)[_gap_index(design_a[0], ta)]
+    gb = _gaps(*design_b)[_gap_index(design_b[0], tb)]
+    return 1.0 - k * (1.0 / ga + 1.0 / gb)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Unit:
+    """A bi-layer (or a lone layer against a fixed partner) on the pixel grid."""
+
+    a: int
+    b: int
+    ta: np.ndarray
+    tb: np.ndarray
+    image: np.ndarray  # (ny, nx) float64, NaN outside
+    compared: np.ndarray  # (ny, nx) bool
+    scored: bool  # counted in the reported errors
+    pitch_a: float  # pixel pitch along each walk [mm]
+    pitch_b: float
+
+
+def _density_bins(t_all: np.ndarray, pitch: float):
+    lo, hi = float(t_all.min()), float(t_all.max())
+    count = int(math.floor((hi - lo) / pitch + 1e-9)) + 1
+    edges = lo - 0.5 * pitch + pitch * np.arange(count + 1)
+    return edges
+
+
+def _bin_of(t: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    pitch = edges[1] - edges[0]
+    return np.clip(((t - edges[0]) / pitch).astype(np.intp), 0, len(edges) - 2)
+
+
+def _fill_empty(values: np.ndarray, filled: np.ndarray) -> np.ndarray:
+    if filled.all() or not filled.any():
+        return values
+    i = np.arange(values.size)
+    return np.interp(i, i[filled], values[filled])
+
+
+def _fit_unit(unit, starts, spans, *, k, max_gap, diameter, max_gap_change, partner=None):
+    """The fitted strands of a unit's layers from each start: ``{label: (design_a, design_b)}``.
+
+    ``partner``: the fixed design of layer ``b`` (a lone last layer against the one below it).
+    """
+    from scaffold.printer.spacing import fit_separable_density, strands_from_density
+
+    shape = unit.compared.shape
+    n_cmp = int(unit.compared.sum())
+    stride = max(1, math.ceil(math.sqrt(n_cmp / 60_000)))
+    sub = np.zeros(shape, dtype=bool)
+    sub[::stride, ::stride] = True
+    sel = unit.compared & sub
+    ta = np.broadcast_to(unit.ta, shape)
+    tb = np.broadcast_to(unit.tb, shape)
+    img = unit.image[sel]
+    solid, weight = 1.0 - img, 1.0 / img
+    grid_pitch = stride * unit.pitch_a
+    edges_a = _density_bins(ta[unit.compared], grid_pitch)
+    ia = _bin_of(ta[sel], edges_a)
+    centres_a = 0.5 * (edges_a[1:] + edges_a[:-1])
+    na = len(centres_a)
+    density_range = (1.0 / max_gap, 1.0 / diameter)
+    single = unit.a == unit.b
+    if partner is not None:
+        gb = _gaps(*partner)
+        ib = _gap_index(partner[0], tb[sel])
+        nb, edges_b, centres_b = len(gb), None, None
+    elif single:
+        ib, nb, edges_b, centres_b = ia, na, edges_a, centres_a
+    else:
+        edges_b = _density_bins(tb[unit.compared], stride * unit.pitch_b)
+        ib = _bin_of(tb[sel], edges_b)
+        centres_b = 0.5 * (edges_b[1:] + edges_b[:-1])
+        nb = len(centres_b)
+    filled_a = np.bincount(ia, minlength=na) > 0
+    filled_b = np.bincount(ib, minlength=nb) > 0
+    out = {}
+    for label, (design_a, design_b) in starts.items():
+        u0 = 1.0 / _gaps(*design_a)[_gap_index(design_a[0], centres_a)]
+        if partner is not None:
+            v0 = 1.0 / gb
+        elif single:
+            v0 = u0
+        else:
+            v0 = 1.0 / _gaps(*design_b)[_gap_index(design_b[0], centres_b)]
+        u, v, _ = fit_separable_density(
+            solid,
+            weight,
+            ia,
+            ib,
+            size=(na, nb),
+            factor=k,
+            density_range=density_range,
+            start=(u0, v0),
+            fixed_b=partner is not None,
+        )
+        u = _fill_empty(u, filled_a)
+        if single:
+            u = 0.5 * (u + _fill_empty(v, filled_b))
+        common = dict(diameter=diameter, max_gap=max_gap, max_gap_change=max_gap_change)
+        new_a = strands_from_density(
+            u, edges=edges_a, start=spans[0][0], stop=spans[0][1], **common
+        )
+        if partner is not None:
+            new_b = partner
+        elif single:
+            new_b = new_a
+        else:
+            v = _fill_empty(v, filled_b)
+            new_b = strands_from_density(
+                v, edges=edges_b, start=spans[1][0], stop=spans[1][1], **common
+            )
+        out[f"fit from {label}"] = (new_a, new_b)
+    return out
+
+
+def _unit_error(unit, design_a, design_b, k) -> float:
+    """Sum over the unit's compared pixels of ``|p_design - p_image| / p_image``."""
+    pd = _porosity_map(design_a, design_b, unit.ta, unit.tb, k)
+    err = np.abs(np.broadcast_to(pd, unit.image.shape) - unit.image) / unit.image
+    return float(err[unit.compared].sum())
+
+
+def _smooth_enough(design, max_gap, max_gap_change) -> bool:
+    gaps = _gaps(*design)
+    if gaps.size and gaps.max() > max_gap * (1 + 1e-9):
+        return False
+    return (
+        max_gap_change is None
+        or gaps.size < 2
+        or np.abs(np.diff(gaps)).max() <= (max_gap_change + 1e-9)
+    )
+
+
+def _compare_cells(units, designs, k, count, seed) -> dict:
+    """Table 1 of the paper: ``count`` random cells, mean % error of each design's cell porosity.
+
+    A cell is where the chosen pixel lies between the same two strands of each of the bi-layer's
+    layers; its image porosity is the mean of the image map over the cell's compared pixels, its
+    design porosity eq. 4 on the two gaps. The same pixels (locations) are used for every design.
+    """
+    scored = [u for u in units if u.scored]
+    sizes = np.array([int(u.compared.sum()) for u in scored])
+    total = int(sizes.sum())
+    if count > total:
+        raise ValueError(f"--compare-cells {count} is more than the {total} compared pixels")
+    rng = np.random.default_rng(seed)
+    picks = np.sort(rng.choice(total, size=count, replace=False))
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    out = {"cells": count, "seed": seed, "points_mm": []}
+    per_design = {name: [] for name in designs}
+    for ui, unit in enumerate(scored):
+        mine = picks[(picks >= starts[ui]) & (picks < starts[ui + 1])] - starts[ui]
+        if mine.size == 0:
+            continue
+        rows, cols = np.nonzero(unit.compared)
+        rows, cols = rows[mine], cols[mine]
+        for name, layers in designs.items():
+            da, db = layers[unit.a], layers[unit.b]
+            ja = np.broadcast_to(_gap_index(da[0], unit.ta), unit.image.shape)
+            jb = np.broadcast_to(_gap_index(db[0], unit.tb), unit.image.shape)
+            ga, gb = _gaps(*da), _gaps(*db)
+            for r, c in zip(rows, cols, strict=True):
+                cell = unit.compared & (ja == ja[r, c]) & (jb == jb[r, c])
+                p_img = float(unit.image[cell].mean())
+                p_des = 1.0 - k * (1.0 / ga[ja[r, c]] + 1.0 / gb[jb[r, c]])
+                per_design[name].append(abs(p_des - p_img) / p_img * 100.0)
+        for r, c in zip(rows, cols, strict=True):
+            out["points_mm"].append({"bilayer": [unit.a, unit.b], "pixel_yx": [int(r), int(c)]})
+    for name, errs in per_design.items():
+        out[f"error_{name}"] = float(np.mean(errs))
+    return out
 
 
 def design_from_slices(
@@ -909,39 +1199,76 @@ def design_from_slices(
     first_walk_deg: float = 0.0,
     z0: float = 0.0,
     outline_options=None,
+    outlines: Sequence | None = None,
     profile_scope: str = "part",
     bezier_points: int = 4,
     bezier_mse: float = 0.05,
     on_overlap: str = "clamp",
+    spacing: str = "fit",
+    max_gap: float | None = None,
+    max_gap_change: float | None = None,
+    compare_cells: int = 0,
+    seed: int = 0,
     progress: Callable[[int], None] | None = None,
 ) -> SliceDesign:
-    """Ahsan et al. from slices to a toolpath: outlines, profiles, Bezier fits, Algorithm 2.
+    """From image slices to a bi-layer toolpath whose porosity follows the image's.
+
+    Three designs are made and compared on the same pixels:
+
+    * ``'paper'``: Ahsan et al. as published: outlines, mean profiles, Bezier fits
+      (Algorithm 1), a grey -> porosity mapping, eq. (3) and Algorithm 2;
+    * ``'uniform'``: one spacing everywhere, for the image's mean porosity (the paper's
+      Table 1 baseline);
+    * ``'fit'``: every gap of each bi-layer's two layers chosen to minimise the reported error,
+      ``sum |p_design - p_image| / p_image`` over the part's pixels, with eq. (4) on the local
+      gaps as the design's porosity (see
+      :func:`~scaffold.printer.spacing.fit_separable_density`), each gap in
+      ``[D, max_gap]`` and within ``max_gap_change`` of its neighbour. It is started from both
+      the uniform and the paper design, and keeps the best of the two fits and of the two
+      designs themselves (the paper's only when it meets the gap bounds), so it is never worse
+      than uniform and, without a gap-change bound, never worse than the paper's design.
+
+    Each bi-layer ``(2i, 2i + 1)`` is compared with the mean of its two slices' porosity maps;
+    every layer's outline is its own slice's. A lone last layer (odd count) is fitted to its
+    own slice against the layer below it.
 
     Parameters
     ----------
     values : (L, ny, nx) float
-        Per layer, the values whose profiles drive the spacing: quantised grey levels (then
+        Per layer, the values whose profiles drive Algorithm 2: quantised grey levels (then
         ``to_porosity`` is a :class:`~scaffold.printer.spacing.GreyToPorosity`), or porosities.
     masks : (L, ny, nx) bool
         Per layer, the part (True) whose outline is printed.
     image_porosity : (L, ny, nx) float
-        Per layer, the image's porosity map (NaN outside), for the comparison.
+        Per layer, the image's porosity map (NaN outside), the target.
     pixel_mm : (2,) float [mm]
         Pixel size ``(y, x)`` at print scale.
     origin_mm : (2,) float [mm]
         Machine position ``(y, x)`` of pixel ``[0, 0]``.
     to_porosity : callable or 'fit'
-        Profile value(s) -> porosity; ``'fit'``: a :class:`GreyToPorosity` whose range is fitted
-        to the image's porosity map (see :func:`fit_grey_mapping`).
+        Profile value(s) -> porosity; ``'fit'``: a :class:`GreyToPorosity` fitted to the
+        image's porosity map within the reachable range (see :func:`fit_grey_mapping`).
     levels : int
         Quantisation levels of ``values`` (for ``'fit'``).
     diameter, theta, layer_height, first_walk_deg, z0, on_overlap
         See :func:`plan_toolpath`.
     outline_options : OutlineOptions, optional
+    outlines : sequence of shapely MultiPolygon [mm], optional
+        Each layer's outline, already traced (at ``origin_mm``) from ``masks``, which are then
+        taken as already cleaned; default: cleaned and traced here.
     profile_scope : {'part', 'image'}
         Column/row means over the part's pixels, or over the whole slice (the paper).
     bezier_points, bezier_mse : int, float
         Algorithm 1's initial segment size ``s`` and error threshold ``E_thr``.
+    spacing : {'fit', 'paper', 'uniform'}
+        Which design is printed.
+    max_gap : float [mm], optional
+        Largest printable gap (default eq. 3 at porosity 0.95).
+    max_gap_change : float [mm], optional
+        Largest change between neighbouring gaps of the fitted design.
+    compare_cells : int
+        ``K > 0``: also the paper's Table 1, the mean % error of ``K`` random cells (seeded).
+    seed : int
     progress : callable, optional
 
     Returns
@@ -950,11 +1277,14 @@ def design_from_slices(
     """
     from scaffold.imaging.profiles import fit_bezier
     from scaffold.printer.contours import OutlineOptions, clean_mask, slice_outline
+    from scaffold.printer.spacing import solid_factor
 
     if profile_scope not in PROFILE_SCOPES:
         raise ValueError(
             f"unknown profile scope {profile_scope!r}; valid: {', '.join(PROFILE_SCOPES)}"
         )
+    if spacing not in SPACING_METHODS:
+        raise ValueError(f"unknown spacing {spacing!r}; valid: {', '.join(SPACING_METHODS)}")
     values = np.asarray(values, dtype=np.float64)
     masks = np.asarray(masks, dtype=bool)
     image_porosity = np.asarray(image_porosity, dtype=np.float64)
@@ -963,17 +1293,34 @@ def design_from_slices(
             f"values {values.shape}, masks {masks.shape} and porosity maps "
             f"{image_porosity.shape} must be the same (layers, ny, nx)"
         )
+    d = float(diameter)
+    k = solid_factor(diameter=d, theta=theta)
+    lo_p = min_porosity(theta=theta)
+    gap_hi = (
+        spacing_from_porosity(PORE_CAP, diameter=d, theta=theta) if max_gap is None else max_gap
+    )
+    if not (math.isfinite(gap_hi) and gap_hi >= d):
+        raise ValueError(f"largest gap {gap_hi!r} mm must be at least the strand diameter {d:g} mm")
+    if max_gap_change is not None and not (math.isfinite(max_gap_change) and max_gap_change >= 0):
+        raise ValueError(f"max gap change must be a number of mm >= 0, got {max_gap_change!r}")
+    if int(compare_cells) != compare_cells or compare_cells < 0:
+        raise ValueError(f"compare cells must be a whole number >= 0, got {compare_cells!r}")
     options = outline_options or OutlineOptions()
     py_mm, px_mm = (float(v) for v in pixel_mm)
     oy, ox = (float(v) for v in origin_mm)
     n_layers, ny, nx = values.shape
-    outlines, porosity, fits, regions = [], [], [], []
+    if outlines is not None and len(outlines) != n_layers:
+        raise ValueError(f"{len(outlines)} outlines for {n_layers} layers")
+    traced, porosity, fits, regions = [], [], [], []
     chosen = [to_porosity]  # the mapping the profile closures use (set below when fitted)
     for i in range(n_layers):
-        region = clean_mask(masks[i], pixel_mm=(py_mm, px_mm), options=options)
-        outline = slice_outline(
-            masks[i], pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options
-        )
+        if outlines is None:
+            region = clean_mask(masks[i], pixel_mm=(py_mm, px_mm), options=options)
+            outline = slice_outline(
+                masks[i], pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options
+            )
+        else:
+            region, outline = masks[i], outlines[i]
         if outline.is_empty:
             raise ValueError(
                 f"slice of layer {i} has no part left after cleaning the outline (empty "
@@ -998,20 +1345,122 @@ def design_from_slices(
             t = np.clip((np.asarray(y, dtype=np.float64) - oy) / py_mm, 0, ny - 1)
             return chosen[0](fy.evaluate(t))
 
-        outlines.append(outline)
+        traced.append(outline)
         porosity.append((pfx, pfy))
         fits.append((fx, fy))
         regions.append(region)
-    mapping = to_porosity
+    mapping, bounds_active = to_porosity, ()
     if isinstance(to_porosity, str):
-        mapping = fit_grey_mapping(
+        mapping, bounds_active = fit_grey_mapping(
             fits, regions, image_porosity, levels=levels, theta=theta, kind=to_porosity
         )
     chosen[0] = mapping
+    walks = [first_walk_deg + (theta if i % 2 else 0.0) for i in range(n_layers)]
+    spans = [layer_span(o, walk_deg=w, diameter=d)[1:] for o, w in zip(traced, walks, strict=True)]
+    grid = _PixelGrid((ny, nx), (py_mm, px_mm), (oy, ox))
+    along = {w: grid.along(w) for w in set(walks)}
+
+    # the units compared: bi-layers (0, 1), (2, 3), ...; a lone last layer; one layer alone
+    pairs = [(a, a + 1) for a in range(0, n_layers - 1, 2)] or [(0, 0)]
+    units = []
+    for a, b in pairs + ([(n_layers - 1, n_layers - 2)] if n_layers % 2 and n_layers > 1 else []):
+        part = regions[a] & regions[b]
+        ia, ib = image_porosity[a], image_porosity[b]
+        img = np.where(np.isfinite(ia) & np.isfinite(ib), 0.5 * (ia + ib), ia if a == b else np.nan)
+        lone = (a, b) not in pairs
+        if lone:
+            img = ia
+        img = np.where(part, img, np.nan)
+        compared = np.isfinite(img) & (np.nan_to_num(img) >= MIN_COMPARED_POROSITY)
+        compared &= math.isfinite(spans[a][0]) and math.isfinite(spans[b][0])
+        ta, tb = along[walks[a]], along[walks[b]]
+        unit = _Unit(
+            a=a,
+            b=b,
+            ta=ta,
+            tb=tb,
+            image=img,
+            compared=compared,
+            scored=not lone,
+            pitch_a=grid.pitch(ta),
+            pitch_b=grid.pitch(tb),
+        )
+        units.append(unit)
+    scored = [u for u in units if u.scored]
+    n_compared = sum(int(u.compared.sum()) for u in scored)
+    if n_compared == 0:
+        raise ValueError("no pixel has both a design and an image porosity to compare")
+    mean_img = sum(float(u.image[u.compared].sum()) for u in scored) / n_compared
+    p_gap_hi = float(cell_porosity(gap_hi, gap_hi, diameter=d, theta=theta))
+    uniform = float(np.clip(mean_img, lo_p, min(p_gap_hi, 0.999)))
+    l_uniform = spacing_from_porosity(uniform, diameter=d, theta=theta)
+
+    designs: dict[str, list] = {"paper": [], "uniform": [], "fit": [None] * n_layers}
+    for i in range(n_layers):
+        vmin, vmax = spans[i]
+        if not math.isfinite(vmin):
+            empty = (np.zeros(0), np.zeros(0))
+            designs["paper"].append(empty)
+            designs["uniform"].append(empty)
+            continue
+        px_fn, py_fn = porosity[i]
+        designs["paper"].append(
+            paper_offsets(
+                traced[i],
+                walk_deg=walks[i],
+                porosity_x=px_fn,
+                porosity_y=py_fn,
+                diameter=d,
+                theta=theta,
+                on_overlap=on_overlap,
+                span=(vmin, vmax),
+            )
+        )
+        first = min(vmin + 0.5 * l_uniform, 0.5 * (vmin + vmax))
+        offs = first + l_uniform * np.arange(int(math.floor((vmax - first) / l_uniform + 1e-9)) + 1)
+        designs["uniform"].append((offs, np.full(offs.size, l_uniform)))
+
+    errors = {"fit": 0.0, "paper": 0.0, "uniform": 0.0}
+    choice = []
+    for unit in units:
+        a, b = unit.a, unit.b
+        if not unit.compared.any():
+            for i in {a, b} if unit.scored else {a}:
+                designs["fit"][i] = designs["uniform"][i]
+            continue
+        starts = {m: (designs[m][a], designs[m][b]) for m in ("uniform", "paper")}
+        partner = None
+        if not unit.scored:  # the lone last layer against the fitted layer below it
+            partner = designs["fit"][b]
+            starts = {m: (designs[m][a], partner) for m in ("uniform", "paper")}
+        cands = _fit_unit(
+            unit,
+            starts,
+            (spans[a], spans[b]),
+            k=k,
+            max_gap=gap_hi,
+            diameter=d,
+            max_gap_change=max_gap_change,
+            partner=partner,
+        )
+        for m, pair in starts.items():
+            if all(_smooth_enough(x, gap_hi, max_gap_change) for x in pair):
+                cands[m] = pair
+        scores = {name: _unit_error(unit, *pair, k) for name, pair in cands.items()}
+        best = min(scores, key=lambda name: (scores[name], name != "uniform"))
+        designs["fit"][a] = cands[best][0]
+        if unit.scored:
+            designs["fit"][b] = cands[best][1]
+            choice.append(best)
+            errors["fit"] += scores[best]
+            for m in ("paper", "uniform"):
+                errors[m] += scores[m] if m in scores else _unit_error(unit, *starts[m], k)
+    for m in errors:
+        errors[m] *= 100.0 / n_compared
     tp = plan_toolpath(
-        outlines,
-        porosity,
-        diameter=diameter,
+        traced,
+        offsets=designs[spacing],
+        diameter=d,
         layer_height=layer_height,
         theta=theta,
         first_walk_deg=first_walk_deg,
@@ -1019,40 +1468,37 @@ def design_from_slices(
         on_overlap=on_overlap,
         progress=progress,
     )
-    gy, gx = np.mgrid[:ny, :nx]
-    pts = np.column_stack([ox + gx.ravel() * px_mm, oy + gy.ravel() * py_mm])
-    pairs = [(a, a + 1) for a in range(0, n_layers - 1, 2)] or [(0, 0)]
     dmaps, imaps = [], []
-    for a, b in pairs:
-        la, lb = tp.layers[a], tp.layers[b]
-        sa = local_spacing(la.offsets_mm, pts @ _frame(la.walk_deg)[0])
-        sb = local_spacing(lb.offsets_mm, pts @ _frame(lb.walk_deg)[0])
-        if a == b:  # a single layer: its own spacing both ways
-            sb = sa
-        inside = (regions[a] & regions[b]).ravel() & np.isfinite(sa) & np.isfinite(sb)
-        d = np.full(ny * nx, np.nan)
-        d[inside] = cell_porosity(sa[inside], sb[inside], diameter=diameter, theta=theta)
-        img = np.where((regions[a] & regions[b]), image_porosity[a], np.nan)
-        dmaps.append(d.reshape(ny, nx))
-        imaps.append(img)
-    dmaps = np.asarray(dmaps, dtype=np.float32)
-    imaps = np.asarray(imaps, dtype=np.float32)
-    both = np.isfinite(dmaps) & np.isfinite(imaps) & (imaps >= 0.05)
-    if not both.any():
-        raise ValueError("no pixel has both a design and an image porosity to compare")
-    lo = min_porosity(theta=theta)
-    uniform = float(np.clip(np.nanmean(imaps[np.isfinite(imaps)]), lo, 0.999))
-    ref = imaps[both].astype(np.float64)
-    err_p = float(np.mean(np.abs(dmaps[both] - ref) / ref) * 100.0)
-    err_u = float(np.mean(np.abs(uniform - ref) / ref) * 100.0)
+    comparison = {}
+    for j, unit in enumerate(scored):
+        for m in SPACING_METHODS if j == 0 else (spacing,):
+            pd = _porosity_map(designs[m][unit.a], designs[m][unit.b], unit.ta, unit.tb, k)
+            pd = np.where(np.isfinite(unit.image), np.broadcast_to(pd, unit.image.shape), np.nan)
+            if j == 0:
+                comparison[m] = pd.astype(np.float32)
+            if m == spacing:
+                dmaps.append(pd)
+        imaps.append(unit.image)
+    cells = None
+    if compare_cells:
+        cells = _compare_cells(units, designs, k, int(compare_cells), int(seed))
     return SliceDesign(
-        mapping=mapping,
         toolpath=tp,
+        spacing=spacing,
+        mapping=mapping,
+        mapping_bounds=bounds_active,
         fits=fits,
-        design_maps=dmaps,
-        image_maps=imaps,
-        porosity_error_proposed=err_p,
-        porosity_error_uniform=err_u,
+        design_maps=np.asarray(dmaps, dtype=np.float32),
+        image_maps=np.asarray(imaps, dtype=np.float32),
+        comparison_maps=comparison,
+        porosity_error_proposed=errors[spacing],
+        porosity_error_fit=errors["fit"],
+        porosity_error_paper=errors["paper"],
+        porosity_error_uniform=errors["uniform"],
+        fit_choice=tuple(choice),
         uniform_porosity=uniform,
-        compared_pixels=int(both.sum()),
+        compared_pixels=n_compared,
+        max_gap_mm=float(gap_hi),
+        max_gap_change_mm=None if max_gap_change is None else float(max_gap_change),
+        compare_cells=cells,
     )

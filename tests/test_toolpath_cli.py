@@ -36,7 +36,8 @@ def test_toolpath_on_real_ct_then_verify(tmp_path, ct_small, capsys):
     assert run_quiet(argv) == 0
     r = json.loads(rep.read_text())
     for key in (
-        "porosity_error_proposed", "porosity_error_uniform", "spacing_mm", "valve_open",
+        "porosity_error_proposed", "porosity_error_fit", "porosity_error_paper",
+        "porosity_error_uniform", "mapping_bounds_active", "spacing_mm", "valve_open",
         "valve_close", "layers", "material_volume_mm3", "estimated_time_s", "bounds_mm",
     ):  # fmt: skip
         assert key in r
@@ -53,7 +54,15 @@ def test_toolpath_on_real_ct_then_verify(tmp_path, ct_small, capsys):
     assert text.startswith("; generator: warp-scaffold")
     assert "; porosity_error_proposed_pct:" in text
     pngs = sorted(p.name for p in prev.iterdir())
-    assert pngs == [f"layer_{i:03d}.png" for i in range(4)] + ["porosity_maps.png"]
+    assert pngs == [f"layer_{i:03d}.png" for i in range(4)] + [
+        "porosity_agreement.png",
+        "porosity_maps.png",
+    ]
+    # the printed design is the fitted one, never worse than the other two on the same pixels
+    assert r["spacing"] == "fit"
+    assert r["porosity_error_proposed"] == r["porosity_error_fit"]
+    assert r["porosity_error_fit"] < r["porosity_error_uniform"]
+    assert r["porosity_error_fit"] <= r["porosity_error_paper"]
     import matplotlib.image
 
     assert matplotlib.image.imread(prev / "porosity_maps.png").shape[2] in (3, 4)
@@ -88,9 +97,10 @@ def test_porosity_map_gradient_is_followed(tmp_path):
     np.savez(src, porosity=p, voxel_size_mm=np.array([0.5, 0.5, 0.5]), origin_mm=np.zeros(3))
     out, rep = tmp_path / "m.gcode", tmp_path / "m.json"
     argv = ["toolpath", str(src), "--nozzle", "0.3", "--layers", "2", "-o", str(out),
-            "--report", str(rep), "-q"]  # fmt: skip
+            "--report", str(rep), "-q", "--spacing", "paper"]  # fmt: skip
     assert main(argv) == 0
     r = json.loads(rep.read_text())
+    assert r["porosity_error_proposed"] == r["porosity_error_paper"]
     # spacings along X follow eq. 3 of the local porosity: widest where the part is most porous
     sx = np.array(r["spacing_mm"][0])
     assert sx[-1] > 2 * sx[0]
@@ -99,6 +109,12 @@ def test_porosity_map_gradient_is_followed(tmp_path):
     # uniform 0.6), so the design follows half the gradient: still well ahead of uniform
     assert r["porosity_error_proposed"] < 0.6 * r["porosity_error_uniform"]
     assert r["porosity_design"]["mean"] == pytest.approx(0.6, abs=0.05)
+    # the fitted gaps follow the whole gradient: u(x) + v(y) can match a function of x alone
+    assert main([*argv[:-2], "--spacing", "fit"]) == 0
+    fit = json.loads(rep.read_text())
+    assert fit["porosity_error_proposed"] == pytest.approx(r["porosity_error_fit"])
+    assert fit["porosity_error_proposed"] < min(3.0, 0.3 * r["porosity_error_paper"])
+    assert fit["porosity_design"]["mean"] == pytest.approx(0.6, abs=0.01)
 
 
 def _fails_cleanly(argv, capsys, out: Path, match: str):
@@ -122,8 +138,18 @@ def test_bad_input_exit_2_without_output(tmp_path, ct_small, capsys):
         "missing.tif",
     )
     _fails_cleanly([*base, "--nozzle", "0.25", "--at", "5", "5"], capsys, out, "outside the bed")
+    # a given mapping below the reachable minimum, Algorithm 2 asked to refuse it
+    bad_range = ["--porosity-range", "0.05", "0.2", "--spacing", "paper", "--on-overlap", "raise"]
+    _fails_cleanly([*base, "--nozzle", "0.25", *bad_range], capsys, out, "below 0.2146")
     _fails_cleanly(
-        [*base, "--nozzle", "0.25", "--on-overlap", "raise"], capsys, out, "below 0.2146"
+        [*base, "--nozzle", "0.25", "--max-gap-change", "-0.1"], capsys, out, "--max-gap-change"
+    )
+    _fails_cleanly([*base, "--nozzle", "0.25", "--max-gap", "0.1"], capsys, out, "below the strand")
+    _fails_cleanly(
+        [*base, "--nozzle", "0.25", "--compare-cells", "-3"], capsys, out, "--compare-cells"
+    )
+    _fails_cleanly(
+        [*base, "--nozzle", "0.25", "--compare-cells", "100000000"], capsys, out, "compared pixels"
     )
 
 

@@ -1128,9 +1128,9 @@ def _fit_unit(unit, starts, spans, *, k, max_gap, diameter, max_gap_change, part
 
 def _unit_error(unit, design_a, design_b, k) -> float:
     """Sum over the unit's compared pixels of ``|p_design - p_image| / p_image``."""
-    pd = _porosity_map(design_a, design_b, unit.ta, unit.tb, k)
-    err = np.abs(np.broadcast_to(pd, unit.image.shape) - unit.image) / unit.image
-    return float(err[unit.compared].sum())
+    pd = np.broadcast_to(_porosity_map(design_a, design_b, unit.ta, unit.tb, k), unit.image.shape)
+    img = unit.image[unit.compared]
+    return float(np.sum(np.abs(pd[unit.compared] - img) / img))
 
 
 def _smooth_enough(design, max_gap, max_gap_change) -> bool:

@@ -320,7 +320,8 @@ def fit_separable_density(
     density_range: tuple[float, float],
     start: tuple[np.ndarray, np.ndarray] | None = None,
     fixed_b: bool = False,
-    iterations: int = 40,
+    iterations: int = 30,
+    inner: int = 3,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Strand densities of two layers whose eq.-(4) solid fraction best matches a target.
 
@@ -331,11 +332,12 @@ def fit_separable_density(
     relative porosity errors ``|p_design - p_image| / p_image`` (the solid fractions differ by
     the same amount as the porosities).
 
-    It alternates exact one-block updates of an iteratively reweighted least squares (IRLS)
-    form of the objective: with ``v`` fixed, each ``u_i`` is the weighted mean of
-    ``solid / factor - v`` over its bin with weights ``weight / max(|r|, eps)``, clipped to the
-    bounds (the exact minimiser of a one-dimensional convex quadratic on an interval), and
-    likewise for ``v``. The best iterate by the true objective is returned.
+    It is iteratively reweighted least squares (IRLS): each outer step replaces ``|r|`` by
+    ``r^2 / max(|r|, eps)`` and minimises that quadratic by ``inner`` sweeps of exact block
+    updates (with ``v`` fixed each ``u_i`` is a weighted mean over its bin, clipped to the
+    bounds: the exact minimiser of a one-dimensional convex quadratic on an interval; then
+    likewise ``v``), with ``eps`` halved each step. The problem is convex; the best iterate by
+    the true objective is returned.
 
     Parameters
     ----------
@@ -355,7 +357,8 @@ def fit_separable_density(
         Initial densities (default the constant that best fits the mean solid fraction).
     fixed_b : bool
         Keep ``v`` at ``start[1]`` (fit one layer against a fixed partner).
-    iterations : int
+    iterations, inner : int
+        Outer (reweighting) steps and block sweeps per step.
 
     Returns
     -------
@@ -391,30 +394,29 @@ def fit_separable_density(
         if u.shape != (na,) or v.shape != (nb,):
             raise ValueError(f"start densities must have shapes ({na},), ({nb},)")
     target = s / k
-    eps = 1e-4 / k  # IRLS floor, in density units (1e-4 of solid fraction)
-    model = u[ia] + v[ib]
-    best = (_weighted_l1(k * model - s, w), u.copy(), v.copy())
-    previous = best[0]
+
+    def objective(u, v):
+        return _weighted_l1(k * (u[ia] + v[ib]) - s, w)
+
+    best = (objective(u, v), u.copy(), v.copy())
+    eps = 1e-2 / k  # IRLS smoothing, in density units; halved each outer step down to 1e-6 / k
     for _ in range(int(iterations)):
-        c = w / np.maximum(np.abs(model - target), eps)
-        den = np.bincount(ia, c, na)
-        num = np.bincount(ia, c * (target - v[ib]), na)
-        has = den > 0
-        u[has] = np.clip(num[has] / den[has], lo, hi)
-        if not fixed_b:
-            model = u[ia] + v[ib]
-            c = w / np.maximum(np.abs(model - target), eps)
-            den = np.bincount(ib, c, nb)
-            num = np.bincount(ib, c * (target - u[ia]), nb)
-            has = den > 0
-            v[has] = np.clip(num[has] / den[has], lo, hi)
-        model = u[ia] + v[ib]
-        obj = _weighted_l1(k * model - s, w)
+        c = w / np.maximum(np.abs(u[ia] + v[ib] - target), eps)
+        den_a = np.bincount(ia, c, na)
+        den_b = np.bincount(ib, c, nb)
+        has_a, has_b = den_a > 0, den_b > 0
+        for _ in range(inner):
+            num = np.bincount(ia, c * (target - v[ib]), na)
+            u[has_a] = np.clip(num[has_a] / den_a[has_a], lo, hi)
+            if not fixed_b:
+                num = np.bincount(ib, c * (target - u[ia]), nb)
+                v[has_b] = np.clip(num[has_b] / den_b[has_b], lo, hi)
+        obj = objective(u, v)
         if obj < best[0]:
             best = (obj, u.copy(), v.copy())
-        if abs(previous - obj) <= 1e-7 * max(obj, 1e-300):
-            break  # converged (or IRLS stalled): the best iterate stands
-        previous = obj
+        if eps <= 1e-6 / k and obj > best[0] * (1 - 1e-9):
+            break  # smoothing at its floor and no progress
+        eps = max(0.5 * eps, 1e-6 / k)
     return best[1], best[2], best[0]
 
 

@@ -208,6 +208,11 @@ class _Rings:
             for ring in (poly.exterior, *poly.interiors):
                 self.lines.append(LineString(ring.coords))
         self.length = [ln.length for ln in self.lines]
+        self.xy = [np.asarray(ln.coords, dtype=np.float64) for ln in self.lines]
+        self.cum = [
+            np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            for xy in self.xy
+        ]
 
     def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ring index and distance along it of each point (points on the boundary)."""
@@ -219,24 +224,30 @@ class _Rings:
         pos = np.array([self.lines[r].project(p) for r, p in zip(ring, pts, strict=True)])
         return ring, pos
 
+    def _at(self, r: int, s: float) -> np.ndarray:
+        """The point at distance ``s`` along ring ``r``."""
+        cum, xy = self.cum[r], self.xy[r]
+        j = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+        seg = cum[j + 1] - cum[j]
+        f = 0.0 if seg <= 0 else (s - cum[j]) / seg
+        return xy[j] + f * (xy[j + 1] - xy[j])
+
+    def _span(self, r: int, a: float, b: float) -> np.ndarray:
+        """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
+        cum, xy = self.cum[r], self.xy[r]
+        inner = xy[(cum > a) & (cum < b)]
+        return np.vstack([self._at(r, a), inner, self._at(r, b)])
+
     def arc(self, r: int, s0: float, s1: float, forward: bool) -> np.ndarray:
         """Points of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
-        from shapely.ops import substring
-
-        line, total = self.lines[r], self.length[r]
-
-        def part(a, b):
-            g = substring(line, a, b)
-            c = np.asarray(g.coords) if g.geom_type == "LineString" else np.asarray([g.coords[0]])
-            return c
-
+        total = self.length[r]
         if forward:
             if s1 >= s0:
-                return part(s0, s1)
-            return np.concatenate([part(s0, total), part(0.0, s1)[1:]])
+                return self._span(r, s0, s1)
+            return np.concatenate([self._span(r, s0, total), self._span(r, 0.0, s1)[1:]])
         if s1 <= s0:
-            return part(s0, s1)
-        return np.concatenate([part(s0, 0.0), part(total, s1)[1:]])
+            return self._span(r, s1, s0)[::-1]
+        return np.concatenate([self._span(r, 0.0, s0)[::-1], self._span(r, s1, total)[::-1][1:]])
 
 
 def join_strands(

@@ -9,7 +9,13 @@ Measured in one process, each against a baseline:
 * the whole plan (outlines, profiles, Bezier fits, Algorithm 2, clipping, joining) and
   ``verify_gcode`` (lines/s).
 
-Run: ``python bench/bench_toolpath.py`` (prints a Markdown table for bench/RESULTS.md).
+* the issue-19 stack case: ``scaffold toolpath`` on a 100-slice 512^2 stack (the shrew scan
+  mirror-tiled), ``--nozzle 0.25 --scale 20 --layers N``, wall time in a fresh process, this
+  tree against a baseline tree (``--baseline PATH``, e.g. a checkout of the previous commit).
+
+Run: ``python bench/bench_toolpath.py`` (prints a Markdown table for bench/RESULTS.md);
+``python bench/bench_toolpath.py --stack 100 [--baseline /path/to/old/tree --baseline-layers 20]``
+for the stack case only.
 """
 
 from __future__ import annotations
@@ -194,5 +200,72 @@ def main() -> None:
     )
 
 
+def tiled_shrew_stack(path: Path) -> Path:
+    """The shrew scan mirror-tiled to 100 x 512 x 512 voxels (4.1 um), saved as ``.npy``."""
+    from scaffold.io.images import load_volume
+
+    v = load_volume(ROOT / "scaffold" / "data" / "shrew" / "shrew_trabecular_4.1um.tif").data[:100]
+    for axis in (1, 2):
+        flip = np.flip(v, axis=axis)
+        reps = [v, flip] * (512 // (2 * v.shape[axis]) + 1)
+        v = np.concatenate(reps, axis=axis)
+        v = v[:, :512] if axis == 1 else v[:, :, :512]
+    np.save(path, np.ascontiguousarray(v))
+    return path
+
+
+def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, dict]:
+    """Wall time of ``scaffold toolpath`` on the stack in a fresh process with ``tree`` first."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    report = out / f"report-{layers}.json"
+    code = (
+        "import sys, warnings; warnings.simplefilter('ignore'); "
+        "from scaffold.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    argv = [sys.executable, "-c", code, "toolpath", str(stack), "--voxel-size", "0.0041",
+            "--nozzle", "0.25", "--scale", "20", "--layers", str(layers),
+            "-o", str(out / f"o-{layers}.gcode"), "--report", str(report), "-q"]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    t = time.perf_counter()
+    subprocess.run(argv, check=True, env=env, cwd=tree)
+    wall = time.perf_counter() - t
+    return wall, json.loads(report.read_text())
+
+
+def main_stack(layers: int, baseline: Path | None, baseline_layers: int) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        stack = tiled_shrew_stack(tmp / "shrew512.npy")
+        print("| tree | layers | wall [s] (fresh process, imports included) | error fit / paper / "
+              "uniform [%] |")  # fmt: skip
+        print("|---|---|---|---|")
+        runs = [("this tree", ROOT, layers)]
+        if baseline is not None:
+            runs.append(("baseline", baseline, baseline_layers))
+        for label, tree, n in runs:
+            wall, r = stack_case(n, tree, stack, tmp)
+            errs = " / ".join(
+                f"{r[k]:.1f}" if k in r else "-"
+                for k in ("porosity_error_fit", "porosity_error_paper", "porosity_error_uniform")
+            )
+            print(f"| {label} | {n} | {wall:.1f} | {errs} |")
+
+
 if __name__ == "__main__":
-    main()
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--stack", type=int, metavar="LAYERS", help="only the 512^2 stack case")
+    ap.add_argument("--baseline", type=Path, help="tree of the baseline (stack case)")
+    ap.add_argument("--baseline-layers", type=int, default=20)
+    a = ap.parse_args()
+    if a.stack:
+        main_stack(a.stack, a.baseline, a.baseline_layers)
+    else:
+        main()

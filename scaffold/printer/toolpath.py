@@ -219,10 +219,16 @@ class _Rings:
         import shapely
 
         pts = shapely.points(points)
-        dist = np.stack([shapely.distance(ln, pts) for ln in self.lines])
-        ring = np.argmin(dist, axis=0)
-        pos = np.array([self.lines[r].project(p) for r, p in zip(ring, pts, strict=True)])
-        return ring, pos
+        lines = np.asarray(self.lines, dtype=object)
+        if len(lines) == 1:
+            ring = np.zeros(len(pts), dtype=np.intp)
+        else:
+            tree = shapely.STRtree(lines)
+            found, near = tree.query_nearest(pts, all_matches=False)
+            ring = np.empty(len(pts), dtype=np.intp)
+            ring[found] = near
+        pos = shapely.line_locate_point(lines[ring], pts)
+        return ring, np.asarray(pos, dtype=np.float64)
 
     def _at(self, r: int, s: float) -> np.ndarray:
         """The point at distance ``s`` along ring ``r``."""
@@ -298,15 +304,13 @@ def join_strands(
     import shapely
 
     tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
+    discs = shapely.buffer(shapely.points(ends), 2 * clearance) if clearance > 0 else None
 
     def clear(arc: np.ndarray, e: int, f: int) -> bool:
         if clearance <= 0 or len(arc) < 2:
             return True
         # near its two ends a link meets its strands; allowed down to 30 degrees (2 D discs)
-        ends_disc = shapely.union(
-            shapely.points(ends[e]).buffer(2 * clearance),
-            shapely.points(ends[f]).buffer(2 * clearance),
-        )
+        ends_disc = shapely.union(discs[e], discs[f])
         rest = shapely.linestrings(arc).difference(ends_disc)
         if rest.is_empty:
             return True
@@ -900,13 +904,16 @@ def _box_line_fit(t: np.ndarray, p: np.ndarray, lo: float, hi: float):
     one when feasible, else the best of the one-dimensional minima on its three edges (each
     clipped to the edge). Returns ``a, b, active`` (the constraints the answer rests on).
     """
-    basis = np.column_stack([1.0 - t, t])
-    gram = basis.T @ basis
-    rhs = basis.T @ p
+    t = np.asarray(t, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    s1, st, stt = float(t.size), float(t.sum()), float(t @ t)
+    gram = np.array([[s1 - 2 * st + stt, st - stt], [st - stt, stt]])  # of the basis (1-t, t)
+    rhs = np.array([float(p.sum() - t @ p), float(t @ p)])
+    pp = float(p @ p)
 
     def sse(a, b):
-        r = a * basis[:, 0] + b * basis[:, 1] - p
-        return float(r @ r)
+        x = np.array([a, b])
+        return float(x @ gram @ x - 2 * x @ rhs + pp)
 
     cands = []
     if abs(np.linalg.det(gram)) > 1e-12 * max(1.0, float(np.trace(gram)) ** 2):
@@ -968,7 +975,7 @@ def fit_grey_mapping(fits, regions, image_porosity, *, levels: int, theta: float
     if g.size < 2:
         raise ValueError("no pixel of the part has an image porosity to fit the mapping to")
     t = np.clip(g, 0.0, levels - 1) / (levels - 1)
-    if np.ptp(t) > 1e-9 and np.polyfit(t, p, 1)[0] > 0:
+    if np.ptp(t) > 1e-9 and np.dot(t - t.mean(), p - p.mean()) > 0:  # the free slope's sign
         warnings.warn(
             "brighter grey goes with more pore space in this image (bone should be bright; "
             "use --invert for dark bone): the fitted mapping is uniform at the mean porosity",

@@ -241,7 +241,7 @@ class _Rings:
     def _span(self, r: int, a: float, b: float) -> np.ndarray:
         """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
         cum, xy = self.cum[r], self.xy[r]
-        inner = xy[(cum > a) & (cum < b)]
+        inner = xy[np.searchsorted(cum, a, side="right") : np.searchsorted(cum, b, side="left")]
         return np.vstack([self._at(r, a), inner, self._at(r, b)])
 
     def arc(self, r: int, s0: float, s1: float, forward: bool) -> np.ndarray:

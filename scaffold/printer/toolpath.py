@@ -1408,7 +1408,9 @@ def design_from_slices(
     n_compared = sum(int(u.compared.sum()) for u in scored)
     if n_compared == 0:
         raise ValueError("no pixel has both a design and an image porosity to compare")
-    mean_img = sum(float(u.image[u.compared].sum()) for u in scored) / n_compared
+    # the uniform design: the mean porosity of the part's image, every pixel counted
+    finite = [u.image[np.isfinite(u.image)] for u in scored]
+    mean_img = float(np.concatenate(finite).mean())
     p_gap_hi = float(cell_porosity(gap_hi, gap_hi, diameter=d, theta=theta))
     uniform = float(np.clip(mean_img, lo_p, min(p_gap_hi, 0.999)))
     l_uniform = spacing_from_porosity(uniform, diameter=d, theta=theta)

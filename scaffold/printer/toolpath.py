@@ -233,7 +233,7 @@ class _Rings:
     def _at(self, r: int, s: float) -> np.ndarray:
         """The point at distance ``s`` along ring ``r``."""
         cum, xy = self.cum[r], self.xy[r]
-        j = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+        j = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(cum) - 2)
         seg = cum[j + 1] - cum[j]
         f = 0.0 if seg <= 0 else (s - cum[j]) / seg
         return xy[j] + f * (xy[j + 1] - xy[j])
@@ -310,8 +310,7 @@ def join_strands(
         if clearance <= 0 or len(arc) < 2:
             return True
         # near its two ends a link meets its strands; allowed down to 30 degrees (2 D discs)
-        ends_disc = shapely.union(discs[e], discs[f])
-        rest = shapely.linestrings(arc).difference(ends_disc)
+        rest = shapely.difference(shapely.difference(shapely.linestrings(arc), discs[e]), discs[f])
         if rest.is_empty:
             return True
         hits = tree.query(rest, predicate="dwithin", distance=clearance * (1 - 1e-3))
@@ -1076,7 +1075,7 @@ def _fit_unit(unit, starts, spans, *, k, max_gap, diameter, max_gap_change, part
 
     shape = unit.compared.shape
     n_cmp = int(unit.compared.sum())
-    stride = max(1, math.ceil(math.sqrt(n_cmp / 60_000)))
+    stride = max(1, math.ceil(math.sqrt(n_cmp / 30_000)))
     sub = np.zeros(shape, dtype=bool)
     sub[::stride, ::stride] = True
     sel = unit.compared & sub

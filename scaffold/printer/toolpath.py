@@ -296,6 +296,9 @@ def join_strands(
     for r in np.unique(ring_of):
         idx = np.flatnonzero(ring_of == r)
         by_ring[int(r)] = idx[np.argsort(pos_of[idx])]
+    rank = np.empty(len(ends), dtype=np.intp)  # place of each end along its ring
+    for order in by_ring.values():
+        rank[order] = np.arange(len(order))
     strand_k = np.array([s[0] for s in strands])
     by_k: dict[int, list[int]] = {}
     for i, k in enumerate(strand_k):
@@ -319,7 +322,7 @@ def join_strands(
     def neighbours_on_ring(e: int) -> tuple[int, int]:
         """End points just before and after end ``e`` along its ring."""
         order = by_ring[int(ring_of[e])]
-        j = int(np.flatnonzero(order == e)[0])
+        j = int(rank[e])
         return int(order[(j - 1) % len(order)]), int(order[(j + 1) % len(order)])
 
     def link(e: int):

@@ -218,17 +218,24 @@ class _Rings:
         """Ring index and distance along it of each point (points on the boundary)."""
         import shapely
 
-        pts = shapely.points(points)
-        lines = np.asarray(self.lines, dtype=object)
-        if len(lines) == 1:
-            ring = np.zeros(len(pts), dtype=np.intp)
-        else:
-            tree = shapely.STRtree(lines)
-            found, near = tree.query_nearest(pts, all_matches=False)
-            ring = np.empty(len(pts), dtype=np.intp)
-            ring[found] = near
-        pos = shapely.line_locate_point(lines[ring], pts)
-        return ring, np.asarray(pos, dtype=np.float64)
+        # the nearest boundary edge of each point (an STRtree of the rings' edges), then the
+        # distance along its ring: the edge's start plus the projection onto the edge
+        starts = np.concatenate([xy[:-1] for xy in self.xy])
+        stops = np.concatenate([xy[1:] for xy in self.xy])
+        ring_of_edge = np.concatenate(
+            [np.full(len(xy) - 1, r, dtype=np.intp) for r, xy in enumerate(self.xy)]
+        )
+        cum_of_edge = np.concatenate([cum[:-1] for cum in self.cum])
+        tree = shapely.STRtree(shapely.linestrings(np.stack([starts, stops], axis=1)))
+        found, edge = tree.query_nearest(shapely.points(points), all_matches=False)
+        nearest = np.empty(len(points), dtype=np.intp)
+        nearest[found] = edge
+        a, b = starts[nearest], stops[nearest]
+        ab = b - a
+        length = np.linalg.norm(ab, axis=1)
+        along = np.einsum("ij,ij->i", points - a, ab) / np.where(length > 0, length, 1.0)
+        pos = cum_of_edge[nearest] + np.clip(along, 0.0, length)
+        return ring_of_edge[nearest], pos
 
     def _at(self, r: int, s: float) -> np.ndarray:
         """The point at distance ``s`` along ring ``r``."""

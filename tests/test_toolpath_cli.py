@@ -54,10 +54,8 @@ def test_toolpath_on_real_ct_then_verify(tmp_path, ct_small, capsys):
     assert text.startswith("; generator: warp-scaffold")
     assert "; porosity_error_proposed_pct:" in text
     pngs = sorted(p.name for p in prev.iterdir())
-    assert pngs == [f"layer_{i:03d}.png" for i in range(4)] + [
-        "porosity_agreement.png",
-        "porosity_maps.png",
-    ]
+    layers = [f"layer_{i:03d}.png" for i in range(4)]
+    assert pngs == sorted([*layers, "designs_compared.png", "porosity_maps.png"])
     # the printed design is the fitted one, never worse than the other two on the same pixels
     assert r["spacing"] == "fit"
     assert r["porosity_error_proposed"] == r["porosity_error_fit"]

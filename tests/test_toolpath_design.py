@@ -223,9 +223,16 @@ def test_compare_cells_is_seeded_table_1(tmp_path):
     b = _toolpath(tmp_path, src, "--layers", "2", "--compare-cells", "5", "--seed", "7")
     assert a["compare_cells"] == b["compare_cells"]
     cells = a["compare_cells"]
-    assert cells["cells"] == 5 and len(cells["points_mm"]) == 5
+    assert cells["cells"] == 5 and len(cells["locations"]) == 5
     for m in ("fit", "paper", "uniform"):
         assert cells[f"error_{m}"] >= 0
+    # a constant map: the uniform design is eq. 3 of it, so every cell is exact
+    c = _toolpath(tmp_path, _map(tmp_path, "flat", np.full((40, 40), 0.6)), "--layers", "2",
+                  "--compare-cells", "4")  # fmt: skip
+    assert c["uniform_porosity"] == pytest.approx(0.6, abs=1e-6)
+    assert c["compare_cells"]["error_uniform"] == pytest.approx(0.0, abs=1e-4)
+    assert c["porosity_error_uniform"] == pytest.approx(0.0, abs=1e-4)
+    assert c["porosity_error_fit"] <= c["porosity_error_uniform"]
 
 
 def test_stack_layers_follow_their_own_slices(tmp_path):

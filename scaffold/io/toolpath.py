@@ -135,7 +135,7 @@ def write_previews(
         ``(xmin, xmax, ymin, ymax)`` of the maps.
     comparison : dict of str -> (ny, nx) float, optional
         Other designs' porosity maps, titled by their keys (e.g. ``'paper (31.2 %)'``), drawn
-        beside the image and, with their region-by-region error, in ``porosity_agreement.png``.
+        beside the image and, with their region-by-region error, in ``designs_compared.png``.
 
     Returns
     -------
@@ -235,7 +235,7 @@ def _agreement_figure(out_dir: Path, plt, comparison: dict, image_map, extent) -
             ax.set_ylabel("y [mm]")
     fig.colorbar(top, ax=axes[0].tolist(), shrink=0.8, label="porosity")
     fig.colorbar(bottom, ax=axes[1].tolist(), shrink=0.8, label="relative error [%]")
-    p = out_dir / "porosity_agreement.png"
+    p = out_dir / "designs_compared.png"
     _save(fig, p)
     plt.close(fig)
     return p

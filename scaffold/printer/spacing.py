@@ -19,6 +19,11 @@ Algorithm 2 (:func:`variational_spacing`) walks across a layer: the predicted gr
 at the current position (from the fitted Bezier curves of the image profiles) is turned into a
 porosity by a :class:`GreyToPorosity` mapping, eq. (3) gives the next spacing, the position
 moves on by it, and so on until the far edge.
+
+Eq. (4) is additive in the two layers' strand densities, ``1 - p = k (1/La + 1/Lb)``
+(:func:`solid_factor`), so the gaps that best follow a porosity map solve a bounded weighted-L1
+problem in one density per position along each walk (:func:`fit_separable_density`);
+:func:`strands_from_density` turns a density back into strand positions.
 """
 
 from __future__ import annotations

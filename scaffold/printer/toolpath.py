@@ -5,7 +5,10 @@ directions* at an angle ``theta`` to each other: on a walk direction ``phi`` the
 ``v`` are measured along ``n = (cos phi, sin phi)`` and the strands run along
 ``d = (-sin phi, cos phi)``. With the defaults (``phi = 0`` then ``90``) even layers walk along X
 (strands parallel to Y, spacings ``Lx`` from the X profile) and odd layers along Y, as in the
-paper. Spacings come from Algorithm 2 (:func:`scaffold.printer.spacing.variational_spacing`).
+paper. Strand positions are given (:func:`plan_toolpath` ``offsets=``) or come from Algorithm 2
+(:func:`paper_offsets`, :func:`scaffold.printer.spacing.variational_spacing`).
+:func:`design_from_slices` makes three designs from image slices (fitted gaps, Algorithm 2,
+uniform), scores them against the image's porosity map on the same pixels and plans one.
 
 The strands are clipped to the outline shrunk by half a strand (so deposited material stays
 inside the contour), holes included, and joined into continuous paths: the end of a strand is
@@ -906,6 +909,13 @@ def _profile(values: np.ndarray, region: np.ndarray, axis: int, scope: str) -> n
     return np.interp(idx, idx[ok], prof[ok])
 
 
+def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """``(n, sum t, sum t^2, sum p, sum t p, sum p^2)``: all a least-squares line needs."""
+    t = np.asarray(t, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    return np.array([t.size, t.sum(), t @ t, p.sum(), t @ p, p @ p], dtype=np.float64)
+
+
 def _box_line_fit(t: np.ndarray, p: np.ndarray, lo: float, hi: float):
     """Least squares ``p ~ a (1 - t) + b t`` with ``lo <= b <= a <= hi``, exactly.
 
@@ -913,12 +923,14 @@ def _box_line_fit(t: np.ndarray, p: np.ndarray, lo: float, hi: float):
     one when feasible, else the best of the one-dimensional minima on its three edges (each
     clipped to the edge). Returns ``a, b, active`` (the constraints the answer rests on).
     """
-    t = np.asarray(t, dtype=np.float64)
-    p = np.asarray(p, dtype=np.float64)
-    s1, st, stt = float(t.size), float(t.sum()), float(t @ t)
+    return _box_line_fit_sums(_line_sums(t, p), lo, hi)
+
+
+def _box_line_fit_sums(sums: np.ndarray, lo: float, hi: float):
+    """:func:`_box_line_fit` from the sums of :func:`_line_sums` (added over many samples)."""
+    s1, st, stt, sp, stp, pp = (float(v) for v in sums)
     gram = np.array([[s1 - 2 * st + stt, st - stt], [st - stt, stt]])  # of the basis (1-t, t)
-    rhs = np.array([float(p.sum() - t @ p), float(t @ p)])
-    pp = float(p @ p)
+    rhs = np.array([sp - stp, stp])
 
     def sse(a, b):
         x = np.array([a, b])
@@ -936,7 +948,7 @@ def _box_line_fit(t: np.ndarray, p: np.ndarray, lo: float, hi: float):
     if gram[0, 0] > 0:
         a = float(np.clip((rhs[0] - gram[0, 1] * lo) / gram[0, 0], lo, hi))
         cands.append((sse(a, lo), a, lo))
-    c = float(np.clip(p.mean(), lo, hi))
+    c = float(np.clip(sp / s1, lo, hi))
     cands.append((sse(c, c), c, c))
     _, a, b = min(cands)
     active = []
@@ -970,27 +982,25 @@ def fit_grey_mapping(fits, regions, image_porosity, *, levels: int, theta: float
 
     if kind != "fit":
         raise ValueError(f"unknown porosity mapping {kind!r}; give a callable or 'fit'")
-    g_all, p_all = [], []
+    sums = np.zeros(6)
     for (fx, fy), region, pmap in zip(fits, regions, image_porosity, strict=True):
         ny, nx = region.shape
         gx = fx.evaluate(np.arange(nx, dtype=np.float64))
         gy = fy.evaluate(np.arange(ny, dtype=np.float64))
-        g = 0.5 * (gx[None, :] + gy[:, None])
         ok = region & np.isfinite(pmap)
-        g_all.append(g[ok])
-        p_all.append(pmap[ok])
-    g = np.concatenate(g_all)
-    p = np.concatenate(p_all)
-    if g.size < 2:
+        rows, cols = np.nonzero(ok)
+        g = 0.5 * (gx[cols] + gy[rows])
+        sums += _line_sums(np.clip(g, 0.0, levels - 1) / (levels - 1), pmap[ok])
+    n, st, stt, sp, stp, _ = sums
+    if n < 2:
         raise ValueError("no pixel of the part has an image porosity to fit the mapping to")
-    t = np.clip(g, 0.0, levels - 1) / (levels - 1)
-    if np.ptp(t) > 1e-9 and np.dot(t - t.mean(), p - p.mean()) > 0:  # the free slope's sign
+    if stt - st * st / n > 1e-18 * n and stp - st * sp / n > 0:  # the free slope's sign
         warnings.warn(
             "brighter grey goes with more pore space in this image (bone should be bright; "
             "use --invert for dark bone): the fitted mapping is uniform at the mean porosity",
             stacklevel=3,
         )
-    hi, lo, active = _box_line_fit(t, p, min_porosity(theta=theta), PORE_CAP)
+    hi, lo, active = _box_line_fit_sums(sums, min_porosity(theta=theta), PORE_CAP)
     return GreyToPorosity(levels=levels, porosity_min=lo, porosity_max=hi), active
 
 
@@ -1186,7 +1196,7 @@ def _compare_cells(units, designs, k, count, seed) -> dict:
     rng = np.random.default_rng(seed)
     picks = np.sort(rng.choice(total, size=count, replace=False))
     starts = np.concatenate([[0], np.cumsum(sizes)])
-    out = {"cells": count, "seed": seed, "points_mm": []}
+    out = {"cells": count, "seed": seed, "locations": []}
     per_design = {name: [] for name in designs}
     for ui, unit in enumerate(scored):
         mine = picks[(picks >= starts[ui]) & (picks < starts[ui + 1])] - starts[ui]
@@ -1205,7 +1215,7 @@ def _compare_cells(units, designs, k, count, seed) -> dict:
                 p_des = 1.0 - k * (1.0 / ga[ja[r, c]] + 1.0 / gb[jb[r, c]])
                 per_design[name].append(abs(p_des - p_img) / p_img * 100.0)
         for r, c in zip(rows, cols, strict=True):
-            out["points_mm"].append({"bilayer": [unit.a, unit.b], "pixel_yx": [int(r), int(c)]})
+            out["locations"].append({"bilayer": [unit.a, unit.b], "pixel_yx": [int(r), int(c)]})
     for name, errs in per_design.items():
         out[f"error_{name}"] = float(np.mean(errs))
     return out

@@ -160,3 +160,32 @@ def test_outline_options_fill_small_holes_close_gaps_and_drop_islands():
     assert len(clean.geoms[0].interiors) == 1
     hole = shapely.Polygon(clean.geoms[0].interiors[0])
     assert hole.area == pytest.approx(4.0, rel=0.1)
+
+
+@pytest.mark.parametrize("walk", [0.0, 90.0, 30.0, 135.0])
+def test_clip_strands_agrees_with_shapely_intersection(walk):
+    # a wavy plate with a round and a square hole: pieces from the boundary crossings are the
+    # LineStrings of shapely's line-polygon intersection
+    t = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    outer = np.column_stack([10 * np.cos(t) * (1 + 0.15 * np.sin(5 * t)), 7 * np.sin(t)])
+    region = (
+        shapely.Polygon(outer).difference(Point(-3, 0).buffer(2.0)).difference(box(2, -2, 5, 3))
+    )
+    offsets = np.linspace(-12, 12, 57)
+    ours = clip_strands(region, walk_deg=walk, offsets=offsets, min_length=0.2)
+    a = math.radians(walk)
+    n, d = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    ref = []
+    for k, c in enumerate(offsets):
+        line = shapely.LineString([c * n - 30 * d, c * n + 30 * d])
+        g = line.intersection(region)
+        for piece in getattr(g, "geoms", [g]):
+            if piece.geom_type == "LineString" and piece.length >= 0.2:
+                q0, q1 = np.asarray(piece.coords)[[0, -1]]
+                if q0 @ d > q1 @ d:
+                    q0, q1 = q1, q0
+                ref.append((k, q0, q1))
+    ref.sort(key=lambda s: (s[0], s[1] @ d))
+    assert [s[0] for s in ours] == [s[0] for s in ref]
+    np.testing.assert_allclose([s[1] for s in ours], [s[1] for s in ref], atol=1e-9)
+    np.testing.assert_allclose([s[2] for s in ours], [s[2] for s in ref], atol=1e-9)

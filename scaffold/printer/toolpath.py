@@ -169,31 +169,44 @@ def clip_strands(region, *, walk_deg: float, offsets: np.ndarray, min_length: fl
         Strand index and the piece's end points ``(2,)`` float64, ``p0`` before ``p1`` along
         ``d``, sorted by ``k`` then position along ``d``.
     """
-    import shapely
-
     n, d = _frame(walk_deg)
     offsets = np.asarray(offsets, dtype=np.float64)
     if region.is_empty or offsets.size == 0:
         return []
-    xmin, ymin, xmax, ymax = region.bounds
-    corners = np.array([[xmin, ymin], [xmin, ymax], [xmax, ymin], [xmax, ymax]])
-    u = corners @ d
-    u0, u1 = u.min() - 1.0, u.max() + 1.0
-    starts = offsets[:, None] * n + u0 * d
-    ends = offsets[:, None] * n + u1 * d
-    lines = shapely.linestrings(np.stack([starts, ends], axis=1))
-    pieces = shapely.intersection(lines, region)
-    out = []
-    for k, geom in enumerate(pieces):
-        for g in getattr(geom, "geoms", [geom]):
-            if g.geom_type != "LineString" or g.is_empty:
-                continue
-            c = np.asarray(g.coords)
-            p0, p1 = c[0], c[-1]
-            if p0 @ d > p1 @ d:
-                p0, p1 = p1, p0
-            if np.linalg.norm(p1 - p0) >= min_length:
-                out.append((k, p0, p1))
+    # every boundary edge crossing each strand's line v = c, in the (v, u) frame; an edge counts
+    # for c in [min v, max v) so a vertex on the line is counted once; sorted along each line,
+    # the crossings pair up into the pieces inside (even-odd rule: rings never cross)
+    rings = [
+        np.asarray(ring.coords, dtype=np.float64)
+        for poly in getattr(region, "geoms", [region])
+        if not poly.is_empty
+        for ring in (poly.exterior, *poly.interiors)
+    ]
+    a = np.concatenate([r[:-1] for r in rings])
+    b = np.concatenate([r[1:] for r in rings])
+    va, vb, ua, ub = a @ n, b @ n, a @ d, b @ d
+    order = np.argsort(offsets, kind="stable")
+    c = offsets[order]
+    lo = np.searchsorted(c, np.minimum(va, vb), side="left")
+    hi = np.searchsorted(c, np.maximum(va, vb), side="left")
+    count = hi - lo
+    edge = np.repeat(np.arange(len(a)), count)
+    line = np.repeat(lo - np.cumsum(np.r_[0, count[:-1]]), count) + np.arange(count.sum())
+    cv = c[line]
+    f = (cv - va[edge]) / (vb[edge] - va[edge])
+    u = ua[edge] + f * (ub[edge] - ua[edge])
+    srt = np.lexsort((u, line))
+    line, u = line[srt], u[srt]
+    if line.size % 2 or np.any(line[0::2] != line[1::2]):
+        raise ValueError("the region's rings cross: cannot clip strands to it (invalid outline)")
+    j, u0, u1 = line[0::2], u[0::2], u[1::2]
+    keep = (u1 - u0 >= min_length) & (u1 > u0)
+    j, u0, u1 = j[keep], u0[keep], u1[keep]
+    base = c[j][:, None] * n
+    p0 = base + u0[:, None] * d
+    p1 = base + u1[:, None] * d
+    k = order[j]
+    out = [(int(k[i]), p0[i], p1[i]) for i in range(len(k))]
     out.sort(key=lambda s: (s[0], s[1] @ d))
     return out
 

@@ -147,6 +147,7 @@ def test_bernstein_basis_is_the_textbook_formula():
     fit = fit_bezier(prof, initial_points=4, mse_threshold=0.01)
     ends = [s.start for s in fit.segments] + [fit.segments[-1].stop]
     np.testing.assert_allclose(fit.evaluate(np.array(ends, float)), prof[ends], atol=1e-12)
+    np.testing.assert_allclose(fit.samples(), fit.evaluate(np.arange(200.0)), atol=1e-12)
 
 
 def _map(tmp_path, name, p, voxel=0.25):

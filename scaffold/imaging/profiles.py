@@ -98,7 +98,7 @@ def _bernstein(n: int, u: np.ndarray) -> np.ndarray:
     return np.exp(_log_binomial(n)[None, :] + xlogy(i, u) + xlog1py(n - i, -u))
 
 
-@lru_cache(maxsize=4096)
+@lru_cache(maxsize=64)
 def _bernstein_nodes(n: int) -> np.ndarray:
     """The basis at the control points' parameters ``u_i = i / n``: one matrix per degree."""
     out = _bernstein(n, np.arange(n + 1) / n)
@@ -183,6 +183,20 @@ class BezierFit:
             sel = which == k
             out[sel] = self.segments[k].evaluate(flat[sel])
         return out.reshape(t.shape)
+
+    def samples(self) -> np.ndarray:
+        """The fitted curve at the samples ``0 .. length - 1``: :meth:`evaluate` of them.
+
+        At whole samples a segment's parameters are its control points' ``u_i = i / n``, so the
+        curve there is one (cached) basis matrix per degree times the control values.
+        """
+        out = np.empty(self.length)
+        for s in self.segments:
+            if s.degree == 0:
+                out[s.start] = s.control_points[0, 1]
+            else:
+                out[s.start : s.stop + 1] = _bernstein_nodes(s.degree) @ s.control_points[:, 1]
+        return out
 
     def to_dict(self) -> dict:
         """JSON-ready description (segments with their sample ranges and control points)."""

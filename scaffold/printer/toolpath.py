@@ -998,8 +998,7 @@ def fit_grey_mapping(fits, regions, image_porosity, *, levels: int, theta: float
     sums = np.zeros(6)
     for (fx, fy), region, pmap in zip(fits, regions, image_porosity, strict=True):
         ny, nx = region.shape
-        gx = fx.evaluate(np.arange(nx, dtype=np.float64))
-        gy = fy.evaluate(np.arange(ny, dtype=np.float64))
+        gx, gy = fx.samples(), fy.samples()
         ok = region & np.isfinite(pmap)
         rows, cols = np.nonzero(ok)
         g = 0.5 * (gx[cols] + gy[rows])

@@ -222,8 +222,11 @@ def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, 
     import sys
 
     report = out / f"report-{layers}.json"
+    rss = out / "maxrss.txt"
     code = (
-        "import sys, warnings; warnings.simplefilter('ignore'); "
+        "import atexit, resource, sys, warnings; warnings.simplefilter('ignore'); "
+        f"atexit.register(lambda: open({str(rss)!r}, 'w').write("
+        "str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))); "
         "from scaffold.cli import main; sys.exit(main(sys.argv[1:]))"
     )
     argv = [sys.executable, "-c", code, "toolpath", str(stack), "--voxel-size", "0.0041",
@@ -233,7 +236,9 @@ def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, 
     t = time.perf_counter()
     subprocess.run(argv, check=True, env=env, cwd=tree)
     wall = time.perf_counter() - t
-    return wall, json.loads(report.read_text())
+    r = json.loads(report.read_text())
+    r["_maxrss_mb"] = int(rss.read_text()) / 1024.0  # Linux: kilobytes
+    return wall, r
 
 
 def main_stack(layers: int, baseline: Path | None, baseline_layers: int) -> None:
@@ -242,9 +247,9 @@ def main_stack(layers: int, baseline: Path | None, baseline_layers: int) -> None
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stack = tiled_shrew_stack(tmp / "shrew512.npy")
-        print("| tree | layers | wall [s] (fresh process, imports included) | error fit / paper / "
-              "uniform [%] |")  # fmt: skip
-        print("|---|---|---|---|")
+        print("| tree | layers | wall [s] (fresh process, imports included) | peak RSS [MB] | "
+              "error proposed [%] | fit / paper / uniform [%] |")  # fmt: skip
+        print("|---|---|---|---|---|---|")
         runs = [("this tree", ROOT, layers)]
         if baseline is not None:
             runs.append(("baseline", baseline, baseline_layers))
@@ -254,7 +259,10 @@ def main_stack(layers: int, baseline: Path | None, baseline_layers: int) -> None
                 f"{r[k]:.1f}" if k in r else "-"
                 for k in ("porosity_error_fit", "porosity_error_paper", "porosity_error_uniform")
             )
-            print(f"| {label} | {n} | {wall:.1f} | {errs} |")
+            print(
+                f"| {label} | {n} | {wall:.1f} | {r['_maxrss_mb']:.0f} | "
+                f"{r['porosity_error_proposed']:.1f} | {errs} |"
+            )
 
 
 if __name__ == "__main__":

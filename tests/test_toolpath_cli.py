@@ -2,6 +2,7 @@
 porosity-map phantom with a known gradient, and every bad-input path (exit 2, no output file)."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,11 @@ def test_toolpath_on_shrew_stack(tmp_path):
     # the image's porosity inside the outline: the ROI's pore fraction is 1 - 0.2935
     assert 0.5 < r["porosity_image_mean"] < 0.8
     assert r["porosity_error_proposed"] < r["porosity_error_uniform"]
+    assert r["porosity_error_proposed"] <= r["porosity_error_paper"]
+    # the fitted grey mapping stays physical and reachable; the bound it rests on is named
+    pore, bone = (float(v) for v in re.findall(r"-> (-?[\d.]+)", r["mapping"])[:2])
+    assert 0.2146 <= bone <= pore <= 0.95
+    assert r["mapping_bounds_active"] == ["top level (bone) at the lower bound 0.2146"]
     assert main(["verify", str(out), "--plan", str(plan), "-q"]) == 0
 
 

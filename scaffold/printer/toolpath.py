@@ -5,7 +5,10 @@ directions* at an angle ``theta`` to each other: on a walk direction ``phi`` the
 ``v`` are measured along ``n = (cos phi, sin phi)`` and the strands run along
 ``d = (-sin phi, cos phi)``. With the defaults (``phi = 0`` then ``90``) even layers walk along X
 (strands parallel to Y, spacings ``Lx`` from the X profile) and odd layers along Y, as in the
-paper. Spacings come from Algorithm 2 (:func:`scaffold.printer.spacing.variational_spacing`).
+paper. Strand positions are given (:func:`plan_toolpath` ``offsets=``) or come from Algorithm 2
+(:func:`paper_offsets`, :func:`scaffold.printer.spacing.variational_spacing`).
+:func:`design_from_slices` makes three designs from image slices (fitted gaps, Algorithm 2,
+uniform), scores them against the image's porosity map on the same pixels and plans one.
 
 The strands are clipped to the outline shrunk by half a strand (so deposited material stays
 inside the contour), holes included, and joined into continuous paths: the end of a strand is
@@ -18,6 +21,7 @@ the valve is open along a path and closed between paths.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -165,31 +169,44 @@ def clip_strands(region, *, walk_deg: float, offsets: np.ndarray, min_length: fl
         Strand index and the piece's end points ``(2,)`` float64, ``p0`` before ``p1`` along
         ``d``, sorted by ``k`` then position along ``d``.
     """
-    import shapely
-
     n, d = _frame(walk_deg)
     offsets = np.asarray(offsets, dtype=np.float64)
     if region.is_empty or offsets.size == 0:
         return []
-    xmin, ymin, xmax, ymax = region.bounds
-    corners = np.array([[xmin, ymin], [xmin, ymax], [xmax, ymin], [xmax, ymax]])
-    u = corners @ d
-    u0, u1 = u.min() - 1.0, u.max() + 1.0
-    starts = offsets[:, None] * n + u0 * d
-    ends = offsets[:, None] * n + u1 * d
-    lines = shapely.linestrings(np.stack([starts, ends], axis=1))
-    pieces = shapely.intersection(lines, region)
-    out = []
-    for k, geom in enumerate(pieces):
-        for g in getattr(geom, "geoms", [geom]):
-            if g.geom_type != "LineString" or g.is_empty:
-                continue
-            c = np.asarray(g.coords)
-            p0, p1 = c[0], c[-1]
-            if p0 @ d > p1 @ d:
-                p0, p1 = p1, p0
-            if np.linalg.norm(p1 - p0) >= min_length:
-                out.append((k, p0, p1))
+    # every boundary edge crossing each strand's line v = c, in the (v, u) frame; an edge counts
+    # for c in [min v, max v) so a vertex on the line is counted once; sorted along each line,
+    # the crossings pair up into the pieces inside (even-odd rule: rings never cross)
+    rings = [
+        np.asarray(ring.coords, dtype=np.float64)
+        for poly in getattr(region, "geoms", [region])
+        if not poly.is_empty
+        for ring in (poly.exterior, *poly.interiors)
+    ]
+    a = np.concatenate([r[:-1] for r in rings])
+    b = np.concatenate([r[1:] for r in rings])
+    va, vb, ua, ub = a @ n, b @ n, a @ d, b @ d
+    order = np.argsort(offsets, kind="stable")
+    c = offsets[order]
+    lo = np.searchsorted(c, np.minimum(va, vb), side="left")
+    hi = np.searchsorted(c, np.maximum(va, vb), side="left")
+    count = hi - lo
+    edge = np.repeat(np.arange(len(a)), count)
+    line = np.repeat(lo - np.cumsum(np.r_[0, count[:-1]]), count) + np.arange(count.sum())
+    cv = c[line]
+    f = (cv - va[edge]) / (vb[edge] - va[edge])
+    u = ua[edge] + f * (ub[edge] - ua[edge])
+    srt = np.lexsort((u, line))
+    line, u = line[srt], u[srt]
+    if line.size % 2 or np.any(line[0::2] != line[1::2]):
+        raise ValueError("the region's rings cross: cannot clip strands to it (invalid outline)")
+    j, u0, u1 = line[0::2], u[0::2], u[1::2]
+    keep = (u1 - u0 >= min_length) & (u1 > u0)
+    j, u0, u1 = j[keep], u0[keep], u1[keep]
+    base = c[j][:, None] * n
+    p0 = base + u0[:, None] * d
+    p1 = base + u1[:, None] * d
+    k = order[j]
+    out = [(int(k[i]), p0[i], p1[i]) for i in range(len(k))]
     out.sort(key=lambda s: (s[0], s[1] @ d))
     return out
 
@@ -207,35 +224,59 @@ class _Rings:
             for ring in (poly.exterior, *poly.interiors):
                 self.lines.append(LineString(ring.coords))
         self.length = [ln.length for ln in self.lines]
+        self.xy = [np.asarray(ln.coords, dtype=np.float64) for ln in self.lines]
+        self.cum = [
+            np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            for xy in self.xy
+        ]
 
     def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ring index and distance along it of each point (points on the boundary)."""
         import shapely
 
-        pts = shapely.points(points)
-        dist = np.stack([shapely.distance(ln, pts) for ln in self.lines])
-        ring = np.argmin(dist, axis=0)
-        pos = np.array([self.lines[r].project(p) for r, p in zip(ring, pts, strict=True)])
-        return ring, pos
+        # the nearest boundary edge of each point (an STRtree of the rings' edges), then the
+        # distance along its ring: the edge's start plus the projection onto the edge
+        starts = np.concatenate([xy[:-1] for xy in self.xy])
+        stops = np.concatenate([xy[1:] for xy in self.xy])
+        ring_of_edge = np.concatenate(
+            [np.full(len(xy) - 1, r, dtype=np.intp) for r, xy in enumerate(self.xy)]
+        )
+        cum_of_edge = np.concatenate([cum[:-1] for cum in self.cum])
+        tree = shapely.STRtree(shapely.linestrings(np.stack([starts, stops], axis=1)))
+        found, edge = tree.query_nearest(shapely.points(points), all_matches=False)
+        nearest = np.empty(len(points), dtype=np.intp)
+        nearest[found] = edge
+        a, b = starts[nearest], stops[nearest]
+        ab = b - a
+        length = np.linalg.norm(ab, axis=1)
+        along = np.einsum("ij,ij->i", points - a, ab) / np.where(length > 0, length, 1.0)
+        pos = cum_of_edge[nearest] + np.clip(along, 0.0, length)
+        return ring_of_edge[nearest], pos
+
+    def _at(self, r: int, s: float) -> np.ndarray:
+        """The point at distance ``s`` along ring ``r``."""
+        cum, xy = self.cum[r], self.xy[r]
+        j = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(cum) - 2)
+        seg = cum[j + 1] - cum[j]
+        f = 0.0 if seg <= 0 else (s - cum[j]) / seg
+        return xy[j] + f * (xy[j + 1] - xy[j])
+
+    def _span(self, r: int, a: float, b: float) -> np.ndarray:
+        """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
+        cum, xy = self.cum[r], self.xy[r]
+        inner = xy[np.searchsorted(cum, a, side="right") : np.searchsorted(cum, b, side="left")]
+        return np.vstack([self._at(r, a), inner, self._at(r, b)])
 
     def arc(self, r: int, s0: float, s1: float, forward: bool) -> np.ndarray:
         """Points of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
-        from shapely.ops import substring
-
-        line, total = self.lines[r], self.length[r]
-
-        def part(a, b):
-            g = substring(line, a, b)
-            c = np.asarray(g.coords) if g.geom_type == "LineString" else np.asarray([g.coords[0]])
-            return c
-
+        total = self.length[r]
         if forward:
             if s1 >= s0:
-                return part(s0, s1)
-            return np.concatenate([part(s0, total), part(0.0, s1)[1:]])
+                return self._span(r, s0, s1)
+            return np.concatenate([self._span(r, s0, total), self._span(r, 0.0, s1)[1:]])
         if s1 <= s0:
-            return part(s0, s1)
-        return np.concatenate([part(s0, 0.0), part(total, s1)[1:]])
+            return self._span(r, s1, s0)[::-1]
+        return np.concatenate([self._span(r, 0.0, s0)[::-1], self._span(r, s1, total)[::-1][1:]])
 
 
 def join_strands(
@@ -278,6 +319,9 @@ def join_strands(
     for r in np.unique(ring_of):
         idx = np.flatnonzero(ring_of == r)
         by_ring[int(r)] = idx[np.argsort(pos_of[idx])]
+    rank = np.empty(len(ends), dtype=np.intp)  # place of each end along its ring
+    for order in by_ring.values():
+        rank[order] = np.arange(len(order))
     strand_k = np.array([s[0] for s in strands])
     by_k: dict[int, list[int]] = {}
     for i, k in enumerate(strand_k):
@@ -286,16 +330,13 @@ def join_strands(
     import shapely
 
     tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
+    discs = shapely.buffer(shapely.points(ends), 2 * clearance) if clearance > 0 else None
 
     def clear(arc: np.ndarray, e: int, f: int) -> bool:
         if clearance <= 0 or len(arc) < 2:
             return True
         # near its two ends a link meets its strands; allowed down to 30 degrees (2 D discs)
-        ends_disc = shapely.union(
-            shapely.points(ends[e]).buffer(2 * clearance),
-            shapely.points(ends[f]).buffer(2 * clearance),
-        )
-        rest = shapely.linestrings(arc).difference(ends_disc)
+        rest = shapely.difference(shapely.difference(shapely.linestrings(arc), discs[e]), discs[f])
         if rest.is_empty:
             return True
         hits = tree.query(rest, predicate="dwithin", distance=clearance * (1 - 1e-3))
@@ -304,7 +345,7 @@ def join_strands(
     def neighbours_on_ring(e: int) -> tuple[int, int]:
         """End points just before and after end ``e`` along its ring."""
         order = by_ring[int(ring_of[e])]
-        j = int(np.flatnonzero(order == e)[0])
+        j = int(rank[e])
         return int(order[(j - 1) % len(order)]), int(order[(j + 1) % len(order)])
 
     def link(e: int):
@@ -390,19 +431,97 @@ def walk_porosity(walk_deg: float, porosity_x: PorosityFn, porosity_y: PorosityF
     return porosity_at
 
 
-def plan_layer(
+def layer_span(outline, *, walk_deg: float, diameter: float):
+    """The region strands are clipped to (the outline shrunk by half a strand) and its extent.
+
+    Returns
+    -------
+    region : shapely.MultiPolygon [mm]
+        Empty when the outline is thinner than a strand.
+    vmin, vmax : float [mm]
+        Extent of ``region`` along the walk direction ``n`` (NaN when empty).
+    """
+    from shapely.geometry import MultiPolygon
+
+    n, _ = _frame(walk_deg)
+    region = outline.buffer(-diameter / 2.0) if not outline.is_empty else outline
+    if region.is_empty:
+        return MultiPolygon(), math.nan, math.nan
+    if region.geom_type == "Polygon":
+        region = MultiPolygon([region])
+    elif region.geom_type != "MultiPolygon":
+        region = MultiPolygon([g for g in region.geoms if g.geom_type == "Polygon"])
+    coords = np.concatenate([np.asarray(p.exterior.coords) for p in region.geoms])
+    v = coords @ n
+    return region, float(v.min()), float(v.max())
+
+
+def paper_offsets(
     outline,
     *,
-    index: int,
-    z_mm: float,
     walk_deg: float,
     porosity_x: PorosityFn,
     porosity_y: PorosityFn,
     diameter: float,
     theta: float = 90.0,
     on_overlap: str = "clamp",
+    span: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Algorithm 2 across a layer: strand positions and spacings from the porosity profiles.
+
+    The first strand lies half a spacing in from the edge of the shrunk outline (so it is not
+    tangent to it), then :func:`~scaffold.printer.spacing.variational_spacing` walks on.
+
+    Parameters
+    ----------
+    outline : shapely Polygon or MultiPolygon [mm]
+    walk_deg : float [deg]
+    porosity_x, porosity_y : callable
+        Target porosity along X and along Y (see :func:`walk_porosity`).
+    diameter : float [mm]
+    theta : float [deg]
+    on_overlap : {'raise', 'clamp'}
+    span : (vmin, vmax), optional
+        The shrunk outline's extent along the walk (from :func:`layer_span`).
+
+    Returns
+    -------
+    offsets, spacings : (K,) float64 [mm]
+    """
+    if span is None:
+        _, vmin, vmax = layer_span(outline, walk_deg=walk_deg, diameter=diameter)
+    else:
+        vmin, vmax = span
+    if not math.isfinite(vmin):
+        return np.zeros(0), np.zeros(0)
+    centre = np.asarray(outline.centroid.coords[0])
+    porosity_at = walk_porosity(walk_deg, porosity_x, porosity_y, centre)
+
+    def scalar(x):
+        return float(porosity_at(np.asarray([x]))[0])
+
+    p0 = max(scalar(vmin), min_porosity(theta=theta))
+    first = vmin + 0.5 * spacing_from_porosity(p0, diameter=diameter, theta=theta)
+    first = min(first, 0.5 * (vmin + vmax))
+    return variational_spacing(
+        scalar, start=first, stop=vmax, diameter=diameter, theta=theta, on_overlap=on_overlap
+    )
+
+
+def plan_layer(
+    outline,
+    *,
+    index: int,
+    z_mm: float,
+    walk_deg: float,
+    porosity_x: PorosityFn | None = None,
+    porosity_y: PorosityFn | None = None,
+    diameter: float,
+    theta: float = 90.0,
+    on_overlap: str = "clamp",
+    offsets: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Layer:
-    """One layer: Algorithm 2 across the outline, strands clipped and joined.
+    """One layer: strands across the outline (Algorithm 2, or given), clipped and joined.
 
     Parameters
     ----------
@@ -410,20 +529,21 @@ def plan_layer(
     index : int
     z_mm : float [mm]
     walk_deg : float [deg]
-    porosity_x, porosity_y : callable
-        Target porosity along X (``x [mm] -> p``) and along Y (``y [mm] -> p``).
+    porosity_x, porosity_y : callable, optional
+        Target porosity along X (``x [mm] -> p``) and along Y (``y [mm] -> p``), for
+        Algorithm 2 (:func:`paper_offsets`); not needed when ``offsets`` is given.
     diameter : float [mm]
     theta : float [deg]
     on_overlap : {'raise', 'clamp'}
+    offsets : ((K,) float, (K,) float) [mm], optional
+        Strand positions along the walk direction and the spacing at each (e.g. from
+        :func:`~scaffold.printer.spacing.strands_from_density`).
 
     Returns
     -------
     Layer
     """
-    from shapely.geometry import MultiPolygon
-
-    n, _ = _frame(walk_deg)
-    region = outline.buffer(-diameter / 2.0) if not outline.is_empty else outline
+    region, vmin, vmax = layer_span(outline, walk_deg=walk_deg, diameter=diameter)
     if region.is_empty:
         return Layer(
             index=index,
@@ -434,26 +554,31 @@ def plan_layer(
             outline=outline,
             paths=(),
         )
-    if region.geom_type == "Polygon":
-        region = MultiPolygon([region])
-    elif region.geom_type != "MultiPolygon":
-        region = MultiPolygon([g for g in region.geoms if g.geom_type == "Polygon"])
-    coords = np.concatenate([np.asarray(p.exterior.coords) for p in region.geoms])
-    v = coords @ n
-    vmin, vmax = float(v.min()), float(v.max())
-    centre = np.asarray(outline.centroid.coords[0])
-    porosity_at = walk_porosity(walk_deg, porosity_x, porosity_y, centre)
-
-    def scalar(x):
-        return float(porosity_at(np.asarray([x]))[0])
-
-    # first strand half a spacing in from the edge, so it is not tangent to the outline
-    p0 = max(scalar(vmin), min_porosity(theta=theta))
-    first = vmin + 0.5 * spacing_from_porosity(p0, diameter=diameter, theta=theta)
-    first = min(first, 0.5 * (vmin + vmax))
-    offsets, spacings = variational_spacing(
-        scalar, start=first, stop=vmax, diameter=diameter, theta=theta, on_overlap=on_overlap
-    )
+    if offsets is None:
+        if porosity_x is None or porosity_y is None:
+            raise ValueError("a layer needs strand offsets or the porosity profiles to walk")
+        offsets, spacings = paper_offsets(
+            outline,
+            walk_deg=walk_deg,
+            porosity_x=porosity_x,
+            porosity_y=porosity_y,
+            diameter=diameter,
+            theta=theta,
+            on_overlap=on_overlap,
+            span=(vmin, vmax),
+        )
+    else:
+        offsets, spacings = (np.asarray(v, dtype=np.float64) for v in offsets)
+        if offsets.shape != spacings.shape or offsets.ndim != 1:
+            raise ValueError(
+                f"strand offsets {offsets.shape} and spacings {spacings.shape} must be two "
+                "equal 1-D arrays"
+            )
+        if offsets.size > 1 and np.any(np.diff(offsets) < diameter * (1 - 1e-9)):
+            raise ValueError(
+                f"strands closer than the diameter {diameter:g} mm would overlap "
+                f"(smallest gap {float(np.diff(offsets).min()):g} mm)"
+            )
     strands = clip_strands(region, walk_deg=walk_deg, offsets=offsets, min_length=diameter)
     paths = join_strands(region, strands, spacings, clearance=diameter)
     return Layer(
@@ -545,7 +670,8 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
     """Target porosity on a ``grid`` x ``grid`` split of each bi-layer (layers 0+1, 2+3, ...).
 
     ``target_porosity`` is eq. 4 on the planned strand spacings (what the G-code must
-    reproduce); ``target_continuous`` is eq. 4 on eq. 3 of the target porosity at each sample
+    reproduce); with the porosity functions given (``porosity`` not None: Algorithm 2's
+    design), ``target_continuous`` is eq. 4 on eq. 3 of the target porosity at each sample
     point (the two differ by Algorithm 2's step-wise spacing).
     """
     out = []
@@ -576,30 +702,31 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
                 sa = local_spacing(la.offsets_mm, pts @ _frame(la.walk_deg)[0])
                 sb = local_spacing(lb.offsets_mm, pts @ _frame(lb.walk_deg)[0])
                 target = cell_porosity(sa, sb, diameter=diameter, theta=theta)
-                continuous = target_cell_porosity(
-                    pts,
-                    (la.walk_deg, lb.walk_deg),
-                    (porosity[a], porosity[a + 1]),
-                    centres,
-                    diameter=diameter,
-                    theta=theta,
-                )
-                out.append(
-                    {
-                        "layers": [a, a + 1],
-                        "bounds": bounds,
-                        "target_porosity": float(np.mean(target)),
-                        "target_continuous": float(np.mean(continuous)),
-                        "samples": len(pts),
-                    }
-                )
+                entry = {
+                    "layers": [a, a + 1],
+                    "bounds": bounds,
+                    "target_porosity": float(np.mean(target)),
+                    "samples": len(pts),
+                }
+                if porosity is not None:
+                    continuous = target_cell_porosity(
+                        pts,
+                        (la.walk_deg, lb.walk_deg),
+                        (porosity[a], porosity[a + 1]),
+                        centres,
+                        diameter=diameter,
+                        theta=theta,
+                    )
+                    entry["target_continuous"] = float(np.mean(continuous))
+                out.append(entry)
     return tuple(out)
 
 
 def plan_toolpath(
     outlines: Sequence,
-    porosity: Sequence[tuple[PorosityFn, PorosityFn]],
+    porosity: Sequence[tuple[PorosityFn, PorosityFn]] | None = None,
     *,
+    offsets: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     diameter: float,
     layer_height: float | None = None,
     theta: float = 90.0,
@@ -614,8 +741,10 @@ def plan_toolpath(
     ----------
     outlines : sequence of shapely (Multi)Polygon [mm]
         One per layer, bottom first.
-    porosity : sequence of (porosity_x, porosity_y)
-        Target porosity functions per layer (see :func:`plan_layer`).
+    porosity : sequence of (porosity_x, porosity_y), optional
+        Target porosity functions per layer, for Algorithm 2 (see :func:`plan_layer`).
+    offsets : sequence of (offsets, spacings), optional
+        Instead of ``porosity``: each layer's strand positions and spacings [mm].
     diameter : float [mm]
         Strand diameter ``D``.
     layer_height : float [mm], optional
@@ -634,9 +763,13 @@ def plan_toolpath(
     -------
     Toolpath
     """
-    if len(outlines) != len(porosity):
+    if (porosity is None) == (offsets is None):
+        raise ValueError("give either the porosity profiles or the strand offsets of each layer")
+    per_layer = porosity if porosity is not None else offsets
+    what = "porosity profiles" if porosity is not None else "strand offsets"
+    if len(outlines) != len(per_layer):
         raise ValueError(
-            f"{len(outlines)} outlines but {len(porosity)} porosity profiles; one of each per layer"
+            f"{len(outlines)} outlines but {len(per_layer)} {what}; one of each per layer"
         )
     if not outlines:
         raise ValueError("no layers to plan (give at least one slice)")
@@ -650,7 +783,8 @@ def plan_toolpath(
             f"({2 * d:g} mm)"
         )
     layers = []
-    for i, (outline, (px, py)) in enumerate(zip(outlines, porosity, strict=True)):
+    for i, outline in enumerate(outlines):
+        px, py = porosity[i] if porosity is not None else (None, None)
         layers.append(
             plan_layer(
                 outline,
@@ -662,6 +796,7 @@ def plan_toolpath(
                 diameter=d,
                 theta=theta,
                 on_overlap=on_overlap,
+                offsets=None if offsets is None else offsets[i],
             )
         )
         if progress is not None:
@@ -699,6 +834,15 @@ def local_spacing(offsets: np.ndarray, v: np.ndarray) -> np.ndarray:
 PROFILE_SCOPES = ("part", "image")
 """Mean profiles over the part's pixels of each column/row, or over the whole image (paper)."""
 
+SPACING_METHODS = ("fit", "paper", "uniform")
+"""Strand gaps fitted to the image's porosity map (eq. 4), Algorithm 2 as published, or constant."""
+
+PORE_CAP = 0.95
+"""Largest porosity the fitted grey mapping gives, and the default largest gap's porosity."""
+
+MIN_COMPARED_POROSITY = 0.05
+"""Pixels of the image less porous than this are left out of the relative error."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class SliceDesign:
@@ -707,28 +851,56 @@ class SliceDesign:
     Attributes
     ----------
     toolpath : Toolpath
+        The printed design (``spacing``'s strands).
+    spacing : {'fit', 'paper', 'uniform'}
     mapping : callable
-        The profile value -> porosity mapping used (fitted or given).
+        The profile value -> porosity mapping used by Algorithm 2 (fitted or given).
+    mapping_bounds : tuple of str
+        Which bounds the fitted grey mapping rests on (empty: none, or a given mapping).
     fits : list of (BezierFit, BezierFit)
         The X and Y profile fits of each layer's slice.
     design_maps, image_maps : (P, ny, nx) float32
-        Per bi-layer ``P``: porosity of the design (eq. 4 on the strand spacings) and of the
-        image, on the slice's pixel grid; NaN outside the part.
-    porosity_error_proposed, porosity_error_uniform : float [%]
-        Mean of ``|p_design - p_image| / p_image`` over pixels where both exist (and
-        ``p_image >= 0.05``), for this design and for a uniform one at the image's mean porosity.
+        Per bi-layer ``P``: porosity of the printed design (eq. 4 on the strand gaps) and of
+        the image (the mean of the bi-layer's two slices' maps), on the slice's pixel grid; NaN
+        outside the part.
+    comparison_maps : dict of str -> (ny, nx) float32
+        The first bi-layer's design map for each of 'fit', 'paper' and 'uniform'.
+    porosity_error_proposed : float [%]
+        The printed design's error: mean of ``|p_design - p_image| / p_image`` over the part's
+        pixels (where ``p_image >= 0.05``).
+    porosity_error_fit, porosity_error_paper, porosity_error_uniform : float [%]
+        The same for the fitted, Algorithm 2 and constant designs, on the same pixels.
+    fit_choice : tuple of str
+        Per bi-layer, which candidate the fit kept ('fit from uniform', 'fit from paper',
+        'paper' or 'uniform': the one with the least error).
     uniform_porosity : float
+        The constant design's porosity (the image's mean, within the reachable range).
+    compared_pixels : int
+    max_gap_mm : float [mm]
+    max_gap_change_mm : float or None [mm]
+    compare_cells : dict or None
+        Table 1 of the paper: mean % error of K random cells per design (see
+        :func:`design_from_slices`).
     """
 
     toolpath: Toolpath
+    spacing: str
     mapping: object
+    mapping_bounds: tuple[str, ...]
     fits: list
     design_maps: np.ndarray
     image_maps: np.ndarray
+    comparison_maps: dict
     porosity_error_proposed: float
+    porosity_error_fit: float
+    porosity_error_paper: float
     porosity_error_uniform: float
+    fit_choice: tuple[str, ...]
     uniform_porosity: float
     compared_pixels: int
+    max_gap_mm: float
+    max_gap_change_mm: float | None
+    compare_cells: dict | None = None
 
 
 def _profile(values: np.ndarray, region: np.ndarray, axis: int, scope: str) -> np.ndarray:
@@ -750,54 +922,315 @@ def _profile(values: np.ndarray, region: np.ndarray, axis: int, scope: str) -> n
     return np.interp(idx, idx[ok], prof[ok])
 
 
+def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """``(n, sum t, sum t^2, sum p, sum t p, sum p^2)``: all a least-squares line needs."""
+    t = np.asarray(t, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    return np.array([t.size, t.sum(), t @ t, p.sum(), t @ p, p @ p], dtype=np.float64)
+
+
+def _box_line_fit(t: np.ndarray, p: np.ndarray, lo: float, hi: float):
+    """Least squares ``p ~ a (1 - t) + b t`` with ``lo <= b <= a <= hi``, exactly.
+
+    The feasible set is a triangle, so the minimum of the convex quadratic is the unconstrained
+    one when feasible, else the best of the one-dimensional minima on its three edges (each
+    clipped to the edge). Returns ``a, b, active`` (the constraints the answer rests on).
+    """
+    return _box_line_fit_sums(_line_sums(t, p), lo, hi)
+
+
+def _box_line_fit_sums(sums: np.ndarray, lo: float, hi: float):
+    """:func:`_box_line_fit` from the sums of :func:`_line_sums` (added over many samples)."""
+    s1, st, stt, sp, stp, pp = (float(v) for v in sums)
+    gram = np.array([[s1 - 2 * st + stt, st - stt], [st - stt, stt]])  # of the basis (1-t, t)
+    rhs = np.array([sp - stp, stp])
+
+    def sse(a, b):
+        x = np.array([a, b])
+        return float(x @ gram @ x - 2 * x @ rhs + pp)
+
+    cands = []
+    if abs(np.linalg.det(gram)) > 1e-12 * max(1.0, float(np.trace(gram)) ** 2):
+        a, b = np.linalg.solve(gram, rhs)
+        if lo <= b <= a <= hi:
+            return float(a), float(b), ()
+    # edge a = hi: b in [lo, hi]; edge b = lo: a in [lo, hi]; edge a = b in [lo, hi]
+    if gram[1, 1] > 0:
+        b = float(np.clip((rhs[1] - gram[0, 1] * hi) / gram[1, 1], lo, hi))
+        cands.append((sse(hi, b), hi, b))
+    if gram[0, 0] > 0:
+        a = float(np.clip((rhs[0] - gram[0, 1] * lo) / gram[0, 0], lo, hi))
+        cands.append((sse(a, lo), a, lo))
+    c = float(np.clip(sp / s1, lo, hi))
+    cands.append((sse(c, c), c, c))
+    _, a, b = min(cands)
+    active = []
+    if a >= hi - 1e-12:
+        active.append(f"level 0 (pore) at the upper bound {hi:.4f}")
+    if b <= lo + 1e-12:
+        active.append(f"top level (bone) at the lower bound {lo:.4f}")
+    if abs(a - b) <= 1e-12:
+        active.append("bone = pore: no decreasing mapping fits better (uniform)")
+    return a, b, tuple(active)
+
+
 def fit_grey_mapping(fits, regions, image_porosity, *, levels: int, theta: float, kind="fit"):
     """The linear grey -> porosity mapping that best matches the image's porosity map.
 
     Eq. (4) makes a bi-layer's solid fraction the mean of its two layers' solid fractions, so
     with a linear mapping the design's porosity at ``(x, y)`` is the mapping of
-    ``g = (C_x(x) + C_y(y)) / 2``, the mean of the two Bezier predictions. A least-squares line
-    ``p_image = a + b g`` over every pixel of every layer gives ``porosity_max = a`` (level 0)
-    and ``porosity_min = a + b (levels - 1)`` (``porosity_max`` capped at 0.95). Porosities
-    below what a bi-layer reaches are left to Algorithm 2 to clamp, with its warning.
+    ``g = (C_x(x) + C_y(y)) / 2``, the mean of the two Bezier predictions. The line
+    ``p_image ~ porosity_max (1 - t) + porosity_min t`` (``t = clip(g, 0, l-1) / (l-1)``) is
+    fitted by least squares over every pixel of every layer, constrained to be physical and
+    reachable: ``min_porosity(theta) <= porosity_min <= porosity_max <= 0.95`` (bone no more
+    porous than pore).
 
     Returns
     -------
-    GreyToPorosity
+    mapping : GreyToPorosity
+    active : tuple of str
+        The bounds the fit rests on, in words (empty when the free fit was inside them).
     """
-    import warnings
-
     from scaffold.printer.spacing import GreyToPorosity
 
     if kind != "fit":
         raise ValueError(f"unknown porosity mapping {kind!r}; give a callable or 'fit'")
-    g_all, p_all = [], []
+    sums = np.zeros(6)
     for (fx, fy), region, pmap in zip(fits, regions, image_porosity, strict=True):
         ny, nx = region.shape
-        gx = fx.evaluate(np.arange(nx, dtype=np.float64))
-        gy = fy.evaluate(np.arange(ny, dtype=np.float64))
-        g = 0.5 * (gx[None, :] + gy[:, None])
+        gx, gy = fx.samples(), fy.samples()
         ok = region & np.isfinite(pmap)
-        g_all.append(g[ok])
-        p_all.append(pmap[ok])
-    g = np.concatenate(g_all)
-    p = np.concatenate(p_all)
-    if g.size < 2:
+        rows, cols = np.nonzero(ok)
+        g = 0.5 * (gx[cols] + gy[rows])
+        sums += _line_sums(np.clip(g, 0.0, levels - 1) / (levels - 1), pmap[ok])
+    n, st, stt, sp, stp, _ = sums
+    if n < 2:
         raise ValueError("no pixel of the part has an image porosity to fit the mapping to")
-    hi_cap = 0.95
-    if np.ptp(g) < 1e-9:
-        a, b = float(p.mean()), 0.0
-    else:
-        b, a = (float(c) for c in np.polyfit(g, p, 1))
-    if b > 0:
+    if stt - st * st / n > 1e-18 * n and stp - st * sp / n > 0:  # the free slope's sign
         warnings.warn(
             "brighter grey goes with more pore space in this image (bone should be bright; "
             "use --invert for dark bone): the fitted mapping is uniform at the mean porosity",
             stacklevel=3,
         )
-        a, b = float(p.mean()), 0.0
-    hi = float(min(a, hi_cap))
-    lo = float(min(a + b * (levels - 1), hi))
-    return GreyToPorosity(levels=levels, porosity_min=lo, porosity_max=hi)
+    hi, lo, active = _box_line_fit_sums(sums, min_porosity(theta=theta), PORE_CAP)
+    return GreyToPorosity(levels=levels, porosity_min=lo, porosity_max=hi), active
+
+
+class _PixelGrid:
+    """Pixel centres of a slice in mm and their positions along walk directions."""
+
+    def __init__(self, shape, pixel_mm, origin_mm):
+        self.ny, self.nx = shape
+        self.py, self.px = pixel_mm
+        self.oy, self.ox = origin_mm
+
+    def along(self, walk_deg: float) -> np.ndarray:
+        """Position of each pixel along the walk direction ``n``, broadcastable to (ny, nx)."""
+        n, _ = _frame(walk_deg)
+        tx = (self.ox + np.arange(self.nx) * self.px) * n[0]
+        ty = (self.oy + np.arange(self.ny) * self.py) * n[1]
+        if abs(n[1]) < 1e-12:
+            return tx[None, :]
+        if abs(n[0]) < 1e-12:
+            return ty[:, None]
+        return tx[None, :] + ty[:, None]
+
+    def pitch(self, t: np.ndarray) -> float:
+        """Sample pitch along a walk (the pixel size in its direction)."""
+        if t.shape[0] == 1:
+            return self.px
+        if t.shape[1] == 1:
+            return self.py
+        return min(self.px, self.py)
+
+
+def _gaps(offsets: np.ndarray, spacings: np.ndarray) -> np.ndarray:
+    if len(offsets) >= 2:
+        return np.diff(offsets)
+    return np.asarray(spacings[:1], dtype=np.float64)
+
+
+def _gap_index(offsets: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Gap of each position: between strands ``j`` and ``j + 1``; the edge gaps held outside."""
+    if len(offsets) < 2:
+        return np.zeros(t.shape, dtype=np.intp)
+    return np.clip(np.searchsorted(offsets, t, side="right") - 1, 0, len(offsets) - 2)
+
+
+def _porosity_map(design_a, design_b, ta, tb, k) -> np.ndarray:
+    """Eq. 4 on each pixel's two gaps (broadcast to the slice)."""
+    ga = _gaps(*design_a)[_gap_index(design_a[0], ta)]
+    gb = _gaps(*design_b)[_gap_index(design_b[0], tb)]
+    return 1.0 - k * (1.0 / ga + 1.0 / gb)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Unit:
+    """A bi-layer (or a lone layer against a fixed partner) on the pixel grid."""
+
+    a: int
+    b: int
+    ta: np.ndarray
+    tb: np.ndarray
+    image: np.ndarray  # (ny, nx) float64, NaN outside
+    compared: np.ndarray  # (ny, nx) bool
+    scored: bool  # counted in the reported errors
+    pitch_a: float  # pixel pitch along each walk [mm]
+    pitch_b: float
+
+
+def _density_bins(t_all: np.ndarray, pitch: float):
+    lo, hi = float(t_all.min()), float(t_all.max())
+    count = int(math.floor((hi - lo) / pitch + 1e-9)) + 1
+    edges = lo - 0.5 * pitch + pitch * np.arange(count + 1)
+    return edges
+
+
+def _bin_of(t: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    pitch = edges[1] - edges[0]
+    return np.clip(((t - edges[0]) / pitch).astype(np.intp), 0, len(edges) - 2)
+
+
+def _fill_empty(values: np.ndarray, filled: np.ndarray) -> np.ndarray:
+    if filled.all() or not filled.any():
+        return values
+    i = np.arange(values.size)
+    return np.interp(i, i[filled], values[filled])
+
+
+def _fit_unit(unit, starts, spans, *, k, max_gap, diameter, max_gap_change, partner=None):
+    """The fitted strands of a unit's layers from each start: ``{label: (design_a, design_b)}``.
+
+    ``partner``: the fixed design of layer ``b`` (a lone last layer against the one below it).
+    """
+    from scaffold.printer.spacing import fit_separable_density, strands_from_density
+
+    shape = unit.compared.shape
+    n_cmp = int(unit.compared.sum())
+    stride = max(1, math.ceil(math.sqrt(n_cmp / 30_000)))
+    sub = np.zeros(shape, dtype=bool)
+    sub[::stride, ::stride] = True
+    sel = unit.compared & sub
+    ta = np.broadcast_to(unit.ta, shape)
+    tb = np.broadcast_to(unit.tb, shape)
+    img = unit.image[sel]
+    solid, weight = 1.0 - img, 1.0 / img
+    grid_pitch = stride * unit.pitch_a
+    edges_a = _density_bins(ta[unit.compared], grid_pitch)
+    ia = _bin_of(ta[sel], edges_a)
+    centres_a = 0.5 * (edges_a[1:] + edges_a[:-1])
+    na = len(centres_a)
+    density_range = (1.0 / max_gap, 1.0 / diameter)
+    single = unit.a == unit.b
+    if partner is not None:
+        gb = _gaps(*partner)
+        ib = _gap_index(partner[0], tb[sel])
+        nb, edges_b, centres_b = len(gb), None, None
+    elif single:
+        ib, nb, edges_b, centres_b = ia, na, edges_a, centres_a
+    else:
+        edges_b = _density_bins(tb[unit.compared], stride * unit.pitch_b)
+        ib = _bin_of(tb[sel], edges_b)
+        centres_b = 0.5 * (edges_b[1:] + edges_b[:-1])
+        nb = len(centres_b)
+    filled_a = np.bincount(ia, minlength=na) > 0
+    filled_b = np.bincount(ib, minlength=nb) > 0
+    out = {}
+    for label, (design_a, design_b) in starts.items():
+        u0 = 1.0 / _gaps(*design_a)[_gap_index(design_a[0], centres_a)]
+        if partner is not None:
+            v0 = 1.0 / gb
+        elif single:
+            v0 = u0
+        else:
+            v0 = 1.0 / _gaps(*design_b)[_gap_index(design_b[0], centres_b)]
+        u, v, _ = fit_separable_density(
+            solid,
+            weight,
+            ia,
+            ib,
+            size=(na, nb),
+            factor=k,
+            density_range=density_range,
+            start=(u0, v0),
+            fixed_b=partner is not None,
+        )
+        u = _fill_empty(u, filled_a)
+        if single:
+            u = 0.5 * (u + _fill_empty(v, filled_b))
+        common = dict(diameter=diameter, max_gap=max_gap, max_gap_change=max_gap_change)
+        new_a = strands_from_density(
+            u, edges=edges_a, start=spans[0][0], stop=spans[0][1], **common
+        )
+        if partner is not None:
+            new_b = partner
+        elif single:
+            new_b = new_a
+        else:
+            v = _fill_empty(v, filled_b)
+            new_b = strands_from_density(
+                v, edges=edges_b, start=spans[1][0], stop=spans[1][1], **common
+            )
+        out[f"fit from {label}"] = (new_a, new_b)
+    return out
+
+
+def _unit_error(unit, design_a, design_b, k) -> float:
+    """Sum over the unit's compared pixels of ``|p_design - p_image| / p_image``."""
+    pd = np.broadcast_to(_porosity_map(design_a, design_b, unit.ta, unit.tb, k), unit.image.shape)
+    img = unit.image[unit.compared]
+    return float(np.sum(np.abs(pd[unit.compared] - img) / img))
+
+
+def _smooth_enough(design, max_gap, max_gap_change) -> bool:
+    gaps = _gaps(*design)
+    if gaps.size and gaps.max() > max_gap * (1 + 1e-9):
+        return False
+    return (
+        max_gap_change is None
+        or gaps.size < 2
+        or np.abs(np.diff(gaps)).max() <= (max_gap_change + 1e-9)
+    )
+
+
+def _compare_cells(units, designs, k, count, seed) -> dict:
+    """Table 1 of the paper: ``count`` random cells, mean % error of each design's cell porosity.
+
+    A cell is where the chosen pixel lies between the same two strands of each of the bi-layer's
+    layers; its image porosity is the mean of the image map over the cell's compared pixels, its
+    design porosity eq. 4 on the two gaps. The same pixels (locations) are used for every design.
+    """
+    scored = [u for u in units if u.scored]
+    sizes = np.array([int(u.compared.sum()) for u in scored])
+    total = int(sizes.sum())
+    if count > total:
+        raise ValueError(f"--compare-cells {count} is more than the {total} compared pixels")
+    rng = np.random.default_rng(seed)
+    picks = np.sort(rng.choice(total, size=count, replace=False))
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    out = {"cells": count, "seed": seed, "locations": []}
+    per_design = {name: [] for name in designs}
+    for ui, unit in enumerate(scored):
+        mine = picks[(picks >= starts[ui]) & (picks < starts[ui + 1])] - starts[ui]
+        if mine.size == 0:
+            continue
+        rows, cols = np.nonzero(unit.compared)
+        rows, cols = rows[mine], cols[mine]
+        for name, layers in designs.items():
+            da, db = layers[unit.a], layers[unit.b]
+            ja = np.broadcast_to(_gap_index(da[0], unit.ta), unit.image.shape)
+            jb = np.broadcast_to(_gap_index(db[0], unit.tb), unit.image.shape)
+            ga, gb = _gaps(*da), _gaps(*db)
+            for r, c in zip(rows, cols, strict=True):
+                cell = unit.compared & (ja == ja[r, c]) & (jb == jb[r, c])
+                p_img = float(unit.image[cell].mean())
+                p_des = 1.0 - k * (1.0 / ga[ja[r, c]] + 1.0 / gb[jb[r, c]])
+                per_design[name].append(abs(p_des - p_img) / p_img * 100.0)
+        for r, c in zip(rows, cols, strict=True):
+            out["locations"].append({"bilayer": [unit.a, unit.b], "pixel_yx": [int(r), int(c)]})
+    for name, errs in per_design.items():
+        out[f"error_{name}"] = float(np.mean(errs))
+    return out
 
 
 def design_from_slices(
@@ -815,39 +1248,76 @@ def design_from_slices(
     first_walk_deg: float = 0.0,
     z0: float = 0.0,
     outline_options=None,
+    outlines: Sequence | None = None,
     profile_scope: str = "part",
     bezier_points: int = 4,
     bezier_mse: float = 0.05,
     on_overlap: str = "clamp",
+    spacing: str = "fit",
+    max_gap: float | None = None,
+    max_gap_change: float | None = None,
+    compare_cells: int = 0,
+    seed: int = 0,
     progress: Callable[[int], None] | None = None,
 ) -> SliceDesign:
-    """Ahsan et al. from slices to a toolpath: outlines, profiles, Bezier fits, Algorithm 2.
+    """From image slices to a bi-layer toolpath whose porosity follows the image's.
+
+    Three designs are made and compared on the same pixels:
+
+    * ``'paper'``: Ahsan et al. as published: outlines, mean profiles, Bezier fits
+      (Algorithm 1), a grey -> porosity mapping, eq. (3) and Algorithm 2;
+    * ``'uniform'``: one spacing everywhere, for the image's mean porosity (the paper's
+      Table 1 baseline);
+    * ``'fit'``: every gap of each bi-layer's two layers chosen to minimise the reported error,
+      ``sum |p_design - p_image| / p_image`` over the part's pixels, with eq. (4) on the local
+      gaps as the design's porosity (see
+      :func:`~scaffold.printer.spacing.fit_separable_density`), each gap in
+      ``[D, max_gap]`` and within ``max_gap_change`` of its neighbour. It is started from both
+      the uniform and the paper design, and keeps the best of the two fits and of the two
+      designs themselves (the paper's only when it meets the gap bounds), so it is never worse
+      than uniform and, without a gap-change bound, never worse than the paper's design.
+
+    Each bi-layer ``(2i, 2i + 1)`` is compared with the mean of its two slices' porosity maps;
+    every layer's outline is its own slice's. A lone last layer (odd count) is fitted to its
+    own slice against the layer below it.
 
     Parameters
     ----------
     values : (L, ny, nx) float
-        Per layer, the values whose profiles drive the spacing: quantised grey levels (then
+        Per layer, the values whose profiles drive Algorithm 2: quantised grey levels (then
         ``to_porosity`` is a :class:`~scaffold.printer.spacing.GreyToPorosity`), or porosities.
     masks : (L, ny, nx) bool
         Per layer, the part (True) whose outline is printed.
     image_porosity : (L, ny, nx) float
-        Per layer, the image's porosity map (NaN outside), for the comparison.
+        Per layer, the image's porosity map (NaN outside), the target.
     pixel_mm : (2,) float [mm]
         Pixel size ``(y, x)`` at print scale.
     origin_mm : (2,) float [mm]
         Machine position ``(y, x)`` of pixel ``[0, 0]``.
     to_porosity : callable or 'fit'
-        Profile value(s) -> porosity; ``'fit'``: a :class:`GreyToPorosity` whose range is fitted
-        to the image's porosity map (see :func:`fit_grey_mapping`).
+        Profile value(s) -> porosity; ``'fit'``: a :class:`GreyToPorosity` fitted to the
+        image's porosity map within the reachable range (see :func:`fit_grey_mapping`).
     levels : int
         Quantisation levels of ``values`` (for ``'fit'``).
     diameter, theta, layer_height, first_walk_deg, z0, on_overlap
         See :func:`plan_toolpath`.
     outline_options : OutlineOptions, optional
+    outlines : sequence of shapely MultiPolygon [mm], optional
+        Each layer's outline, already traced (at ``origin_mm``) from ``masks``, which are then
+        taken as already cleaned; default: cleaned and traced here.
     profile_scope : {'part', 'image'}
         Column/row means over the part's pixels, or over the whole slice (the paper).
     bezier_points, bezier_mse : int, float
         Algorithm 1's initial segment size ``s`` and error threshold ``E_thr``.
+    spacing : {'fit', 'paper', 'uniform'}
+        Which design is printed.
+    max_gap : float [mm], optional
+        Largest printable gap (default eq. 3 at porosity 0.95).
+    max_gap_change : float [mm], optional
+        Largest change between neighbouring gaps of the fitted design.
+    compare_cells : int
+        ``K > 0``: also the paper's Table 1, the mean % error of ``K`` random cells (seeded).
+    seed : int
     progress : callable, optional
 
     Returns
@@ -856,11 +1326,14 @@ def design_from_slices(
     """
     from scaffold.imaging.profiles import fit_bezier
     from scaffold.printer.contours import OutlineOptions, clean_mask, slice_outline
+    from scaffold.printer.spacing import solid_factor
 
     if profile_scope not in PROFILE_SCOPES:
         raise ValueError(
             f"unknown profile scope {profile_scope!r}; valid: {', '.join(PROFILE_SCOPES)}"
         )
+    if spacing not in SPACING_METHODS:
+        raise ValueError(f"unknown spacing {spacing!r}; valid: {', '.join(SPACING_METHODS)}")
     values = np.asarray(values, dtype=np.float64)
     masks = np.asarray(masks, dtype=bool)
     image_porosity = np.asarray(image_porosity, dtype=np.float64)
@@ -869,17 +1342,34 @@ def design_from_slices(
             f"values {values.shape}, masks {masks.shape} and porosity maps "
             f"{image_porosity.shape} must be the same (layers, ny, nx)"
         )
+    d = float(diameter)
+    k = solid_factor(diameter=d, theta=theta)
+    lo_p = min_porosity(theta=theta)
+    gap_hi = (
+        spacing_from_porosity(PORE_CAP, diameter=d, theta=theta) if max_gap is None else max_gap
+    )
+    if not (math.isfinite(gap_hi) and gap_hi >= d):
+        raise ValueError(f"largest gap {gap_hi!r} mm must be at least the strand diameter {d:g} mm")
+    if max_gap_change is not None and not (math.isfinite(max_gap_change) and max_gap_change >= 0):
+        raise ValueError(f"max gap change must be a number of mm >= 0, got {max_gap_change!r}")
+    if int(compare_cells) != compare_cells or compare_cells < 0:
+        raise ValueError(f"compare cells must be a whole number >= 0, got {compare_cells!r}")
     options = outline_options or OutlineOptions()
     py_mm, px_mm = (float(v) for v in pixel_mm)
     oy, ox = (float(v) for v in origin_mm)
     n_layers, ny, nx = values.shape
-    outlines, porosity, fits, regions = [], [], [], []
+    if outlines is not None and len(outlines) != n_layers:
+        raise ValueError(f"{len(outlines)} outlines for {n_layers} layers")
+    traced, porosity, fits, regions = [], [], [], []
     chosen = [to_porosity]  # the mapping the profile closures use (set below when fitted)
     for i in range(n_layers):
-        region = clean_mask(masks[i], pixel_mm=(py_mm, px_mm), options=options)
-        outline = slice_outline(
-            masks[i], pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options
-        )
+        if outlines is None:
+            region = clean_mask(masks[i], pixel_mm=(py_mm, px_mm), options=options)
+            outline = slice_outline(
+                masks[i], pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options
+            )
+        else:
+            region, outline = masks[i], outlines[i]
         if outline.is_empty:
             raise ValueError(
                 f"slice of layer {i} has no part left after cleaning the outline (empty "
@@ -904,20 +1394,124 @@ def design_from_slices(
             t = np.clip((np.asarray(y, dtype=np.float64) - oy) / py_mm, 0, ny - 1)
             return chosen[0](fy.evaluate(t))
 
-        outlines.append(outline)
+        traced.append(outline)
         porosity.append((pfx, pfy))
         fits.append((fx, fy))
         regions.append(region)
-    mapping = to_porosity
+    mapping, bounds_active = to_porosity, ()
     if isinstance(to_porosity, str):
-        mapping = fit_grey_mapping(
+        mapping, bounds_active = fit_grey_mapping(
             fits, regions, image_porosity, levels=levels, theta=theta, kind=to_porosity
         )
     chosen[0] = mapping
+    walks = [first_walk_deg + (theta if i % 2 else 0.0) for i in range(n_layers)]
+    spans = [layer_span(o, walk_deg=w, diameter=d)[1:] for o, w in zip(traced, walks, strict=True)]
+    grid = _PixelGrid((ny, nx), (py_mm, px_mm), (oy, ox))
+    along = {w: grid.along(w) for w in set(walks)}
+
+    # the units compared: bi-layers (0, 1), (2, 3), ...; a lone last layer; one layer alone
+    pairs = [(a, a + 1) for a in range(0, n_layers - 1, 2)] or [(0, 0)]
+    units = []
+    for a, b in pairs + ([(n_layers - 1, n_layers - 2)] if n_layers % 2 and n_layers > 1 else []):
+        part = regions[a] & regions[b]
+        ia, ib = image_porosity[a], image_porosity[b]
+        img = np.where(np.isfinite(ia) & np.isfinite(ib), 0.5 * (ia + ib), ia if a == b else np.nan)
+        lone = (a, b) not in pairs
+        if lone:
+            img = ia
+        img = np.where(part, img, np.nan)
+        compared = np.isfinite(img) & (np.nan_to_num(img) >= MIN_COMPARED_POROSITY)
+        compared &= math.isfinite(spans[a][0]) and math.isfinite(spans[b][0])
+        ta, tb = along[walks[a]], along[walks[b]]
+        unit = _Unit(
+            a=a,
+            b=b,
+            ta=ta,
+            tb=tb,
+            image=img,
+            compared=compared,
+            scored=not lone,
+            pitch_a=grid.pitch(ta),
+            pitch_b=grid.pitch(tb),
+        )
+        units.append(unit)
+    scored = [u for u in units if u.scored]
+    n_compared = sum(int(u.compared.sum()) for u in scored)
+    if n_compared == 0:
+        raise ValueError("no pixel has both a design and an image porosity to compare")
+    # the uniform design: the mean porosity of the part's image, every pixel counted
+    finite = [u.image[np.isfinite(u.image)] for u in scored]
+    mean_img = float(np.concatenate(finite).mean())
+    p_gap_hi = float(cell_porosity(gap_hi, gap_hi, diameter=d, theta=theta))
+    uniform = float(np.clip(mean_img, lo_p, min(p_gap_hi, 0.999)))
+    l_uniform = spacing_from_porosity(uniform, diameter=d, theta=theta)
+
+    designs: dict[str, list] = {"paper": [], "uniform": [], "fit": [None] * n_layers}
+    for i in range(n_layers):
+        vmin, vmax = spans[i]
+        if not math.isfinite(vmin):
+            empty = (np.zeros(0), np.zeros(0))
+            designs["paper"].append(empty)
+            designs["uniform"].append(empty)
+            continue
+        px_fn, py_fn = porosity[i]
+        designs["paper"].append(
+            paper_offsets(
+                traced[i],
+                walk_deg=walks[i],
+                porosity_x=px_fn,
+                porosity_y=py_fn,
+                diameter=d,
+                theta=theta,
+                on_overlap=on_overlap,
+                span=(vmin, vmax),
+            )
+        )
+        first = min(vmin + 0.5 * l_uniform, 0.5 * (vmin + vmax))
+        offs = first + l_uniform * np.arange(int(math.floor((vmax - first) / l_uniform + 1e-9)) + 1)
+        designs["uniform"].append((offs, np.full(offs.size, l_uniform)))
+
+    errors = {"fit": 0.0, "paper": 0.0, "uniform": 0.0}
+    choice = []
+    for unit in units:
+        a, b = unit.a, unit.b
+        if not unit.compared.any():
+            for i in {a, b} if unit.scored else {a}:
+                designs["fit"][i] = designs["uniform"][i]
+            continue
+        starts = {m: (designs[m][a], designs[m][b]) for m in ("uniform", "paper")}
+        partner = None
+        if not unit.scored:  # the lone last layer against the fitted layer below it
+            partner = designs["fit"][b]
+            starts = {m: (designs[m][a], partner) for m in ("uniform", "paper")}
+        cands = _fit_unit(
+            unit,
+            starts,
+            (spans[a], spans[b]),
+            k=k,
+            max_gap=gap_hi,
+            diameter=d,
+            max_gap_change=max_gap_change,
+            partner=partner,
+        )
+        for m, pair in starts.items():
+            if all(_smooth_enough(x, gap_hi, max_gap_change) for x in pair):
+                cands[m] = pair
+        scores = {name: _unit_error(unit, *pair, k) for name, pair in cands.items()}
+        best = min(scores, key=lambda name: (scores[name], name != "uniform"))
+        designs["fit"][a] = cands[best][0]
+        if unit.scored:
+            designs["fit"][b] = cands[best][1]
+            choice.append(best)
+            errors["fit"] += scores[best]
+            for m in ("paper", "uniform"):
+                errors[m] += scores[m] if m in scores else _unit_error(unit, *starts[m], k)
+    for m in errors:
+        errors[m] *= 100.0 / n_compared
     tp = plan_toolpath(
-        outlines,
-        porosity,
-        diameter=diameter,
+        traced,
+        offsets=designs[spacing],
+        diameter=d,
         layer_height=layer_height,
         theta=theta,
         first_walk_deg=first_walk_deg,
@@ -925,40 +1519,37 @@ def design_from_slices(
         on_overlap=on_overlap,
         progress=progress,
     )
-    gy, gx = np.mgrid[:ny, :nx]
-    pts = np.column_stack([ox + gx.ravel() * px_mm, oy + gy.ravel() * py_mm])
-    pairs = [(a, a + 1) for a in range(0, n_layers - 1, 2)] or [(0, 0)]
     dmaps, imaps = [], []
-    for a, b in pairs:
-        la, lb = tp.layers[a], tp.layers[b]
-        sa = local_spacing(la.offsets_mm, pts @ _frame(la.walk_deg)[0])
-        sb = local_spacing(lb.offsets_mm, pts @ _frame(lb.walk_deg)[0])
-        if a == b:  # a single layer: its own spacing both ways
-            sb = sa
-        inside = (regions[a] & regions[b]).ravel() & np.isfinite(sa) & np.isfinite(sb)
-        d = np.full(ny * nx, np.nan)
-        d[inside] = cell_porosity(sa[inside], sb[inside], diameter=diameter, theta=theta)
-        img = np.where((regions[a] & regions[b]), image_porosity[a], np.nan)
-        dmaps.append(d.reshape(ny, nx))
-        imaps.append(img)
-    dmaps = np.asarray(dmaps, dtype=np.float32)
-    imaps = np.asarray(imaps, dtype=np.float32)
-    both = np.isfinite(dmaps) & np.isfinite(imaps) & (imaps >= 0.05)
-    if not both.any():
-        raise ValueError("no pixel has both a design and an image porosity to compare")
-    lo = min_porosity(theta=theta)
-    uniform = float(np.clip(np.nanmean(imaps[np.isfinite(imaps)]), lo, 0.999))
-    ref = imaps[both].astype(np.float64)
-    err_p = float(np.mean(np.abs(dmaps[both] - ref) / ref) * 100.0)
-    err_u = float(np.mean(np.abs(uniform - ref) / ref) * 100.0)
+    comparison = {}
+    for j, unit in enumerate(scored):
+        for m in SPACING_METHODS if j == 0 else (spacing,):
+            pd = _porosity_map(designs[m][unit.a], designs[m][unit.b], unit.ta, unit.tb, k)
+            pd = np.where(np.isfinite(unit.image), np.broadcast_to(pd, unit.image.shape), np.nan)
+            if j == 0:
+                comparison[m] = pd.astype(np.float32)
+            if m == spacing:
+                dmaps.append(pd)
+        imaps.append(unit.image)
+    cells = None
+    if compare_cells:
+        cells = _compare_cells(units, designs, k, int(compare_cells), int(seed))
     return SliceDesign(
-        mapping=mapping,
         toolpath=tp,
+        spacing=spacing,
+        mapping=mapping,
+        mapping_bounds=bounds_active,
         fits=fits,
-        design_maps=dmaps,
-        image_maps=imaps,
-        porosity_error_proposed=err_p,
-        porosity_error_uniform=err_u,
+        design_maps=np.asarray(dmaps, dtype=np.float32),
+        image_maps=np.asarray(imaps, dtype=np.float32),
+        comparison_maps=comparison,
+        porosity_error_proposed=errors[spacing],
+        porosity_error_fit=errors["fit"],
+        porosity_error_paper=errors["paper"],
+        porosity_error_uniform=errors["uniform"],
+        fit_choice=tuple(choice),
         uniform_porosity=uniform,
-        compared_pixels=int(both.sum()),
+        compared_pixels=n_compared,
+        max_gap_mm=float(gap_hi),
+        max_gap_change_mm=None if max_gap_change is None else float(max_gap_change),
+        compare_cells=cells,
     )

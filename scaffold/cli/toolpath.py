@@ -185,26 +185,15 @@ def _inputs(args, options, d: float):
         pore = data
         grey = None
     else:
-        from scaffold.imaging.segment import segment
-        from scaffold.io.images import load_volume
+        from scaffold.io.images import open_volume
 
-        vol = load_volume(path, voxel_size=vox_override)
+        vol = open_volume(path, voxel_size=vox_override)  # read lazily: only the layers' slices
         threshold = _threshold(args.threshold)
         if threshold == "auto":
             threshold = BONE_HU if vol.meta.get("units") == "HU" else "otsu"
-        seg = segment(vol, threshold=threshold, smooth_sigma=args.smooth, invert=args.invert)
         vox = vol.voxel_size_mm
-        info.update(
-            input_kind="image",
-            units=vol.meta.get("units", ""),
-            threshold=float(seg.threshold),
-            threshold_method=seg.method,
-            bone_fraction=float(seg.mask.mean()),
-        )
-        seg_mask = seg.mask
         pore = None
-        grey = vol.data.astype(np.float64)
-    nz, ny, nx = seg_mask.shape
+    nz = vol.shape[0] if pore is None else seg_mask.shape[0]
     h = args.layer_height if args.layer_height is not None else d
     n = args.layers
     if n is None:
@@ -219,8 +208,24 @@ def _inputs(args, options, d: float):
         if nz > 1
         else "every layer takes the single slice"
     )
+    if pore is None:
+        from scaffold.imaging.analysis import segment_slices
+
+        seg = segment_slices(
+            vol, idx, threshold=threshold, smooth_sigma=args.smooth, invert=args.invert
+        )
+        info.update(
+            input_kind="image",
+            units=vol.meta.get("units", ""),
+            threshold=float(seg.threshold),
+            threshold_method=seg.method,
+            bone_fraction=float(seg.bone_fraction),
+        )
+        masks = seg.masks
+        grey = seg.grey.astype(np.float64)
+    else:
+        masks = seg_mask[idx]
     pixel = (vox[1] * args.scale, vox[2] * args.scale)
-    masks = seg_mask[idx]
     if grey is not None:
         # the part: the bone mask closed and filled at the printer's scale
         regions = np.stack([clean_mask(m, pixel_mm=pixel, options=options) for m in masks])
@@ -229,8 +234,7 @@ def _inputs(args, options, d: float):
         from scaffold.imaging.porosity_map import porosity_map
         from scaffold.imaging.profiles import quantize
 
-        sel = grey[idx]
-        values = quantize(sel, args.levels, mask=regions).astype(np.float64)
+        values = quantize(grey, args.levels, mask=regions).astype(np.float64)
         window = args.window if args.window is not None else 8 * d
         window = max(window, 3 * max(pixel))
         pm = porosity_map(

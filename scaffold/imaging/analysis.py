@@ -740,3 +740,95 @@ def _pore_report(ms) -> dict:
         "closed_pores": int(n - np.count_nonzero(comp_open)),
         "connectivity": 6,
     }
+
+
+@dataclass(frozen=True, kw_only=True)
+class SliceSegmentation:
+    """The whole volume's segmentation threshold, and chosen slices segmented with it.
+
+    Attributes
+    ----------
+    threshold : float
+    method : str
+    bone_fraction : float
+        Bone voxels / voxels of the whole volume.
+    masks : (K, Y, X) bool
+        Bone on the chosen slices.
+    grey : (K, Y, X) array
+        Their grey values, in the file's dtype.
+    """
+
+    threshold: float
+    method: str
+    bone_fraction: float
+    masks: np.ndarray
+    grey: np.ndarray
+
+
+def segment_slices(
+    volume,
+    slices,
+    *,
+    threshold="otsu",
+    smooth_sigma: float = 0.0,
+    invert: bool = False,
+    max_memory: float | None = None,
+) -> SliceSegmentation:
+    """Segment some slices of a scan with the threshold of the whole scan, read brick by brick.
+
+    What ``scaffold toolpath`` needs from a big stack: the layers' slices only, thresholded as
+    :func:`scaffold.imaging.segment.segment` would threshold the whole volume (the same value,
+    from the streamed histogram), without the volume ever being in memory whole.
+
+    Parameters
+    ----------
+    volume : Volume or LazyVolume
+    slices : sequence of int
+        Slice indices (repeats allowed).
+    threshold, smooth_sigma, invert
+        As :func:`scaffold.imaging.segment.segment`.
+    max_memory : float [bytes], optional
+        Working-memory budget of one brick (default a quarter of the available memory).
+
+    Returns
+    -------
+    SliceSegmentation
+    """
+    from scaffold.device import available_memory_bytes
+    from scaffold.imaging import bricks as bk
+    from scaffold.imaging.segment import parse_threshold
+
+    lazy = _as_lazy(volume)
+    opt = AnalysisOptions(threshold=threshold, smooth_sigma=smooth_sigma, invert=invert)
+    method, _ = parse_threshold(opt.threshold)
+    inp = bk.SlabInput(
+        volume=lazy, roi=None, smooth_sigma=float(smooth_sigma), threshold=0.0,
+        bone_above=not invert, grey_range=(0.0, 1.0), glcm_levels=2, glcm_distances=(1,),
+        glcm_angles=(0.0,), map_half=None,
+    )  # fmt: skip
+    budget = max_memory or DEFAULT_MEMORY_FRACTION * available_memory_bytes()
+    bricks = bk.plan_bricks(
+        lazy.shape, budget_bytes=budget, bytes_per_voxel=bk.MEASURE_BYTES_PER_VOXEL,
+        halo=inp.smooth_reach,
+    )  # fmt: skip
+    want_uniques = (
+        method != "number" and smooth_sigma == 0 and np.issubdtype(lazy.dtype, np.integer)
+    )
+    parts = [bk.grey_brick(b, inp=inp, uniques=want_uniques) for b in bricks]
+    method, t, (lo, hi), _ = _threshold(opt, inp, bricks, parts, None)
+    inp.threshold = float(t)
+    n_bone = sum(bk.bone_count_brick(b, inp=inp) for b in bricks)
+    total = int(np.prod(lazy.shape, dtype=np.int64))
+    side = "at or below" if invert else "above"
+    if n_bone == 0 or n_bone == total:
+        what = "empty: no voxel is" if n_bone == 0 else "all bone: every voxel is"
+        raise ValueError(
+            f"the segmentation is {what} {side} the threshold {t:g} "
+            f"(grey values {lo:g} to {hi:g}); check --threshold / --invert"
+        )
+    idx = [int(k) for k in slices]
+    masks = np.stack([inp.bone(k, k + 1)[0][0] for k in idx])
+    grey = np.stack([lazy.slab(k, k + 1)[0] for k in idx])
+    return SliceSegmentation(
+        threshold=float(t), method=method, bone_fraction=n_bone / total, masks=masks, grey=grey
+    )

@@ -451,3 +451,9 @@ def histogram_brick(brick: Brick, *, inp: SlabInput, lo, hi, bins: int) -> np.nd
     vals = img[inp.roi_slab(brick.z0, brick.z1)]
     counts, _ = np.histogram(vals, bins=bins, range=(lo, hi))
     return counts.astype(np.int64)
+
+
+def bone_count_brick(brick: Brick, *, inp: SlabInput) -> int:
+    """Voxels of the brick's core segmented as bone, inside the ROI."""
+    mask, roi = inp.bone(brick.z0, brick.z1)
+    return int(np.count_nonzero(mask & roi))

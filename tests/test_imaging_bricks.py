@@ -306,3 +306,22 @@ def test_bricks_on_a_local_dask_cluster_of_two_workers(tmp_path):
         assert got[key] == want.report[key], key  # fmt: skip
     with np.load(tmp_path / "p.npz") as z:
         np.testing.assert_array_equal(z["porosity"], want.porosity_map.porosity)
+
+
+@pytest.mark.parametrize("threshold", ["otsu", "multi-otsu:3", 150.0])
+def test_segment_slices_equals_segmenting_the_whole_volume(threshold):
+    """What ``scaffold toolpath`` reads from a big stack: the chosen slices, thresholded as the
+    whole volume would be, with the whole volume's bone fraction, in bricks."""
+    from scaffold.imaging.analysis import segment_slices
+    from scaffold.imaging.segment import segment
+
+    m = spheres(n=30) | rods(n=30, r=1.5)
+    vol = _volume(m, noise=90)
+    whole = segment(vol, threshold=threshold, smooth_sigma=0.7)
+    slab = 30 * 30 * bk.MEASURE_BYTES_PER_VOXEL
+    idx = [0, 3, 3, 17, 29]
+    got = segment_slices(vol, idx, threshold=threshold, smooth_sigma=0.7, max_memory=14 * slab)
+    assert got.threshold == whole.threshold
+    assert got.bone_fraction == float(whole.mask.mean())
+    np.testing.assert_array_equal(got.masks, whole.mask[idx])
+    np.testing.assert_array_equal(got.grey, vol.data[idx])

@@ -230,7 +230,8 @@ def test_reboot_stops_without_replay_and_closes_the_valve():
     assert printer.job_commands(boot=1) == []  # nothing replayed after the reboot
     assert report.executed == 8 and report.uncertain == 8
     after = [e.command for e in printer.executed if e.boot == 1]
-    assert after == list(PROFILE.safe_commands)  # only the safe state was sent
+    # only the safe state was sent, and the M105 whose answer proves it was taken
+    assert after == [*PROFILE.safe_commands, "M105"]
     assert report.safe_state_sent and report.safe_state_acknowledged
     assert not printer.valve_open
 
@@ -323,7 +324,8 @@ def test_stop_request_stops_after_the_line_in_flight():
     report, printer = stream(job, control=control)
     assert report.stopped == "--abort" and report.executed == 10 and report.uncertain is None
     assert printer.job_commands() == commands(job)[:10]
-    assert printer.executed[-1].command == PROFILE.safe_commands[-1]
+    tail = [e.command for e in printer.executed[-len(PROFILE.safe_commands) - 1 :]]
+    assert tail == [*PROFILE.safe_commands, "M105"]
     assert not printer.valve_open
 
 
@@ -473,7 +475,8 @@ def test_pyserial_socket_url(tmp_path):
 
 
 class ScriptedPort:
-    """A port whose firmware answers ``ok`` except where a line number has a scripted answer."""
+    """A port whose firmware answers ``ok`` (``M105``: with temperatures, as Marlin does) except
+    where a line number has a scripted answer."""
 
     def __init__(self, answers):
         self.answers, self.sent, self.buf, self.timeout, self.port = answers, [], b"", 0.01, "x"
@@ -482,7 +485,8 @@ class ScriptedPort:
         text = data.decode().strip()
         self.sent.append(text)
         number = unframe(text).number if text.startswith("N") else None
-        self.buf += self.answers.pop(number, b"ok\n")
+        plain = b"ok T:25.0 /0.0\n" if "M105" in text else b"ok\n"
+        self.buf += self.answers.pop(number, plain)
         return len(data)
 
     @property

@@ -1,8 +1,12 @@
 """Printer profiles: one TOML file per machine (built in: ``profiles/*.toml``; users add their own).
 
-A profile says what the machine reaches, how fast to move, and which commands open and close the
-valve, set and release the pressure, select the bio-ink (T0) and cross-linker (T1) tools, start
-and end a job, and bring the head to a safe state (valve closed, pressure off) on any stop.
+A profile says what the machine reaches, how fast to move, and which commands open and close
+each tool's valve, set and release its pressure, select the bio-ink (T0) and cross-linker (T1)
+tools, start and end a job, and bring the head to a safe state (every valve closed, every pressure
+off) on any stop. ``[valve]`` and ``[pressure]`` give the commands every tool uses unless its own
+``[tools.<name>]`` table overrides them (``valve_open``, ``valve_close``, ``pressure_set``,
+``pressure_off``): a dual-head printer has one valve per tool. The safe commands must close every
+tool's valve and release every tool's pressure (checked on loading).
 Command templates may use ``{tool}`` (tool number), ``{kpa}`` (pressure in kPa), ``{fraction}``
 (pressure as a fraction of ``full_scale_kpa``) and ``{ms}`` (a dwell in milliseconds).
 """
@@ -10,12 +14,27 @@ Command templates may use ``{tool}`` (tool number), ``{kpa}`` (pressure in kPa),
 from __future__ import annotations
 
 import os
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 CROSSLINK_MODES = ("per-layer", "end", "none")
+
+
+def _template_regex(template: str) -> re.Pattern:
+    """A regex for a filled-in command template (``{kpa}``, ``{fraction}``, ``{ms}`` become
+    number groups, ``{tool}`` a tool-number group)."""
+    pattern = re.escape(template.strip())
+    for name, group in (
+        ("tool", r"(?P<tool>\d+)"),
+        ("kpa", r"(?P<kpa>[-+]?\d*\.?\d+)"),
+        ("fraction", r"(?P<fraction>[-+]?\d*\.?\d+)"),
+        ("ms", r"(?P<ms>\d+)"),
+    ):
+        pattern = pattern.replace(re.escape("{" + name + "}"), group)
+    return re.compile(rf"^{pattern}$", re.IGNORECASE)
 
 
 def builtin_profiles() -> tuple[str, ...]:
@@ -36,12 +55,20 @@ class Tool:
         Cross-linker only: when it is dispensed.
     dwell_s : float [s]
         Cross-linker only: dwell after dispensing.
+    valve_open, valve_close : tuple of str
+        This tool's valve commands, templates (``{tool}`` is its number); ``M400`` is a fence.
+    pressure_set, pressure_off : str
+        This tool's pressure commands, templates; empty: regulated by hand.
     """
 
     select: str
     pressure_kpa: float
     mode: str = "none"
     dwell_s: float = 0.0
+    valve_open: tuple[str, ...] = ()
+    valve_close: tuple[str, ...] = ()
+    pressure_set: str = ""
+    pressure_off: str = ""
 
     @property
     def number(self) -> int:
@@ -85,6 +112,52 @@ class PrinterProfile:
             tool=tool, kpa=f"{kpa:g}", fraction=f"{fraction:.3f}", ms=f"{ms:.0f}"
         )
 
+    @property
+    def tools(self) -> tuple[Tool, Tool]:
+        """The bio-ink and the cross-linker tool."""
+        return (self.bioink, self.crosslinker)
+
+    def tool(self, number: int) -> Tool:
+        """The tool selected by ``T<number>``; ``ValueError`` for another number."""
+        for t in self.tools:
+            if t.number == number:
+                return t
+        raise ValueError(
+            f"printer profile {self.name} has no tool T{number}; its tools: "
+            f"{', '.join(t.select for t in self.tools)}"
+        )
+
+    def valve_commands(self, tool: Tool, *, opened: bool) -> tuple[str, ...]:
+        """``tool``'s valve-open (or close) commands, filled in (the ``M400`` fence included)."""
+        templates = tool.valve_open if opened else tool.valve_close
+        return tuple(self.fill(c, tool=tool.number) for c in templates)
+
+    def classify(self, command: str) -> tuple[str, int, float | None] | None:
+        """What ``command`` does to a tool: ``('open' | 'close', tool, None)`` for a valve command
+        (the ``M400`` fence is not one), ``('pressure', tool, kpa)`` for a pressure command, or
+        ``None``."""
+        text = command.strip()
+        for t in self.tools:
+            for opened in (True, False):
+                for c in self.valve_commands(t, opened=opened):
+                    if c.strip().upper() != "M400" and c.strip().upper() == text.upper():
+                        return ("open" if opened else "close", t.number, None)
+        for t in self.tools:
+            for template in (t.pressure_set, t.pressure_off):
+                if not template:
+                    continue
+                m = _template_regex(template.replace("{tool}", str(t.number))).match(text)
+                if m:
+                    g = m.groupdict()
+                    if g.get("kpa") is not None:
+                        kpa = float(g["kpa"])
+                    elif g.get("fraction") is not None:
+                        kpa = float(g["fraction"]) * self.full_scale_kpa
+                    else:
+                        kpa = 0.0
+                    return ("pressure", t.number, kpa)
+        return None
+
     def within_bed(self, x: float, y: float, z: float) -> bool:
         """Whether ``(x, y, z)`` mm is inside the machine's reachable volume."""
         return (
@@ -108,7 +181,7 @@ def _pair(v, name: str, source: str) -> tuple[float, float]:
     return float(v[0]), float(v[1])
 
 
-def _tool(table: dict, name: str, source: str) -> Tool:
+def _tool(table: dict, name: str, source: str, valve: dict, pressure: dict) -> Tool:
     t = _require(table, name, "tools.", source)
     mode = t.get("mode", "none")
     if mode not in CROSSLINK_MODES:
@@ -121,7 +194,27 @@ def _tool(table: dict, name: str, source: str) -> Tool:
         pressure_kpa=float(t.get("pressure_kpa", 0.0)),
         mode=mode,
         dwell_s=float(t.get("dwell_s", 0.0)),
+        valve_open=tuple(t.get("valve_open", _require(valve, "open", "valve.", source))),
+        valve_close=tuple(t.get("valve_close", _require(valve, "close", "valve.", source))),
+        pressure_set=str(t.get("pressure_set", pressure.get("set", ""))),
+        pressure_off=str(t.get("pressure_off", pressure.get("off", ""))),
     )
+
+
+def _check_safe_state(profile: PrinterProfile) -> PrinterProfile:
+    """The safe commands must close every tool's valve and release every tool's pressure."""
+    safe = {c.strip().upper() for c in profile.safe_commands}
+    for t in profile.tools:
+        needed = [c for c in profile.valve_commands(t, opened=False) if c.strip().upper() != "M400"]
+        if t.pressure_off:
+            needed.append(profile.fill(t.pressure_off, tool=t.number))
+        missing = [c for c in needed if c.strip().upper() not in safe]
+        if missing:
+            raise ValueError(
+                f"printer profile {profile.source}: safe.commands must close every tool's valve "
+                f"and release its pressure; missing for {t.select}: {', '.join(missing)}"
+            )
+    return profile
 
 
 def parse_profile(data: dict, source: str = "<profile>") -> PrinterProfile:
@@ -141,7 +234,7 @@ def parse_profile(data: dict, source: str = "<profile>") -> PrinterProfile:
             raise ValueError(
                 f"printer profile {source}: motion.{k} must be positive mm/min, got {v}"
             )
-    return PrinterProfile(
+    profile = PrinterProfile(
         name=str(data.get("name", Path(source).stem)),
         description=str(data.get("description", "")),
         firmware=str(data.get("firmware", "marlin")),
@@ -157,14 +250,20 @@ def parse_profile(data: dict, source: str = "<profile>") -> PrinterProfile:
         pressure_set=str(pressure.get("set", "")),
         pressure_off=str(pressure.get("off", "")),
         full_scale_kpa=float(pressure.get("full_scale_kpa", 0.0)),
-        bioink=_tool(tools, "bioink", source),
-        crosslinker=_tool(tools, "crosslinker", source),
+        bioink=_tool(tools, "bioink", source, valve, pressure),
+        crosslinker=_tool(tools, "crosslinker", source, valve, pressure),
         start_code=tuple(code.get("start", ())),
         end_code=tuple(code.get("end", ())),
         safe_commands=tuple(_require(data.get("safe", {}), "commands", "safe.", source)),
         source=source,
         **feeds,
     )
+    if profile.bioink.number == profile.crosslinker.number:
+        raise ValueError(
+            f"printer profile {source}: the bio-ink and the cross-linker are both "
+            f"{profile.bioink.select}; give each tool its own number"
+        )
+    return _check_safe_state(profile)
 
 
 def load_profile(name_or_path: str | os.PathLike) -> PrinterProfile:

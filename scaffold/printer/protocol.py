@@ -4,7 +4,16 @@ A job line is sent as ``N<n> <command>*<checksum>``, the checksum being the XOR 
 before ``*``. The firmware answers each line with ``ok`` (possibly ``ok T:.. B:..`` or the
 advanced ``ok N<n> P<planner> B<buffer>``), asks for a line again with ``Resend: n`` / ``rs n``
 (usually after an ``Error:`` line naming the last line it accepted), reports long work with
-``busy: processing``, idleness with ``wait``, and a (re)boot with ``start``.
+``busy: processing`` (Marlin 1.x) or ``echo:busy: processing`` / ``echo:busy: paused for user``
+(Marlin 2.x), idleness with ``wait``, a (re)boot with ``start``, and asks the host to act with
+``//action:cancel`` / ``//action:pause`` / ``//action:resume`` (the printer's own Stop and Pause
+buttons; Klipper writes ``// action:...``).
+
+Firmwares word their refusals differently; :func:`expected_line` reads the line a refusal asks
+for from the known wordings (Marlin and Prusa ``Line Number is not Last Line Number+1, Last
+Line: L``, Repetier ``expected line X got Y``), and :func:`is_checksum_required` tells a firmware
+that refuses unnumbered commands (Repetier's ``Missing checksum``, Marlin's ``No Checksum with
+line number``).
 
 Nothing here reads or writes a port; :mod:`scaffold.printer.link` does.
 """
@@ -179,7 +188,8 @@ class Response:
 
     Attributes
     ----------
-    kind : {'ok', 'resend', 'error', 'busy', 'wait', 'start', 'temperature', 'echo', 'other'}
+    kind : {'ok', 'resend', 'error', 'busy', 'wait', 'start', 'temperature', 'action', 'echo', \
+            'other'}
     text : str
         The line as received (decoded, stripped).
     line : int or None
@@ -189,6 +199,8 @@ class Response:
         ``'T'``, ``'B'``, ``'T0'``... -> (current, target) [degC] from ``ok T:..`` or a report.
     planner_free, buffer_free : int or None
         Advanced ``ok``: free planner and command-buffer slots.
+    action : str or None
+        ``action``: the host action asked for, lower case (``'cancel'``, ``'pause'``, ...).
     """
 
     kind: str
@@ -197,12 +209,28 @@ class Response:
     temperatures: dict = field(default_factory=dict)
     planner_free: int | None = None
     buffer_free: int | None = None
+    action: str | None = None
 
 
 _TEMP = re.compile(r"\b([TB]\d?):\s*([-\d.]+)\s*(?:/\s*([-\d.]+))?")
 _RESEND = re.compile(r"^(?:resend|rs)\b[:\s]*N?:?\s*(\d+)", re.IGNORECASE)
 _LAST_LINE = re.compile(r"last\s*line\s*:?\s*(\d+)", re.IGNORECASE)
 _ADVANCED_OK = re.compile(r"\bN(\d+)\s+P(\d+)\s+B(\d+)")
+_ACTION = re.compile(r"^//\s*action:\s*(\w+)", re.IGNORECASE)
+_EXPECTED = (
+    # (pattern, offset): the line asked for is the number + offset.
+    (re.compile(r"expected\s+line\s*:?\s*(\d+)", re.IGNORECASE), 0),  # Repetier
+    (re.compile(r"expected\s*:?\s*N?(\d+)", re.IGNORECASE), 0),
+    (re.compile(r"last\s*line\s*(?:number)?\s*:?\s*(\d+)", re.IGNORECASE), 1),  # Marlin
+)
+_LINE_NUMBER_ERROR = re.compile(
+    r"line\s*number\s*is\s*not|expected\s+line|wrong\s+line\s*number|"
+    r"line\s*number\s*(?:error|mismatch)|out\s+of\s+(?:sequence|order)",
+    re.IGNORECASE,
+)
+_CHECKSUM_REQUIRED = re.compile(
+    r"missing\s+checksum|no\s+checksum|checksum\s+(?:is\s+)?(?:required|missing)", re.IGNORECASE
+)
 
 # Response kinds, tried in order: name -> test on the stripped line. ``ok`` first (an ``ok`` may
 # carry temperatures), ``start`` only as the whole line (Marlin's boot line).
@@ -210,10 +238,11 @@ RESPONSE_KINDS = {
     "ok": lambda s: s == "ok" or s.startswith("ok ") or s.startswith("ok:"),
     "resend": lambda s: _RESEND.match(s) is not None,
     "error": lambda s: s.lower().startswith("error") or s.startswith("!!"),
-    "busy": lambda s: s.lower().startswith("busy:"),
+    "busy": lambda s: s.lower().startswith(("busy:", "echo:busy:")),
     "wait": lambda s: s == "wait",
     "start": lambda s: s == "start",
     "temperature": lambda s: _TEMP.search(s) is not None and s.lstrip().startswith(("T:", "T0:")),
+    "action": lambda s: _ACTION.match(s) is not None,
     "echo": lambda s: s.startswith(("echo:", "//")),
 }
 """Response kind -> predicate on the stripped line ('other' where none matches)."""
@@ -248,10 +277,29 @@ def parse_response(raw: str | bytes) -> Response:
         return Response(kind="error", text=text, line=int(m.group(1)) if m else None)
     if kind == "temperature":
         return Response(kind=kind, text=text, temperatures=_temperatures(text))
+    if kind == "action":
+        return Response(kind=kind, text=text, action=_ACTION.match(text).group(1).lower())
     return Response(kind=kind, text=text)
 
 
 def is_line_number_error(text: str) -> bool:
     """Whether an ``Error:`` line says a line arrived with the wrong number (a duplicate or a gap),
-    as opposed to a damaged line (checksum) or a fault."""
-    return re.search(r"line\s*number\s*is\s*not", text, re.IGNORECASE) is not None
+    as opposed to a damaged line (checksum) or a fault, in any of the known wordings."""
+    return _LINE_NUMBER_ERROR.search(text) is not None
+
+
+def expected_line(text: str) -> int | None:
+    """The line number a refusal asks for, from the known wordings: ``Last Line: L`` (Marlin,
+    Prusa; asks for L + 1), ``expected line X got Y`` (Repetier; asks for X). ``None`` where the
+    text names none."""
+    for pattern, offset in _EXPECTED:
+        m = pattern.search(text)
+        if m:
+            return int(m.group(1)) + offset
+    return None
+
+
+def is_checksum_required(text: str) -> bool:
+    """Whether an ``Error:`` line refuses a command for having no checksum (firmware that takes
+    only numbered, checksummed lines)."""
+    return _CHECKSUM_REQUIRED.search(text) is not None

@@ -3,10 +3,17 @@
 The firmware model checks line numbers and checksums and answers as Marlin 2.x does (``ok``,
 ``Error:<why>, Last Line: L`` then ``Resend: L+1`` and ``ok``; a line whose number it already
 accepted is refused the same way, so a duplicate is never executed twice), runs ``G4`` dwells in
-(scaled) real time with ``busy: processing`` keep-alives, halts on ``M112`` as soon as it arrives
-(an emergency parser in front of the queue), tracks position, tool, valve and pressure (by
-recognising the printer profile's own valve and pressure commands), and records every command it
-executed.
+(scaled) real time with ``echo:busy: processing`` keep-alives, halts on ``M112`` as soon as it
+arrives (an emergency parser in front of the queue), tracks position, tool, each tool's valve and
+pressure (by recognising the printer profile's own per-tool valve and pressure commands), and
+records every command it executed.
+
+Other firmwares' manners are options: the keep-alive's wording (``busy_text``, Marlin 1.x said
+``busy: processing``), the wording of a line-number refusal (``line_number_error``, e.g.
+Repetier's ``expected line {expected} got {got}``), refusing unnumbered commands
+(``require_checksum``, Repetier's ``Missing checksum``), and, as faults, host action requests
+(``//action:cancel`` when the user presses Stop on the printer) and a ``Resend:`` for a line
+other than the one in flight.
 
 It runs in a thread and is reached either in-process (:meth:`VirtualPrinter.serial`, a
 pyserial-like object) or on a real pseudo-terminal (:meth:`VirtualPrinter.serve_pty`, a path any
@@ -44,6 +51,8 @@ FAULT_KINDS = {
     "disconnect": "the connection drops as the line arrives (the firmware keeps its state)",
     "garbage": "noise bytes (not UTF-8) arrive before the answer to the line",
     "error": "the line is executed, then 'Error:' without a Resend (a firmware fault)",
+    "action": "the printer says '//action:<action>' (its Stop/Pause/Resume), then runs the line",
+    "resend-other": "the firmware asks for line `line + ask` instead (not executed), ok follows",
 }
 """Fault kind -> what happens to the line it is attached to."""
 
@@ -66,6 +75,10 @@ class Fault:
         ``resend``: whether ``ok`` follows the ``Resend:`` line.
     reappear_s : float or None [s]
         ``disconnect``: the port comes back after this long (a pty behind a stable link).
+    action : str
+        ``action``: what the printer asks the host (``'cancel'``, ``'pause'``, ``'resume'``).
+    ask : int
+        ``resend-other``: the line asked for, relative to ``line`` (2: one ahead of the next).
     """
 
     kind: str
@@ -74,6 +87,8 @@ class Fault:
     interval: float = 0.1
     ok: bool = True
     reappear_s: float | None = None
+    action: str = "cancel"
+    ask: int = 2
 
     def __post_init__(self):
         if self.kind not in FAULT_KINDS:
@@ -94,8 +109,11 @@ class Executed:
     position : (3,) tuple of float [mm]
         X, Y, Z after the command.
     valve_open : bool
+        Whether any tool's valve is open.
     pressure_kpa : float [kPa]
         The highest pressure set on any tool.
+    open_tools : frozenset of int
+        The tools whose valve is open.
     boot : int
         How many times the firmware had rebooted before (0 for the first power-on).
     """
@@ -106,18 +124,7 @@ class Executed:
     valve_open: bool
     pressure_kpa: float
     boot: int
-
-
-def _template_regex(template: str) -> re.Pattern:
-    pattern = re.escape(template)
-    for name, group in (
-        ("tool", r"(?P<tool>\d+)"),
-        ("kpa", r"(?P<kpa>[-+\d.]+)"),
-        ("fraction", r"(?P<fraction>[-+\d.]+)"),
-        ("ms", r"(?P<ms>\d+)"),
-    ):
-        pattern = pattern.replace(re.escape("{" + name + "}"), group)
-    return re.compile(rf"^{pattern}$", re.IGNORECASE)
+    open_tools: frozenset = frozenset()
 
 
 class VirtualPrinter:
@@ -139,7 +146,16 @@ class VirtualPrinter:
         16-block planner as in Marlin: ``ok`` comes when a move is queued, waits for a free
         block when the planner is full, and ``M400``/``G4``/``G28`` first wait for the queue.
     keepalive_s : float [s]
-        Period of ``busy: processing`` during a dwell (Marlin's host keep-alive).
+        Period of the keep-alive during a dwell or a wait for moves (Marlin's host keep-alive).
+    busy_text : str
+        The keep-alive: ``'echo:busy: processing'`` (Marlin 2.x), ``'busy: processing'`` (1.x).
+    line_number_error : str
+        The refusal of a line with the wrong number; ``{last}`` (the last line accepted),
+        ``{expected}`` and ``{got}`` are filled in. Marlin: ``'Line Number is not Last Line
+        Number+1, Last Line: {last}'``; Repetier: ``'expected line {expected} got {got}'``.
+    require_checksum : bool
+        Refuse unnumbered commands with ``Error:<checksum_error>`` (and no ``ok``).
+    checksum_error : str
     seed : int
         For the noise of the ``garbage`` fault.
     """
@@ -154,6 +170,10 @@ class VirtualPrinter:
         time_scale: float = 1.0,
         motion_scale: float = 0.0,
         keepalive_s: float = 2.0,
+        busy_text: str = "echo:busy: processing",
+        line_number_error: str = "Line Number is not Last Line Number+1, Last Line: {last}",
+        require_checksum: bool = False,
+        checksum_error: str = "Missing checksum",
         seed: int = 0,
     ):
         self.profile = profile
@@ -163,6 +183,10 @@ class VirtualPrinter:
         self.time_scale = float(time_scale)
         self.motion_scale = float(motion_scale)
         self.keepalive_s = float(keepalive_s)
+        self.busy_text = busy_text
+        self.line_number_error = line_number_error
+        self.require_checksum = require_checksum
+        self.checksum_error = checksum_error
         self._rng = random.Random(seed)
         self._fired: set[int] = set()
         self.executed: list[Executed] = []
@@ -181,15 +205,6 @@ class VirtualPrinter:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._wait_every: float | None = None
-        self._openers = {profile.fill(c, tool=t) for c in profile.valve_open for t in (0, 1)}
-        self._closers = {profile.fill(c, tool=t) for c in profile.valve_close for t in (0, 1)}
-        self._openers, self._closers = (
-            self._openers - self._closers,
-            self._closers - self._openers,
-        )
-        self._pressure_res = [
-            _template_regex(t) for t in (profile.pressure_set, profile.pressure_off) if t
-        ]
         self._reset_state()
 
     # ---- state ---------------------------------------------------------------------------------
@@ -289,6 +304,13 @@ class VirtualPrinter:
         if self.ok_after_resend:
             self._ok()
 
+    def _reject_number(self, got: int) -> None:
+        last = self.last_n
+        text = self.line_number_error.format(last=last, expected=last + 1, got=got)
+        self._say(f"Error:{text}", f"Resend: {last + 1}")
+        if self.ok_after_resend:
+            self._ok()
+
     def _kill_now(self, text: str) -> None:
         # Marlin's kill(): motion and heaters stop, the firmware refuses everything after. Output
         # pins set with M42 keep their level, so the valve stays as it was.
@@ -379,6 +401,16 @@ class VirtualPrinter:
         self._say("Error:Heater or sensor fault (virtual)")
         self._ok()
 
+    def _fault_action(self, raw: str, fault: Fault) -> None:
+        self._say(f"//action:{fault.action}")
+        self._handle(raw)
+
+    def _fault_resend_other(self, raw: str, fault: Fault) -> None:
+        asked = fault.line + fault.ask
+        self._say(f"Error:Line Number is not Last Line Number+1, Last Line: {asked - 1}")
+        self._say(f"Resend: {asked}")
+        self._ok()
+
     def _handle(
         self,
         raw: str,
@@ -403,11 +435,14 @@ class VirtualPrinter:
                 self._reject("checksum mismatch")
                 return
             if not is_m110 and fr.number != self.last_n + 1:
-                self._reject("Line Number is not Last Line Number+1")
+                self._reject_number(fr.number)
                 return
             self.last_n = fr.number
         elif fr.checksum_ok is not None:
             self._reject("No Line Number with checksum")
+            return
+        elif self.require_checksum:
+            self._say(f"Error:{self.checksum_error}")
             return
         if is_m110:
             self.last_n = int(words(command).get("N", fr.number or 0))
@@ -430,7 +465,7 @@ class VirtualPrinter:
             if self._kill.wait(min(left, every)):
                 return
             if end - time.monotonic() > 0:
-                self._say("busy: processing")
+                self._say(self.busy_text)
 
     def _record(self, number: int | None, command: str) -> Executed:
         return Executed(
@@ -440,20 +475,25 @@ class VirtualPrinter:
             valve_open=self.valve_open,
             pressure_kpa=self.pressure_kpa,
             boot=self.boots,
+            open_tools=frozenset(self.open_tools),
         )
 
     def _execute(self, number: int | None, command: str) -> str:
         """Run one command; returns text to append to its ``ok`` (M105's temperatures)."""
         extra = ""
         with self._lock:
-            if command in self._openers:
-                self.open_tools.add(self._tool_of(command))
-            elif command in self._closers:
-                self.open_tools.discard(self._tool_of(command))
-                if "{tool}" not in " ".join(self.profile.valve_close):
-                    self.open_tools.clear()
-            elif any(r.match(command) for r in self._pressure_res):
-                self._set_pressure(command)
+            what = self.profile.classify(command)
+            if what is not None:
+                kind, tool, kpa = what
+                if kind == "open":
+                    self.open_tools.add(tool)
+                elif kind == "close":  # a valve shared by several tools closes for all
+                    for t in self.profile.tools:
+                        cmds = self.profile.valve_commands(t, opened=False)
+                        if command.strip().upper() in (c.upper() for c in cmds):
+                            self.open_tools.discard(t.number)
+                else:
+                    self.pressure[tool] = kpa
             else:
                 action = _COMMANDS.get(command_word(command))
                 if action is None:
@@ -471,25 +511,6 @@ class VirtualPrinter:
             w = words(command)
             self._sleep(w.get("S", 0.0) + w.get("P", 0.0) / 1000.0, self.keepalive_s)
         return extra
-
-    def _tool_of(self, command: str) -> int:
-        m = re.search(r"\bT(\d+)", command)
-        return int(m.group(1)) if m else self.tool
-
-    def _set_pressure(self, command: str) -> None:
-        for r in self._pressure_res:
-            m = r.match(command)
-            if m:
-                g = m.groupdict()
-                tool = int(g["tool"]) if g.get("tool") else self.tool
-                if g.get("kpa") is not None:
-                    kpa = float(g["kpa"])
-                elif g.get("fraction") is not None:
-                    kpa = float(g["fraction"]) * self.profile.full_scale_kpa
-                else:
-                    kpa = 0.0
-                self.pressure[tool] = kpa
-                return
 
     def _cmd_move(self, command: str) -> None:
         w = words(command)
@@ -574,6 +595,8 @@ _FAULT_ACTIONS = {
     "disconnect": "_fault_disconnect",
     "garbage": "_fault_garbage",
     "error": "_fault_error",
+    "action": "_fault_action",
+    "resend-other": "_fault_resend_other",
 }
 
 

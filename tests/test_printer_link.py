@@ -514,7 +514,7 @@ def test_request_for_an_acknowledged_line_is_refused_not_replayed():
     assert numbered[:4] == [1, 2, 3, 4] and numbered.count(1) == 1  # nothing sent again
     assert port.sent[5] == "N5 M105*34"  # the probe after the stop: accepted, so line 4 ran
     assert report.executed == 4 and report.uncertain is None
-    assert port.sent[-1] == PROFILE.safe_commands[-1]
+    assert port.sent[-3:] == [*PROFILE.safe_commands, "M105"]
 
 
 def test_line_number_errors_are_told_from_damaged_lines():

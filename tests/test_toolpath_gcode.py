@@ -182,12 +182,12 @@ def test_verify_catches_missing_fence_and_valve_left_open(design, plan):
     prof = load_profile("klipper-pneumatic")
     text = to_gcode(design, prof)
     lines = text.splitlines()
-    i = next(k for k, ln in enumerate(lines) if ln == "SET_PIN PIN=valve VALUE=1")
+    i = next(k for k, ln in enumerate(lines) if ln == "SET_PIN PIN=valve0 VALUE=1")
     assert lines[i - 1] == "M400"
     del lines[i - 1]
-    last_open = max(k for k, ln in enumerate(lines) if ln == "SET_PIN PIN=valve VALUE=1")
+    last_open = max(k for k, ln in enumerate(lines) if ln == "SET_PIN PIN=valve0 VALUE=1")
     lines = lines[:last_open] + [
-        ln for ln in lines[last_open:] if ln != "SET_PIN PIN=valve VALUE=0"
+        ln for ln in lines[last_open:] if ln != "SET_PIN PIN=valve0 VALUE=0"
     ]
     report = verify_gcode("\n".join(lines) + "\n", prof, plan=plan)
     assert {"fence", "valve"} <= _kinds(report)

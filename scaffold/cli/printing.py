@@ -1,9 +1,10 @@
 """``scaffold print`` (module ``printing``: a submodule named ``print`` would shadow the builtin
 in ``scaffold.cli``): stream a G-code job to a Marlin-style printer over serial, failing safe.
 
-Ctrl-C stops after the line in flight and sends the profile's safe state (valve closed, pressure
-off); a second Ctrl-C sends ``M112`` at once. Ctrl-Z (or ``kill -USR1``) pauses (valve closed,
-head lifted) and resumes. Whatever stops the job, the terminal says exactly which lines ran.
+Ctrl-C stops after the line in flight and sends the profile's safe state (every valve closed,
+every pressure off); a second Ctrl-C sends ``M112`` at once. Ctrl-Z (or ``kill -USR1``) pauses
+(valves closed, head lifted) and resumes. Whatever stops the job, the terminal says exactly which
+lines ran; ``--start-line`` resumes a stopped job from the first line that did not.
 """
 
 from __future__ import annotations
@@ -15,8 +16,27 @@ import sys
 import threading
 from pathlib import Path
 
+EPILOG = """\
+while printing:
+  Ctrl-C       stop after the line in flight; the safe state (every valve closed, every
+               pressure off) is sent and the report says exactly which lines ran
+  Ctrl-C again emergency stop: M112 is sent at once (the firmware halts and takes no safe state
+               after it: close the valves and cut the air by hand); the report records it
+  Ctrl-Z       pause after the line in flight (valves closed, head lifted); Ctrl-Z again
+               resumes (head lowered, valves reopened); kill -USR1 <pid> does the same
+  The printer's own Stop/Pause/Resume (//action:cancel, pause, resume) act the same way.
+
+resuming a stopped job:
+  scaffold print job.gcode --port ... --start-line N
+  N is the report's not_executed_from job_line. Units, positioning, tool, pressures and feed
+  are sent again, the head is lifted, moved over the last position, lowered, and the valves
+  that were open are reopened before line N.
+"""
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = EPILOG
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("file", nargs="?", metavar="FILE.gcode", help="the job (none with --abort)")
     p.add_argument(
         "--port",
@@ -28,9 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
     p.add_argument(
         "--printer",
-        default="marlin-pneumatic",
         metavar="PROFILE",
-        help="printer profile: a built-in name or a .toml file (default marlin-pneumatic)",
+        help="printer profile: a built-in name or a .toml file (default: the profile named in "
+        "the job's header, else marlin-pneumatic); a job written for another profile is refused",
     )
     p.add_argument(
         "--ok-timeout",
@@ -69,6 +89,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         metavar="N",
         help="stop safely after N job lines (to rehearse a stop)",
+    )
+    p.add_argument(
+        "--start-line",
+        type=int,
+        metavar="N",
+        help="resume a stopped job from job line N (the report's not_executed_from job_line), "
+        "restoring units, positioning, tool, pressures, position (lift and return) and valves",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
@@ -109,47 +136,54 @@ def _span(job, first: int, last: int) -> str:
 def summary(report, job, *, port: str, safe_commands) -> str:
     """What ran and what did not, for the terminal."""
     lines = []
-    n = report.executed
+    n, s0 = report.executed, report.start
     if report.finished:
         rate = n / report.elapsed_s if report.elapsed_s else 0.0
+        what = f"all {n} job lines" if s0 == 0 else f"job lines {s0 + 1}-{s0 + n} (resumed)"
         lines.append(
-            f"done: all {n} job lines executed once, in order, in {report.elapsed_s:.1f} s "
+            f"done: {what} executed once, in order, in {report.elapsed_s:.1f} s "
             f"({rate:.0f} lines/s) on {port}"
         )
     else:
         lines.append(f"STOPPED: {report.stopped}")
-        lines.append(
-            "executed:     " + (_span(job, 0, n - 1) if n else "no job line") + f" of {len(job)}"
-        )
+        ran = _span(job, s0, s0 + n - 1) if n else "no job line"
+        lines.append("executed:     " + ran + f" of {len(job)}")
         if n:
-            lines.append(f"last run:     {job[n - 1].command}")
-        rest = n
+            lines.append(f"last run:     {job[s0 + n - 1].command}")
         if report.uncertain is not None:
             u = job[report.uncertain]
             lines.append(
                 f"uncertain:    {_span(job, u.index, u.index)} '{u.command}' may have run or not"
             )
-            rest += 1
+        rest = report.next_line
         if rest < len(job):
             lines.append(f"not executed: {_span(job, rest, len(job) - 1)}")
-    if report.safe_state_acknowledged:
+            lines.append(f"resume with:  --start-line {rest + 1}")
+    if report.emergency_stop_sent:
+        lines.append(
+            "safe state:   NOT ASSURED: M112 (emergency stop) was sent and the firmware halted; "
+            "valve outputs may keep their level: close the valves and cut the air by hand"
+        )
+    elif report.safe_state_acknowledged:
         lines.append(f"safe state:   sent and acknowledged ({'; '.join(safe_commands)})")
     elif report.safe_state_sent:
         lines.append(
-            "safe state:   sent but not all acknowledged; check that the valve is closed "
+            "safe state:   sent but not all acknowledged; check that every valve is closed "
             "and the pressure off"
         )
     else:
         lines.append(
             "safe state:   NOT SENT (the link is down or the firmware halted): close the "
-            "valve and release the pressure by hand"
+            "valves and release the pressure by hand"
         )
-    s = report.stats
+    st = report.stats
     lines.append(
-        f"link:         {s['lines_sent']} lines sent, {s['resends']} resent, "
-        f"{s['resend_requests']} resend requests, {s['timeouts']} timeouts, "
-        f"{s['errors']} errors, {s['noise']} noise lines, {s['reconnects']} reconnects"
+        f"link:         {st['lines_sent']} lines sent, {st['resends']} resent, "
+        f"{st['resend_requests']} resend requests, {st['timeouts']} timeouts, "
+        f"{st['errors']} errors, {st['noise']} noise lines, {st['reconnects']} reconnects"
     )
+    if report.host_actions:
+        lines.append(f"printer asked: {', '.join(report.host_actions)} (//action:)")
     return "\n".join(lines)
 
 
@@ -167,7 +201,7 @@ class _Controls:
         self.interrupts += 1
         if self.interrupts == 1:
             self.link.stop("interrupted (Ctrl-C)")
-            self._say("stopping after the line in flight; Ctrl-C again for an emergency stop")
+            self._say("stopping after the line in flight; Ctrl-C again: emergency stop (M112)")
         else:
             self.link.emergency_stop()
             self._say("emergency stop: M112 sent")
@@ -178,7 +212,7 @@ class _Controls:
             self._say("resuming")
         else:
             self.link.pause()
-            self._say("pausing after the line in flight (valve closed, head lifted)")
+            self._say("pausing after the line in flight (valves closed, head lifted)")
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
@@ -195,17 +229,51 @@ class _Controls:
             signal.signal(sig, handler)
 
 
+def _job_profile(path: Path, text: str, printer: str | None):
+    """The profile to stream ``text`` with: ``--printer`` or the one its header names; a job
+    written for another profile (or with other valve commands) is refused."""
+    from scaffold.printer.gcode import read_header
+    from scaffold.printer.profiles import builtin_profiles, load_profile
+
+    header = read_header(text)
+    named = header.get("profile")
+    if printer is None:
+        if named is not None and named not in builtin_profiles():
+            raise ValueError(
+                f"{path} was written for printer profile {named!r}, which is not built in; "
+                "give its .toml file with --printer"
+            )
+        printer = named or "marlin-pneumatic"
+    profile = load_profile(printer)
+    if named is not None and named != profile.name:
+        raise ValueError(
+            f"{path} was written for printer profile {named!r} (its header says so), not "
+            f"{profile.name!r}: its valve and pressure commands are another printer's; give "
+            f"--printer {named} or leave --printer out"
+        )
+    from scaffold.printer.gcode import tool_valves
+
+    if "valves" in header and header["valves"] != tool_valves(profile):
+        raise ValueError(
+            f"{path} was written with valve commands '{header['valves']}', but profile "
+            f"{profile.source} now has '{tool_valves(profile)}'; write the job again "
+            "(scaffold toolpath) for this profile"
+        )
+    return profile
+
+
 def run(args) -> int:
     from tqdm import tqdm
 
     from scaffold.cli import CommandError
     from scaffold.cli.generate import check_output_paths
     from scaffold.io.files import write_json
-    from scaffold.printer.link import PrinterError
+    from scaffold.printer.link import ModalState, PrinterError, resume_commands
     from scaffold.printer.profiles import load_profile
     from scaffold.printer.protocol import job_lines
 
-    profile = load_profile(args.printer)
+    if args.baud <= 0:
+        raise ValueError(f"--baud {args.baud}: the baud rate must be positive")
     if args.ok_timeout <= 0:
         raise ValueError(f"--ok-timeout must be positive seconds, got {args.ok_timeout}")
     if args.reconnect < 0:
@@ -214,8 +282,13 @@ def run(args) -> int:
         raise ValueError(f"--retries must be 0 or more, got {args.retries}")
     if args.stop_after is not None and args.stop_after < 0:
         raise ValueError(f"--stop-after must be 0 or more lines, got {args.stop_after}")
+    if args.start_line is not None and args.abort:
+        raise ValueError("--start-line resumes a job; it cannot go with --abort")
     job = []
-    if not args.abort:
+    start, preamble = 0, []
+    if args.abort:
+        profile = load_profile(args.printer or "marlin-pneumatic")
+    else:
         if args.file is None:
             raise ValueError("give a G-code FILE to print (or --abort to send the safe state)")
         path = Path(args.file)
@@ -228,6 +301,20 @@ def run(args) -> int:
         job = job_lines(text)
         if not job:
             raise ValueError(f"{path} has no G-code commands (only comments or blank lines)")
+        profile = _job_profile(path, text, args.printer)
+        if args.start_line is not None:
+            if not 1 <= args.start_line <= len(job):
+                raise ValueError(
+                    f"--start-line {args.start_line} is outside the job (job lines 1-{len(job)})"
+                )
+            start = args.start_line - 1
+            state = ModalState()
+            for line in job[:start]:
+                state.follow(line.command, profile)
+            try:
+                preamble = resume_commands(state, profile)
+            except ValueError as exc:
+                raise ValueError(f"--start-line {args.start_line}: {exc}") from None
     check_output_paths(args.report, args.log)
 
     link = _open_link(args, profile)
@@ -247,7 +334,7 @@ def run(args) -> int:
                 print(f"safe state {state}: {'; '.join(profile.safe_commands)}")
             return 0 if acked else 1
         bar = tqdm(
-            total=len(job),
+            total=len(job) - start,
             unit="line",
             desc="printing",
             file=sys.stderr,
@@ -264,7 +351,7 @@ def run(args) -> int:
             link.stop("--stop-after 0")
         with _Controls(link, quiet=args.quiet):
             try:
-                report = link.run(job, progress=progress)
+                report = link.run(job, start=start, preamble=preamble, progress=progress)
             finally:
                 bar.close()
     finally:

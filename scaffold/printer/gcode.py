@@ -3,15 +3,17 @@
 The program is plain RS-274 as Marlin, Klipper, RepRapFirmware and the CELLINK dialect read it:
 
 * a header block of ``; key: value`` comments (generator and version, profile, nozzle, design
-  parameters, layer count, porosity statistics, material volume, estimated time, bounds and the
-  profile's valve commands), ended by ``; end of header``;
+  parameters, layer count, porosity statistics, material volume, estimated time, bounds, the
+  profile's valve commands and, under ``valves``, each tool's own), ended by ``; end of header``;
 * the profile's start code, the bio-ink tool (``T0``) selected and its pressure set;
 * per deposition path: lift to the travel height, ``G0`` travel, ``G1`` down to the layer, the
-  valve-open commands (``M400`` fence first, as the profile lists them), a dwell of the open
-  lead, the ``G1`` deposition moves, the valve-close commands, a dwell of the close lag, lift;
+  bio-ink's valve-open commands (``M400`` fence first, as the profile lists them), a dwell of the
+  open lead, the ``G1`` deposition moves, its valve-close commands, a dwell of the close lag,
+  lift;
 * the cross-linker (``T1``) per layer or once at the end, by profile: a ``G1`` pass across the
-  layer at travel height with the T1 valve open, then a dwell while it cross-links;
-* pressure off for each tool used, the valve closed, the profile's end code.
+  layer at travel height with the cross-linker's own valve open, then a dwell while it
+  cross-links;
+* pressure off for each tool used, every tool's valve closed, the profile's end code.
 
 So the valve is open only on ``G1`` moves, every ``G0`` travel is valve-closed, and the program
 ends with the valve closed and the pressure off. A move outside the profile's bed raises
@@ -25,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scaffold.printer.profiles import PrinterProfile
+from scaffold.printer.profiles import PrinterProfile, Tool
 from scaffold.printer.toolpath import Toolpath
 
 HEADER_END = "; end of header"
@@ -92,21 +94,29 @@ class _Emitter:
         self.hi[known] = np.maximum(self.hi[known], target[known])
         self.lines.append(" ".join(words))
 
-    def valve(self, opened: bool, tool: int) -> None:
+    def valve(self, opened: bool, tool: Tool) -> None:
         p = self.profile
-        cmds = p.valve_open if opened else p.valve_close
-        self.raw(*(p.fill(c, tool=tool) for c in cmds))
+        self.raw(*p.valve_commands(tool, opened=opened))
         self.dwell(p.open_lead_s if opened else p.close_lag_s)
 
 
-def _tool_on(em: _Emitter, tool, *, on: bool) -> None:
+def tool_valves(profile: PrinterProfile) -> str:
+    """Each tool's valve commands in one header line: ``T0 <open> / <close>; T1 ...``."""
+    return "; ".join(
+        f"{t.select} {' | '.join(profile.valve_commands(t, opened=True))} / "
+        f"{' | '.join(profile.valve_commands(t, opened=False))}"
+        for t in profile.tools
+    )
+
+
+def _tool_on(em: _Emitter, tool: Tool, *, on: bool) -> None:
     p = em.profile
     if on:
         em.raw(tool.select)
-        if p.pressure_set:
-            em.raw(p.fill(p.pressure_set, tool=tool.number, kpa=tool.pressure_kpa))
-    elif p.pressure_off:
-        em.raw(p.fill(p.pressure_off, tool=tool.number))
+        if tool.pressure_set:
+            em.raw(p.fill(tool.pressure_set, tool=tool.number, kpa=tool.pressure_kpa))
+    elif tool.pressure_off:
+        em.raw(p.fill(tool.pressure_off, tool=tool.number))
 
 
 def _crosslink(em: _Emitter, bounds, z: float) -> None:
@@ -119,9 +129,9 @@ def _crosslink(em: _Emitter, bounds, z: float) -> None:
     em.move("G0", z=z, feed=p.z_feed)
     _tool_on(em, xl, on=True)
     em.move("G0", x=xmin, y=ymid, feed=p.travel_feed)
-    em.valve(True, xl.number)
+    em.valve(True, xl)
     em.move("G1", x=xmax, y=ymid, feed=p.print_feed)
-    em.valve(False, xl.number)
+    em.valve(False, xl)
     _tool_on(em, xl, on=False)
     em.dwell(xl.dwell_s)
 
@@ -182,10 +192,10 @@ def to_gcode(
             em.move("G0", z=z + th, feed=p.z_feed)
             em.move("G0", x=x0, y=y0, feed=p.travel_feed)
             em.move("G1", z=z, feed=p.z_feed)
-            em.valve(True, ink.number)
+            em.valve(True, ink)
             for x, y in path.points[1:]:
                 em.move("G1", x=x, y=y, feed=p.print_feed)
-            em.valve(False, ink.number)
+            em.valve(False, ink)
             em.move("G0", z=z + th, feed=p.z_feed)
         if xl.mode == "per-layer" and layer.paths:
             _crosslink(em, part, z + th)
@@ -194,7 +204,8 @@ def to_gcode(
     if xl.mode == "end":
         _crosslink(em, part, toolpath.layers[-1].z_mm + th)
     em.lines.append("; end: valve closed, pressure off")
-    em.raw(*(p.fill(c, tool=ink.number) for c in p.valve_close))
+    for t in p.tools:
+        em.raw(*p.valve_commands(t, opened=False))
     em.raw(*p.end_code)
     body = em.lines
 
@@ -218,6 +229,7 @@ def to_gcode(
         ),
         "valve_open": " | ".join(p.valve_open),
         "valve_close": " | ".join(p.valve_close),
+        "valves": tool_valves(p),
         "crosslinker": f"{xl.select} {xl.mode}, dwell {xl.dwell_s:g} s",
     }
     for k, v in (metadata or {}).items():

@@ -7,8 +7,10 @@ anything else is refused) follows the head, the valve and the pressure line by l
 :func:`verify_gcode` reports
 
 * **bounds**: every position inside the profile's bed;
-* **valve**: open only on ``G1`` moves (never on a ``G0`` travel), every valve change behind an
-  ``M400`` fence, and the program ending valve closed and pressure off;
+* **valve**: per tool (each tool's own valve and pressure commands, from the profile): a valve
+  open only on ``G1`` moves (never on a ``G0`` travel) and only while its tool is the active
+  one, every valve change behind an ``M400`` fence, and the program ending with every valve
+  closed and every pressure off;
 * with a plan (the hierarchical JSON toolpath): **strands outside the contour** (deposited
   material, the strand centre line widened by half the diameter, beyond the layer's outline),
   the **minimum gap** between neighbouring parallel strands (below the strand diameter they
@@ -72,33 +74,6 @@ class Simulation:
         self.errors.append((kind, line, message))
 
 
-def _template_regex(template: str) -> re.Pattern:
-    """A regex for a filled-in command template (placeholders become number groups)."""
-    parts = re.split(r"(\{tool\}|\{kpa\}|\{fraction\}|\{ms\})", template.strip())
-    out = []
-    for part in parts:
-        if part == "{tool}":
-            out.append(r"(?P<tool>\d+)")
-        elif part in ("{kpa}", "{fraction}"):
-            out.append(r"(?P<value>[-+]?\d*\.?\d+(?:[eE][-+]?\d+)?)")
-        elif part == "{ms}":
-            out.append(r"(?P<ms>\d+)")
-        else:
-            out.append(re.escape(part))
-    return re.compile("^" + r"\s*".join("".join(out).split(r"\ ")) + "$", re.IGNORECASE)
-
-
-def _valve_commands(profile: PrinterProfile, which: tuple[str, ...]) -> dict[str, int | None]:
-    """Filled valve commands (the non-fence ones) -> tool they act on (None: any)."""
-    out = {}
-    for tmpl in which:
-        if tmpl.strip().upper() == "M400":
-            continue
-        for tool in (0, 1, 2, 3):
-            out[profile.fill(tmpl, tool=tool).strip().upper()] = tool if "{tool}" in tmpl else None
-    return out
-
-
 def simulate(text: str, profile: PrinterProfile) -> Simulation:
     """Interpret a G-code program for ``profile``; problems are recorded, not raised.
 
@@ -115,16 +90,19 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
     from scaffold.printer.gcode import read_header
 
     sim = Simulation(header=read_header(text))
-    opens = _valve_commands(profile, profile.valve_open)
-    closes = _valve_commands(profile, profile.valve_close)
-    fenced = any(c.strip().upper() == "M400" for c in profile.valve_open)
-    pset = _template_regex(profile.pressure_set) if profile.pressure_set else None
-    poff = (
-        _template_regex(profile.pressure_off)
-        if profile.pressure_off and "{" in profile.pressure_off
-        else None
-    )
-    poff_plain = profile.pressure_off.strip().upper() if profile.pressure_off else None
+    fenced = {
+        t.number: any(c.strip().upper() == "M400" for c in t.valve_open) for t in profile.tools
+    }
+
+    def sharing(command: str, opened: bool) -> list[int]:
+        """The tools whose valve ``command`` opens (closes): two where they share one valve."""
+        upper = command.strip().upper()
+        return [
+            t.number
+            for t in profile.tools
+            if upper in (c.strip().upper() for c in profile.valve_commands(t, opened=opened))
+        ]
+
     ink = profile.bioink.number
     profile_lines = {
         c.split(";")[0].strip().upper()
@@ -134,7 +112,7 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
     absolute = True
     feed = math.nan
     tool = 0
-    valve_open = False
+    valves: dict[int, bool] = {}  # tool (the first of those sharing a valve) -> open
     pressure: dict[int, bool] = {}
     last_cmd = ""
     limits = (profile.bed_x, profile.bed_y, profile.bed_z)
@@ -144,34 +122,36 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
             continue
         upper = line.upper()
         head = upper.split()[0]
-        if upper in opens or upper in closes:
-            opening = upper in opens
-            target = (opens if opening else closes)[upper]
-            if target is None or target == tool:
-                if opening != valve_open:
-                    sim.valve_changes += 1
-                    if fenced and last_cmd != "M400":
-                        sim.error(
-                            "fence",
-                            no,
-                            f"valve {'opened' if opening else 'closed'} without "
-                            "an M400 fence before it (moves still queued would run with the "
-                            "wrong valve state)",
-                        )
-                valve_open = opening
+        what = profile.classify(line)
+        if what is not None and what[0] in ("open", "close"):
+            opening = what[0] == "open"
+            owners = sharing(line, opening)
+            key = owners[0]
+            if opening and len(owners) == 1 and key != tool:
+                sim.error(
+                    "valve",
+                    no,
+                    f"T{key}'s valve opened while T{tool} is the active tool (a tool's valve "
+                    "may only be open while that tool is active)",
+                )
+            if opening != valves.get(key, False):
+                sim.valve_changes += 1
+                if fenced.get(key, False) and last_cmd != "M400":
+                    sim.error(
+                        "fence",
+                        no,
+                        f"valve {'opened' if opening else 'closed'} without "
+                        "an M400 fence before it (moves still queued would run with the "
+                        "wrong valve state)",
+                    )
+            valves[key] = opening
             last_cmd = upper
             continue
-        if pset is not None and (m := pset.match(line)):
-            t = int(m.group("tool")) if "tool" in m.groupdict() else tool
-            pressure[t] = float(m.group("value")) > 0
+        if what is not None:  # a pressure command
+            pressure[what[1]] = (what[2] or 0.0) > 0
             last_cmd = upper
             continue
-        if (poff is not None and poff.match(line)) or (poff_plain and upper == poff_plain):
-            m = poff.match(line) if poff is not None else None
-            t = int(m.group("tool")) if m is not None and "tool" in m.groupdict() else tool
-            pressure[t] = False
-            last_cmd = upper
-            continue
+        valve_open = any(valves.values())
         words = dict((k.upper(), float(v)) for k, v in _WORD.findall(line))
         if head in ("G0", "G1", "G00", "G01"):
             target = pos.copy()
@@ -253,10 +233,15 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
                 "G0 G1 G4 G21 G28 G90 G91, M codes and tool selects)",
             )
         last_cmd = upper
-    sim.end_valve_open = valve_open
+    open_at_end = sorted(t for t, is_open in valves.items() if is_open)
+    sim.end_valve_open = bool(open_at_end)
     sim.end_pressure_on = sorted(t for t, on in pressure.items() if on)
-    if valve_open:
-        sim.error("valve", 0, "the program ends with the valve open")
+    if open_at_end:
+        sim.error(
+            "valve",
+            0,
+            f"the program ends with the valve of {', '.join(f'T{t}' for t in open_at_end)} open",
+        )
     if sim.end_pressure_on:
         sim.error(
             "pressure",

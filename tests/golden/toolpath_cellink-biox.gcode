@@ -13,6 +13,7 @@
 ; bounds_mm: X 20.200 29.800 Y 20.200 25.800 Z 0.400 1.800
 ; valve_open: M400 | M750 T{tool}
 ; valve_close: M400 | M751 T{tool}
+; valves: T0 M400 | M750 T0 / M400 | M751 T0; T1 M400 | M750 T1 / M400 | M751 T1
 ; crosslinker: T1 end, dwell 10 s
 ; end of header
 G21
@@ -153,6 +154,8 @@ G4 P10000
 ; end: valve closed, pressure off
 M400
 M751 T0
+M400
+M751 T1
 G91
 G1 Z5 F300
 G90

@@ -13,6 +13,7 @@
 ; bounds_mm: X 20.200 29.800 Y 20.200 25.800 Z 0.400 1.800
 ; valve_open: M400 | M42 P0 S1
 ; valve_close: M400 | M42 P0 S0
+; valves: T0 M400 | M42 P0 S1 / M400 | M42 P0 S0; T1 M400 | M42 P1 S1 / M400 | M42 P1 S0
 ; crosslinker: T1 per-layer, dwell 5 s
 ; end of header
 G21
@@ -20,7 +21,7 @@ G90
 G28
 ; bio-ink
 T0
-M42 P1 S0.133
+M42 P2 S0.133
 ; layer 0 z 0.400 walk 0 deg, 10 strands, 2 paths
 G0 Z1.400 F300
 G0 X20.554 Y20.200 F2400
@@ -84,19 +85,19 @@ G4 P50
 G0 Z1.400 F300
 ; cross-linker T1
 T1
-M42 P1 S0.033
+M42 P3 S0.033
 G0 X20.200 Y23.000 F2400
 M400
-M42 P0 S1
+M42 P1 S1
 G4 P100
 G1 X29.800 F600
 M400
-M42 P0 S0
-G4 P50
 M42 P1 S0
+G4 P50
+M42 P3 S0
 G4 P5000
 T0
-M42 P1 S0.133
+M42 P2 S0.133
 ; layer 1 z 0.800 walk 90 deg, 5 strands, 2 paths
 G0 Z1.800 F300
 G0 Y20.724 F2400
@@ -153,23 +154,25 @@ G4 P50
 G0 Z1.800 F300
 ; cross-linker T1
 T1
-M42 P1 S0.033
+M42 P3 S0.033
 G0 Y23.000 F2400
 M400
-M42 P0 S1
+M42 P1 S1
 G4 P100
 G1 X29.800 F600
 M400
-M42 P0 S0
-G4 P50
 M42 P1 S0
+G4 P50
+M42 P3 S0
 G4 P5000
 T0
-M42 P1 S0.133
-M42 P1 S0
+M42 P2 S0.133
+M42 P2 S0
 ; end: valve closed, pressure off
 M400
 M42 P0 S0
+M400
+M42 P1 S0
 G91
 G1 Z5 F300
 G90

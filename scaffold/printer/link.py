@@ -877,7 +877,8 @@ class PrinterLink:
         """Send the profile's safe commands (every valve closed, every pressure off), then an
         ``M105`` whose own answer proves the firmware took everything before it.
 
-        They go unnumbered, or numbered (after ``M110``) where the firmware requires checksums.
+        They go unnumbered, or numbered (after ``M110``) where the firmware requires checksums;
+        refused for want of a checksum, they are sent once more, numbered.
 
         Returns
         -------
@@ -891,14 +892,16 @@ class PrinterLink:
         commands = list(self.profile.safe_commands)
         if numbered:
             commands = ["M110 N0", *commands]
-        refused = False
+        refused = learned = False
         needed = self._probe_owed + 1  # M105 answers to come: owed probes', then ours
         seen = 0
 
         def take(resp: Response) -> None:
-            nonlocal refused, seen
+            nonlocal refused, seen, learned
             if resp.kind == "ok" and resp.temperatures:
                 seen += 1
+            elif resp.kind == "error" and not numbered and is_checksum_required(resp.text):
+                refused = learned = True
             elif resp.kind == "error" and not (
                 not numbered and is_line_number_error(resp.text)  # stale: ours are unnumbered
             ):
@@ -923,6 +926,10 @@ class PrinterLink:
             self._probe_owed = max(0, self._probe_owed - seen)
         except PrinterDisconnected:
             return True, False
+        if learned:  # refused for want of a checksum: once more, numbered
+            self.checksums_required = True
+            self._note("!", "the firmware requires checksums: safe state sent again, numbered")
+            return self.send_safe_state()
         if not refused and seen >= needed:
             self.state.open_valves.clear()
             self._n = len(commands) if numbered else self._n

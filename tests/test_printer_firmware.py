@@ -362,6 +362,26 @@ def test_3_virtual_printer_in_repetier_wording():
     assert all(sent.count(n) == 1 for n in set(sent) if n != 7)
 
 
+def test_3_klipper_runs_duplicates_so_nothing_is_sent_twice():
+    # Klipper skips the line number and runs whatever arrives: a copy sent after a late ok
+    # would run twice. The link waits instead (the job still finishes, each line once).
+    klipper = load_profile("klipper-pneumatic")
+    job = job_lines(["G90", *moves(8)])
+    fw = Firmware(line_numbers=False, late={4: 0.45})
+    report, _ = run_link(fw, job, profile=klipper, ok_timeout=0.3)
+    assert report.finished and fw.job() == [j.command for j in job]
+    assert report.stats["resends"] == 0 and report.stats["timeouts"] == 1
+
+
+def test_3_klipper_line_never_answered_is_left_uncertain_not_probed():
+    klipper = load_profile("klipper-pneumatic")
+    job = job_lines(["G90", *moves(8)])
+    fw = Firmware(line_numbers=False, late={4: 5.0})
+    report, _ = run_link(fw, job, profile=klipper, ok_timeout=0.2, max_retries=1)
+    assert "not sent again" in report.stopped and report.uncertain == 3
+    assert fw.job() == [j.command for j in job[:4]]  # once; no probe ran either
+
+
 # ---- 4: the job's profile ----------------------------------------------------------------------
 
 

@@ -387,7 +387,14 @@ def test_other_profiles_stop_with_valve_closed_and_pressure_off(profile):
     opening = [prof.fill(c, tool=tool) for c in prof.valve_open]
     pressure = [prof.fill(prof.pressure_set, tool=tool, kpa=80.0)]
     job = job_lines(["G28", "G90", *pressure, *opening] + [f"G1 X{i}.25 Y1 F600" for i in range(8)])
-    report, printer = stream(job, faults=[Fault(kind="lost-ok", line=7)], profile=prof)
+    # Klipper never refuses a duplicate, so a lost ok is not recovered there by sending the line
+    # again (see test_printer_firmware); a slow line with keep-alive is, everywhere.
+    fault = (
+        Fault(kind="busy", line=7, seconds=0.4, interval=0.05)
+        if prof.firmware == "klipper"
+        else Fault(kind="lost-ok", line=7)
+    )
+    report, printer = stream(job, faults=[fault], profile=prof)
     assert report.finished and printer.job_commands() == commands(job)
     last = [e for e in printer.executed if e.number is not None][-1]
     assert last.valve_open and last.pressure_kpa == pytest.approx(80.0, abs=0.6)  # 3 decimals

@@ -35,6 +35,11 @@ pressure off) are sent if the link is alive (after a disconnect, once the port c
 reopened): unnumbered, or numbered where the firmware takes only checksummed lines (detected on
 :meth:`PrinterLink.connect`). :class:`JobReport` says exactly which job lines ran.
 
+Klipper reads past line numbers and checksums and never refuses a line it already ran, so there
+(profile ``firmware = "klipper"``) a line is never sent again: an unanswered line is waited for
+``max_retries`` more ok-timeouts, then the job stops with that line uncertain (no probe either:
+Klipper would run the probe's ``M105`` whatever it had).
+
 Limits: one line in flight (advanced ``ok`` buffer counts are parsed, not used to send ahead);
 without advanced ``ok`` line numbers, an ``ok`` the firmware sends twice for one line would be
 taken for the next line's (it still runs once, but the count would run ahead).
@@ -351,6 +356,9 @@ class PrinterLink:
         self.conversation: list[tuple[float, str, str]] | None = [] if log else None
         """``(seconds since start, '>' sent or '<' received, text)`` when ``log`` is on."""
         self.temperatures: dict = {}
+        self.resends_safe = profile.firmware.lower() != "klipper"
+        """Whether the firmware refuses a line number it already accepted, so that sending a
+        line again cannot run it twice (Marlin, RepRapFirmware, Repetier; not Klipper)."""
         self.checksums_required = False
         """Whether the firmware takes only numbered, checksummed lines (found on connecting);
         then the safe state is sent numbered too."""
@@ -553,6 +561,15 @@ class PrinterLink:
         def again(why: str) -> None:
             nonlocal retries, sent_at, deadline
             retries += 1
+            if not self.resends_safe:  # a copy could run twice: wait instead
+                if retries > self.max_retries:
+                    raise PrinterTimeout(
+                        f"line {n} ({command}) unanswered after waiting {retries} times "
+                        f"{self.ok_timeout + allowance:g} s ({why}); not sent again, as "
+                        f"{self.profile.firmware} would run a second copy"
+                    )
+                deadline = time.monotonic() + self.ok_timeout + allowance
+                return
             if retries > self.max_retries:
                 self._stale_refusals = retries - 1
                 raise PrinterTimeout(
@@ -814,7 +831,7 @@ class PrinterLink:
         if it has line ``n`` (waiting twice the ok-timeout). Only the probe's own answer counts;
         a stale ``ok`` (of line ``n`` itself, or of a refusal) is passed over. ``None``: no
         answer."""
-        if not self._alive or self._halted or self._rebooted:
+        if not self._alive or self._halted or self._rebooted or not self.resends_safe:
             return None
         stale = self._stale_refusals
         try:

@@ -658,3 +658,52 @@ def test_a_stop_with_the_crosslinker_valve_open_closes_it_and_pause_uses_its_own
     assert numbered.count("M42 P17 S0") == 1 and numbered.count("M42 P17 S255") == 2
     assert "M42 P16 S255" not in numbered  # the bio-ink valve was never touched
     assert report.safe_state_acknowledged and printer.open_tools == set()
+
+
+def two_tool_program(name):
+    from shapely.geometry import Point, box
+
+    from scaffold.printer.gcode import to_gcode
+    from scaffold.printer.toolpath import plan_toolpath
+
+    outline = box(20, 20, 30, 26).difference(Point(25, 23).buffer(1.5, quad_segs=4))
+    design = plan_toolpath([outline, outline], [(lambda x: 0.6 + 0 * x, lambda y: 0.6 + 0 * y)] * 2,
+                           diameter=0.4)  # fmt: skip
+    prof = load_profile(name)
+    return to_gcode(design, prof), prof
+
+
+@pytest.mark.parametrize(
+    "name", ["marlin-pneumatic", "cellink-biox", "klipper-pneumatic", "reprap-pneumatic"]
+)
+def test_each_tool_opens_only_its_own_valve_and_the_crosslinker_covers_the_print(name):
+    from scaffold.printer.verify import verify_gcode
+
+    text, prof = two_tool_program(name)
+    report = verify_gcode(text, prof)
+    assert report["ok"], report["errors"]
+    assert report["checks"]["crosslink"] == "checked" and report["crosslinker_moves"] > 0
+    tool, opened = "T0", {}
+    for line in (ln.split(";")[0].strip() for ln in text.splitlines()):
+        if re.fullmatch(r"T\d", line):
+            tool = line
+        what = prof.classify(line) if line else None
+        if what is not None and what[0] == "open":
+            assert f"T{what[1]}" == tool, f"{line} opens T{what[1]}'s valve while {tool} is on"
+            opened[tool] = opened.get(tool, 0) + 1
+    assert set(opened) == {"T0", "T1"}
+
+
+def test_verify_finds_a_layer_the_crosslinker_missed_and_a_valve_opened_for_the_wrong_tool():
+    from scaffold.printer.verify import verify_gcode
+
+    text, prof = two_tool_program("marlin-pneumatic")
+    lines = text.splitlines()
+    first = next(i for i, ln in enumerate(lines) if ln.startswith("; cross-linker"))
+    end = next(i for i in range(first, len(lines)) if lines[i] == "G4 P5000")
+    kept = lines[: first + 4] + lines[end:]  # layer 0's passes cut out, its T1 select kept
+    report = verify_gcode("\n".join(kept) + "\n", prof)
+    assert any(e["kind"] == "crosslink" and "Z0.400" in e["message"] for e in report["errors"])
+    wrong = text.replace("T1\n", "", 1)  # the T1 valve then opens while T0 is active
+    report = verify_gcode(wrong, prof)
+    assert any("T1's valve opened while T0" in e["message"] for e in report["errors"])

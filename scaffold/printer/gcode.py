@@ -10,9 +10,11 @@ The program is plain RS-274 as Marlin, Klipper, RepRapFirmware and the CELLINK d
   bio-ink's valve-open commands (``M400`` fence first, as the profile lists them), a dwell of the
   open lead, the ``G1`` deposition moves, its valve-close commands, a dwell of the close lag,
   lift;
-* the cross-linker (``T1``) per layer or once at the end, by profile: a ``G1`` pass across the
-  layer at travel height with the cross-linker's own valve open, then a dwell while it
-  cross-links;
+* the cross-linker (``T1``, its own valve and pressure) per layer or once at the end (over the
+  top layer), by profile, covering what was printed: at travel height, ``G1`` passes along the
+  layer's deposited strands (``coverage = "strands"``) or a raster over its outline at the
+  tool's ``spray_width_mm`` (``"raster"``), at the tool's own feed, its valve open only along
+  each pass; then a dwell while it cross-links;
 * pressure off for each tool used, every tool's valve closed, the profile's end code.
 
 So the valve is open only on ``G1`` moves, every ``G0`` travel is valve-closed, and the program
@@ -119,19 +121,53 @@ def _tool_on(em: _Emitter, tool: Tool, *, on: bool) -> None:
         em.raw(p.fill(tool.pressure_off, tool=tool.number))
 
 
-def _crosslink(em: _Emitter, bounds, z: float) -> None:
-    """A T1 pass across the middle of ``bounds`` (xmin, xmax, ymin, ymax) at ``z``, then dwell."""
+def crosslink_passes(layer, tool: Tool) -> list[np.ndarray]:
+    """The cross-linker's passes over ``layer``: ``(N, 2)`` point arrays [mm].
+
+    ``tool.coverage == 'strands'``: the layer's deposition paths themselves. ``'raster'``:
+    lines along X, ``tool.spray_width_mm`` apart, over the layer's outline widened by half that
+    width (so every point of the outline is within half a width of a pass), in alternating
+    directions.
+    """
+    if tool.coverage == "strands":
+        return [np.asarray(path.points, dtype=float) for path in layer.paths]
+    from shapely.geometry import LineString
+
+    w = tool.spray_width_mm
+    area = layer.outline.buffer(w / 2.0)
+    if area.is_empty:
+        return []
+    xmin, ymin, xmax, ymax = area.bounds
+    out = []
+    for k, y in enumerate(np.arange(ymin + w / 2.0, ymax, w)):
+        cut = area.intersection(LineString([(xmin - 1.0, y), (xmax + 1.0, y)]))
+        pieces = [
+            np.asarray(piece.coords)[:, :2]
+            for piece in getattr(cut, "geoms", [cut])
+            if piece.geom_type == "LineString" and piece.length > 0
+        ]
+        pieces = [piece[np.argsort(piece[:, 0])] for piece in pieces]
+        pieces.sort(key=lambda piece: piece[0, 0])
+        if k % 2:  # serpentine: every other line right to left
+            pieces = [piece[::-1] for piece in reversed(pieces)]
+        out += pieces
+    return out
+
+
+def _crosslink(em: _Emitter, layer, z: float) -> None:
+    """The cross-linker over what ``layer`` printed, at height ``z``, then its dwell."""
     p = em.profile
     xl = p.crosslinker
-    xmin, xmax, ymin, ymax = bounds
-    ymid = 0.5 * (ymin + ymax)
-    em.raw(f"; cross-linker {xl.select}")
+    feed = xl.feed or p.print_feed
+    em.raw(f"; cross-linker {xl.select} over layer {layer.index} ({xl.coverage})")
     em.move("G0", z=z, feed=p.z_feed)
     _tool_on(em, xl, on=True)
-    em.move("G0", x=xmin, y=ymid, feed=p.travel_feed)
-    em.valve(True, xl)
-    em.move("G1", x=xmax, y=ymid, feed=p.print_feed)
-    em.valve(False, xl)
+    for points in crosslink_passes(layer, xl):
+        em.move("G0", x=points[0][0], y=points[0][1], feed=p.travel_feed)
+        em.valve(True, xl)
+        for x, y in points[1:]:
+            em.move("G1", x=x, y=y, feed=feed)
+        em.valve(False, xl)
     _tool_on(em, xl, on=False)
     em.dwell(xl.dwell_s)
 
@@ -178,8 +214,6 @@ def to_gcode(
     _tool_on(em, ink, on=True)
     if any(c.split(";")[0].strip().upper().split()[:1] == ["G28"] for c in p.start_code):
         em.pos[:] = (p.bed_x[0], p.bed_y[0], p.bed_z[0])  # homed: at the bed's minimum corner
-    xmin, xmax, ymin, ymax, _, _ = toolpath.bounds()
-    part = (xmin, xmax, ymin, ymax)
     th = p.travel_height
     for layer in toolpath.layers:
         z = layer.z_mm
@@ -198,11 +232,12 @@ def to_gcode(
             em.valve(False, ink)
             em.move("G0", z=z + th, feed=p.z_feed)
         if xl.mode == "per-layer" and layer.paths:
-            _crosslink(em, part, z + th)
+            _crosslink(em, layer, z + th)
             _tool_on(em, ink, on=True)
     _tool_on(em, ink, on=False)
     if xl.mode == "end":
-        _crosslink(em, part, toolpath.layers[-1].z_mm + th)
+        top = next(layer for layer in reversed(toolpath.layers) if layer.paths)
+        _crosslink(em, top, toolpath.layers[-1].z_mm + th)
     em.lines.append("; end: valve closed, pressure off")
     for t in p.tools:
         em.raw(*p.valve_commands(t, opened=False))
@@ -231,6 +266,10 @@ def to_gcode(
         "valve_close": " | ".join(p.valve_close),
         "valves": tool_valves(p),
         "crosslinker": f"{xl.select} {xl.mode}, dwell {xl.dwell_s:g} s",
+        "crosslinker_coverage": (
+            f"{xl.coverage}, spray width {xl.spray_width_mm:g} mm, feed "
+            f"{xl.feed or p.print_feed:g} mm/min"
+        ),
     }
     for k, v in (metadata or {}).items():
         header[str(k)] = str(v)

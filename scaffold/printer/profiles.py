@@ -21,6 +21,7 @@ from pathlib import Path
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 CROSSLINK_MODES = ("per-layer", "end", "none")
+CROSSLINK_COVERAGES = ("strands", "raster")
 
 
 def _template_regex(template: str) -> re.Pattern:
@@ -59,6 +60,14 @@ class Tool:
         This tool's valve commands, templates (``{tool}`` is its number); ``M400`` is a fence.
     pressure_set, pressure_off : str
         This tool's pressure commands, templates; empty: regulated by hand.
+    feed : float or None [mm/min]
+        Cross-linker only: feed rate of its passes (``None``: the profile's print feed).
+    coverage : {'strands', 'raster'}
+        Cross-linker only: its passes follow the layer's deposited strands, or raster the
+        layer's outline at ``spray_width_mm`` spacing.
+    spray_width_mm : float [mm]
+        Cross-linker only: the width one pass wets (the raster spacing, and how far from a
+        pass a printed strand still counts as covered).
     """
 
     select: str
@@ -69,6 +78,9 @@ class Tool:
     valve_close: tuple[str, ...] = ()
     pressure_set: str = ""
     pressure_off: str = ""
+    feed: float | None = None
+    coverage: str = "strands"
+    spray_width_mm: float = 1.0
 
     @property
     def number(self) -> int:
@@ -189,6 +201,17 @@ def _tool(table: dict, name: str, source: str, valve: dict, pressure: dict) -> T
             f"printer profile {source}: tools.{name}.mode {mode!r}; valid: "
             f"{', '.join(CROSSLINK_MODES)}"
         )
+    coverage = t.get("coverage", "strands")
+    if coverage not in CROSSLINK_COVERAGES:
+        raise ValueError(
+            f"printer profile {source}: tools.{name}.coverage {coverage!r}; valid: "
+            f"{', '.join(CROSSLINK_COVERAGES)}"
+        )
+    for key in ("feed", "spray_width_mm"):
+        if key in t and not float(t[key]) > 0:
+            raise ValueError(
+                f"printer profile {source}: tools.{name}.{key} must be positive, got {t[key]}"
+            )
     return Tool(
         select=str(_require(t, "select", f"tools.{name}.", source)),
         pressure_kpa=float(t.get("pressure_kpa", 0.0)),
@@ -198,6 +221,9 @@ def _tool(table: dict, name: str, source: str, valve: dict, pressure: dict) -> T
         valve_close=tuple(t.get("valve_close", _require(valve, "close", "valve.", source))),
         pressure_set=str(t.get("pressure_set", pressure.get("set", ""))),
         pressure_off=str(t.get("pressure_off", pressure.get("off", ""))),
+        feed=float(t["feed"]) if "feed" in t else None,
+        coverage=coverage,
+        spray_width_mm=float(t.get("spray_width_mm", 1.0)),
     )
 
 

@@ -7,6 +7,8 @@ anything else is refused) follows the head, the valve and the pressure line by l
 :func:`verify_gcode` reports
 
 * **bounds**: every position inside the profile's bed;
+* **cross-linker**: each layer's printed strands (the top layer's, for a profile dispensing it
+  at the end) within half the cross-linker's spray width of one of its passes;
 * **valve**: per tool (each tool's own valve and pressure commands, from the profile): a valve
   open only on ``G1`` moves (never on a ``G0`` travel) and only while its tool is the active
   one, every valve change behind an ``M400`` fence, and the program ending with every valve
@@ -61,6 +63,8 @@ class Simulation:
     travel_moves: int = 0
     deposits: list[Deposit] = field(default_factory=list)
     crosslinker_moves: int = 0
+    crosslinks: list[Deposit] = field(default_factory=list)
+    """Cross-linker ``G1`` passes (valve open), ``z`` being the bio-ink layer they follow."""
     lo: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
     hi: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
     time_s: float = 0.0
@@ -113,6 +117,7 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
     feed = math.nan
     tool = 0
     valves: dict[int, bool] = {}  # tool (the first of those sharing a valve) -> open
+    layer_z = math.nan  # the last bio-ink layer deposited
     pressure: dict[int, bool] = {}
     last_cmd = ""
     limits = (profile.bed_x, profile.bed_y, profile.bed_z)
@@ -191,6 +196,7 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
                             "valve open on a Z move (deposition must be in the layer plane)",
                         )
                     elif np.hypot(*(target[:2] - pos[:2])) > 1e-9:
+                        layer_z = float(pos[2])
                         sim.deposits.append(
                             Deposit(
                                 line=no,
@@ -201,6 +207,15 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
                         )
                 else:
                     sim.crosslinker_moves += 1
+                    if np.hypot(*(target[:2] - pos[:2])) > 1e-9:
+                        sim.crosslinks.append(
+                            Deposit(
+                                line=no,
+                                z=float(layer_z),
+                                p0=(float(pos[0]), float(pos[1])),
+                                p1=(float(target[0]), float(target[1])),
+                            )
+                        )
             if not np.isnan(pos).any() and not np.isnan(target).any() and feed > 0:
                 sim.time_s += float(np.linalg.norm(target - pos)) / feed * 60.0
             pos = target
@@ -309,6 +324,27 @@ def min_strand_gap(deposits: list[Deposit], *, diameter: float) -> tuple[float, 
     return best, where
 
 
+def uncovered_strands(
+    deposits: list[Deposit], passes: list[Deposit], *, width: float
+) -> list[Deposit]:
+    """The deposits (of one layer) not wholly within ``width / 2`` [mm] (in the plane) of the
+    cross-linker's passes."""
+    import shapely
+
+    if not deposits:
+        return []
+    if not passes:
+        return list(deposits)
+    wet = shapely.buffer(
+        shapely.multilinestrings([[d.p0, d.p1] for d in passes]),
+        width / 2.0 + GCODE_RESOLUTION_MM,
+        quad_segs=4,
+    )
+    shapely.prepare(wet)
+    printed = shapely.linestrings([[d.p0, d.p1] for d in deposits])
+    return [d for d, ok in zip(deposits, shapely.covers(wet, printed), strict=True) if not ok]
+
+
 def _layers(deposits: list[Deposit]) -> dict[float, list[Deposit]]:
     out: dict[float, list[Deposit]] = {}
     for d in deposits:
@@ -404,6 +440,22 @@ def verify_gcode(
             )
     else:
         checks["strand_gap"] = "skipped: no diameter (no plan and no nozzle_mm header)"
+    xl = profile.crosslinker
+    if xl.mode == "none":
+        checks["crosslink"] = "skipped: the profile dispenses no cross-linker"
+    elif by_z:
+        checks["crosslink"] = "checked"
+        passes = _layers(sim.crosslinks)
+        for z in sorted(by_z) if xl.mode == "per-layer" else sorted(by_z)[-1:]:
+            bad = uncovered_strands(by_z[z], passes.get(z, []), width=xl.spray_width_mm)
+            if bad:
+                sim.error(
+                    "crosslink",
+                    bad[0].line,
+                    f"layer at Z{z:.3f}: {len(bad)} of its {len(by_z[z])} deposition moves are "
+                    f"not covered by the cross-linker ({xl.select}: no pass within "
+                    f"{xl.spray_width_mm / 2:g} mm of them)",
+                )
     outside = 0
     regions_out = []
     if plan is not None:

@@ -9,12 +9,13 @@
 ; paths: 4
 ; deposited_length_mm: 104.5
 ; material_volume_mm3: 13.133
-; estimated_time_s: 28.7
-; bounds_mm: X 20.200 29.800 Y 20.200 25.800 Z 0.400 1.800
+; estimated_time_s: 32.9
+; bounds_mm: X 19.250 30.750 Y 20.000 26.000 Z 0.400 1.800
 ; valve_open: M400 | M750 T{tool}
 ; valve_close: M400 | M751 T{tool}
 ; valves: T0 M400 | M750 T0 / M400 | M751 T0; T1 M400 | M750 T1 / M400 | M751 T1
 ; crosslinker: T1 end, dwell 10 s
+; crosslinker_coverage: raster, spray width 1.5 mm, feed 900 mm/min
 ; end of header
 G21
 G90
@@ -138,14 +139,54 @@ M751 T0
 G4 P100
 G0 Z1.800 F300
 M773 T0 P0
-; cross-linker T1
+; cross-linker T1 over layer 1 (raster)
 T1
 M773 T1 P15
+G0 X19.250 Y20.000 F1800
+M400
+M750 T1
+G4 P150
+G1 X30.750 F900
+M400
+M751 T1
+G4 P100
+G0 Y21.500 F1800
+M400
+M750 T1
+G4 P150
+G1 X19.250 F900
+M400
+M751 T1
+G4 P100
 G0 Y23.000 F1800
 M400
 M750 T1
 G4 P150
-G1 X29.800 F480
+G1 X24.265 F900
+M400
+M751 T1
+G4 P100
+G0 X25.735 F1800
+M400
+M750 T1
+G4 P150
+G1 X30.750 F900
+M400
+M751 T1
+G4 P100
+G0 Y24.500 F1800
+M400
+M750 T1
+G4 P150
+G1 X19.250 F900
+M400
+M751 T1
+G4 P100
+G0 Y26.000 F1800
+M400
+M750 T1
+G4 P150
+G1 X30.750 F900
 M400
 M751 T1
 G4 P100

@@ -43,6 +43,9 @@ Klipper would run the probe's ``M105`` whatever it had).
 Limits: one line in flight (advanced ``ok`` buffer counts are parsed, not used to send ahead);
 without advanced ``ok`` line numbers, an ``ok`` the firmware sends twice for one line would be
 taken for the next line's (it still runs once, but the count would run ahead).
+The probe's and the safe state's ``M105`` are told by the temperatures their ``ok`` carries
+(Marlin always reports ``T:``, ``T:0`` without a sensor); a firmware answering ``M105`` with a
+bare ``ok`` leaves such a line uncertain and the safe state "sent, not acknowledged".
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ import os
 import re
 import tomllib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
@@ -144,30 +145,44 @@ class PrinterProfile:
         templates = tool.valve_open if opened else tool.valve_close
         return tuple(self.fill(c, tool=tool.number) for c in templates)
 
+    @cached_property
+    def _classifier(self) -> tuple[dict, list]:
+        valves: dict[str, tuple[str, int]] = {}
+        for t in self.tools:
+            for opened in (True, False):
+                for c in self.valve_commands(t, opened=opened):
+                    if c.strip().upper() != "M400":
+                        valves.setdefault(
+                            c.strip().upper(), ("open" if opened else "close", t.number)
+                        )
+        pressures = [
+            (_template_regex(template.replace("{tool}", str(t.number))), t.number)
+            for t in self.tools
+            for template in (t.pressure_set, t.pressure_off)
+            if template
+        ]
+        return valves, pressures
+
     def classify(self, command: str) -> tuple[str, int, float | None] | None:
         """What ``command`` does to a tool: ``('open' | 'close', tool, None)`` for a valve command
         (the ``M400`` fence is not one), ``('pressure', tool, kpa)`` for a pressure command, or
         ``None``."""
+        valves, pressures = self._classifier
         text = command.strip()
-        for t in self.tools:
-            for opened in (True, False):
-                for c in self.valve_commands(t, opened=opened):
-                    if c.strip().upper() != "M400" and c.strip().upper() == text.upper():
-                        return ("open" if opened else "close", t.number, None)
-        for t in self.tools:
-            for template in (t.pressure_set, t.pressure_off):
-                if not template:
-                    continue
-                m = _template_regex(template.replace("{tool}", str(t.number))).match(text)
-                if m:
-                    g = m.groupdict()
-                    if g.get("kpa") is not None:
-                        kpa = float(g["kpa"])
-                    elif g.get("fraction") is not None:
-                        kpa = float(g["fraction"]) * self.full_scale_kpa
-                    else:
-                        kpa = 0.0
-                    return ("pressure", t.number, kpa)
+        hit = valves.get(text.upper())
+        if hit is not None:
+            return (hit[0], hit[1], None)
+        for pattern, tool in pressures:
+            m = pattern.match(text)
+            if m:
+                g = m.groupdict()
+                if g.get("kpa") is not None:
+                    kpa = float(g["kpa"])
+                elif g.get("fraction") is not None:
+                    kpa = float(g["fraction"]) * self.full_scale_kpa
+                else:
+                    kpa = 0.0
+                return ("pressure", tool, kpa)
         return None
 
     def within_bed(self, x: float, y: float, z: float) -> bool:

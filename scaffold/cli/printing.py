@@ -232,7 +232,7 @@ class _Controls:
 def _job_profile(path: Path, text: str, printer: str | None):
     """The profile to stream ``text`` with: ``--printer`` or the one its header names; a job
     written for another profile (or with other valve commands) is refused."""
-    from scaffold.printer.gcode import read_header
+    from scaffold.printer.gcode import read_header, tool_valves
     from scaffold.printer.profiles import builtin_profiles, load_profile
 
     header = read_header(text)
@@ -251,8 +251,6 @@ def _job_profile(path: Path, text: str, printer: str | None):
             f"{profile.name!r}: its valve and pressure commands are another printer's; give "
             f"--printer {named} or leave --printer out"
         )
-    from scaffold.printer.gcode import tool_valves
-
     if "valves" in header and header["valves"] != tool_valves(profile):
         raise ValueError(
             f"{path} was written with valve commands '{header['valves']}', but profile "

@@ -96,6 +96,11 @@ def test_job_lines_strip_comments_and_refuse_numbered_lines():
         ("rs N7", "resend", 7),
         ("Error:checksum mismatch, Last Line: 4", "error", 4),
         ("busy: processing", "busy", None),
+        ("echo:busy: processing", "busy", None),  # Marlin 2.x
+        ("echo:busy: paused for user", "busy", None),
+        ("//action:cancel", "action", None),
+        ("// action:pause", "action", None),  # Klipper
+        ("Error:expected line 5 got 4", "error", None),  # Repetier
         ("wait", "wait", None),
         ("start", "start", None),
         ("echo:Unknown command", "echo", None),

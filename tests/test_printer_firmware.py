@@ -382,6 +382,27 @@ def test_3_klipper_line_never_answered_is_left_uncertain_not_probed():
     assert fw.job() == [j.command for j in job[:4]]  # once; no probe ran either
 
 
+def test_virtual_printer_takes_printcores_handshake():
+    # Printrun's printcore resets numbering with 'N-1 M110 N-1*125' and numbers the job from 0,
+    # as Marlin allows (M110's own N sets the last line). The virtual printer refused the
+    # negative number, so printcore's first line never ran (found streaming with printcore
+    # 2.2.0 against it).
+    from scaffold.printer.protocol import frame
+
+    printer = VirtualPrinter(PROFILE, time_scale=0.0)
+    port = printer.serial()
+    try:
+        assert frame(-1, "M110 N-1") == "N-1 M110 N-1*125"
+        lines = [frame(-1, "M110 N-1"), frame(0, "G28"), frame(1, "G90"), frame(2, "G1 X2 Y2")]
+        port.write("".join(f"{line}\n" for line in lines).encode())
+        deadline = time.monotonic() + 2.0
+        while len(printer.job_commands()) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        port.close()
+    assert printer.job_commands() == ["G28", "G90", "G1 X2 Y2"]
+
+
 # ---- 4: the job's profile ----------------------------------------------------------------------
 
 

@@ -142,7 +142,7 @@ def unframe(line: str) -> Frame:
             raise ValueError(f"checksum {given!r} is not a number")
         checksum_ok = payload.isascii() and checksum(payload) == int(given)
         line = payload
-    m = re.match(r"[Nn](\d+)\s*", line)
+    m = re.match(r"[Nn](-?\d+)\s*", line)  # printcore resets with N-1 M110 N-1
     if m:
         return Frame(
             number=int(m.group(1)), command=line[m.end() :].strip(), checksum_ok=checksum_ok

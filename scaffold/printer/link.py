@@ -760,6 +760,11 @@ class PrinterLink:
             Commands sent (numbered) before line ``start``, e.g. :func:`resume_commands`.
         progress : callable, optional
             ``progress(executed, total)`` after each job line (counting from ``start``).
+
+        Raises
+        ------
+        ValueError
+            ``start`` is outside the job.
         """
         if not 0 <= start <= len(job):
             raise ValueError(f"start line {start + 1} is outside the job (1-{len(job)})")

@@ -96,6 +96,11 @@ def test_job_lines_strip_comments_and_refuse_numbered_lines():
         ("rs N7", "resend", 7),
         ("Error:checksum mismatch, Last Line: 4", "error", 4),
         ("busy: processing", "busy", None),
+        ("echo:busy: processing", "busy", None),  # Marlin 2.x
+        ("echo:busy: paused for user", "busy", None),
+        ("//action:cancel", "action", None),
+        ("// action:pause", "action", None),  # Klipper
+        ("Error:expected line 5 got 4", "error", None),  # Repetier
         ("wait", "wait", None),
         ("start", "start", None),
         ("echo:Unknown command", "echo", None),
@@ -230,7 +235,8 @@ def test_reboot_stops_without_replay_and_closes_the_valve():
     assert printer.job_commands(boot=1) == []  # nothing replayed after the reboot
     assert report.executed == 8 and report.uncertain == 8
     after = [e.command for e in printer.executed if e.boot == 1]
-    assert after == list(PROFILE.safe_commands)  # only the safe state was sent
+    # only the safe state was sent, and the M105 whose answer proves it was taken
+    assert after == [*PROFILE.safe_commands, "M105"]
     assert report.safe_state_sent and report.safe_state_acknowledged
     assert not printer.valve_open
 
@@ -323,7 +329,8 @@ def test_stop_request_stops_after_the_line_in_flight():
     report, printer = stream(job, control=control)
     assert report.stopped == "--abort" and report.executed == 10 and report.uncertain is None
     assert printer.job_commands() == commands(job)[:10]
-    assert printer.executed[-1].command == PROFILE.safe_commands[-1]
+    tail = [e.command for e in printer.executed[-len(PROFILE.safe_commands) - 1 :]]
+    assert tail == [*PROFILE.safe_commands, "M105"]
     assert not printer.valve_open
 
 
@@ -385,7 +392,14 @@ def test_other_profiles_stop_with_valve_closed_and_pressure_off(profile):
     opening = [prof.fill(c, tool=tool) for c in prof.valve_open]
     pressure = [prof.fill(prof.pressure_set, tool=tool, kpa=80.0)]
     job = job_lines(["G28", "G90", *pressure, *opening] + [f"G1 X{i}.25 Y1 F600" for i in range(8)])
-    report, printer = stream(job, faults=[Fault(kind="lost-ok", line=7)], profile=prof)
+    # Klipper never refuses a duplicate, so a lost ok is not recovered there by sending the line
+    # again (see test_printer_firmware); a slow line with keep-alive is, everywhere.
+    fault = (
+        Fault(kind="busy", line=7, seconds=0.4, interval=0.05)
+        if prof.firmware == "klipper"
+        else Fault(kind="lost-ok", line=7)
+    )
+    report, printer = stream(job, faults=[fault], profile=prof)
     assert report.finished and printer.job_commands() == commands(job)
     last = [e for e in printer.executed if e.number is not None][-1]
     assert last.valve_open and last.pressure_kpa == pytest.approx(80.0, abs=0.6)  # 3 decimals
@@ -473,7 +487,8 @@ def test_pyserial_socket_url(tmp_path):
 
 
 class ScriptedPort:
-    """A port whose firmware answers ``ok`` except where a line number has a scripted answer."""
+    """A port whose firmware answers ``ok`` (``M105``: with temperatures, as Marlin does) except
+    where a line number has a scripted answer."""
 
     def __init__(self, answers):
         self.answers, self.sent, self.buf, self.timeout, self.port = answers, [], b"", 0.01, "x"
@@ -482,7 +497,8 @@ class ScriptedPort:
         text = data.decode().strip()
         self.sent.append(text)
         number = unframe(text).number if text.startswith("N") else None
-        self.buf += self.answers.pop(number, b"ok\n")
+        plain = b"ok T:25.0 /0.0\n" if "M105" in text else b"ok\n"
+        self.buf += self.answers.pop(number, plain)
         return len(data)
 
     @property
@@ -510,7 +526,7 @@ def test_request_for_an_acknowledged_line_is_refused_not_replayed():
     assert numbered[:4] == [1, 2, 3, 4] and numbered.count(1) == 1  # nothing sent again
     assert port.sent[5] == "N5 M105*34"  # the probe after the stop: accepted, so line 4 ran
     assert report.executed == 4 and report.uncertain is None
-    assert port.sent[-1] == PROFILE.safe_commands[-1]
+    assert port.sent[-3:] == [*PROFILE.safe_commands, "M105"]
 
 
 def test_line_number_errors_are_told_from_damaged_lines():

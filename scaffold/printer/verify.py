@@ -7,8 +7,12 @@ anything else is refused) follows the head, the valve and the pressure line by l
 :func:`verify_gcode` reports
 
 * **bounds**: every position inside the profile's bed;
-* **valve**: open only on ``G1`` moves (never on a ``G0`` travel), every valve change behind an
-  ``M400`` fence, and the program ending valve closed and pressure off;
+* **cross-linker**: each layer's printed strands (the top layer's, for a profile dispensing it
+  at the end) within half the cross-linker's spray width of one of its passes;
+* **valve**: per tool (each tool's own valve and pressure commands, from the profile): a valve
+  open only on ``G1`` moves (never on a ``G0`` travel) and only while its tool is the active
+  one, every valve change behind an ``M400`` fence, and the program ending with every valve
+  closed and every pressure off;
 * with a plan (the hierarchical JSON toolpath): **strands outside the contour** (deposited
   material, the strand centre line widened by half the diameter, beyond the layer's outline),
   the **minimum gap** between neighbouring parallel strands (below the strand diameter they
@@ -59,6 +63,8 @@ class Simulation:
     travel_moves: int = 0
     deposits: list[Deposit] = field(default_factory=list)
     crosslinker_moves: int = 0
+    crosslinks: list[Deposit] = field(default_factory=list)
+    """Cross-linker ``G1`` passes (valve open), ``z`` being the bio-ink layer they follow."""
     lo: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
     hi: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
     time_s: float = 0.0
@@ -70,33 +76,6 @@ class Simulation:
 
     def error(self, kind: str, line: int, message: str) -> None:
         self.errors.append((kind, line, message))
-
-
-def _template_regex(template: str) -> re.Pattern:
-    """A regex for a filled-in command template (placeholders become number groups)."""
-    parts = re.split(r"(\{tool\}|\{kpa\}|\{fraction\}|\{ms\})", template.strip())
-    out = []
-    for part in parts:
-        if part == "{tool}":
-            out.append(r"(?P<tool>\d+)")
-        elif part in ("{kpa}", "{fraction}"):
-            out.append(r"(?P<value>[-+]?\d*\.?\d+(?:[eE][-+]?\d+)?)")
-        elif part == "{ms}":
-            out.append(r"(?P<ms>\d+)")
-        else:
-            out.append(re.escape(part))
-    return re.compile("^" + r"\s*".join("".join(out).split(r"\ ")) + "$", re.IGNORECASE)
-
-
-def _valve_commands(profile: PrinterProfile, which: tuple[str, ...]) -> dict[str, int | None]:
-    """Filled valve commands (the non-fence ones) -> tool they act on (None: any)."""
-    out = {}
-    for tmpl in which:
-        if tmpl.strip().upper() == "M400":
-            continue
-        for tool in (0, 1, 2, 3):
-            out[profile.fill(tmpl, tool=tool).strip().upper()] = tool if "{tool}" in tmpl else None
-    return out
 
 
 def simulate(text: str, profile: PrinterProfile) -> Simulation:
@@ -115,16 +94,19 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
     from scaffold.printer.gcode import read_header
 
     sim = Simulation(header=read_header(text))
-    opens = _valve_commands(profile, profile.valve_open)
-    closes = _valve_commands(profile, profile.valve_close)
-    fenced = any(c.strip().upper() == "M400" for c in profile.valve_open)
-    pset = _template_regex(profile.pressure_set) if profile.pressure_set else None
-    poff = (
-        _template_regex(profile.pressure_off)
-        if profile.pressure_off and "{" in profile.pressure_off
-        else None
-    )
-    poff_plain = profile.pressure_off.strip().upper() if profile.pressure_off else None
+    fenced = {
+        t.number: any(c.strip().upper() == "M400" for c in t.valve_open) for t in profile.tools
+    }
+
+    def sharing(command: str, opened: bool) -> list[int]:
+        """The tools whose valve ``command`` opens (closes): two where they share one valve."""
+        upper = command.strip().upper()
+        return [
+            t.number
+            for t in profile.tools
+            if upper in (c.strip().upper() for c in profile.valve_commands(t, opened=opened))
+        ]
+
     ink = profile.bioink.number
     profile_lines = {
         c.split(";")[0].strip().upper()
@@ -134,7 +116,8 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
     absolute = True
     feed = math.nan
     tool = 0
-    valve_open = False
+    valves: dict[int, bool] = {}  # tool (the first of those sharing a valve) -> open
+    layer_z = math.nan  # the last bio-ink layer deposited
     pressure: dict[int, bool] = {}
     last_cmd = ""
     limits = (profile.bed_x, profile.bed_y, profile.bed_z)
@@ -144,34 +127,36 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
             continue
         upper = line.upper()
         head = upper.split()[0]
-        if upper in opens or upper in closes:
-            opening = upper in opens
-            target = (opens if opening else closes)[upper]
-            if target is None or target == tool:
-                if opening != valve_open:
-                    sim.valve_changes += 1
-                    if fenced and last_cmd != "M400":
-                        sim.error(
-                            "fence",
-                            no,
-                            f"valve {'opened' if opening else 'closed'} without "
-                            "an M400 fence before it (moves still queued would run with the "
-                            "wrong valve state)",
-                        )
-                valve_open = opening
+        what = profile.classify(line)
+        if what is not None and what[0] in ("open", "close"):
+            opening = what[0] == "open"
+            owners = sharing(line, opening)
+            key = owners[0]
+            if opening and len(owners) == 1 and key != tool:
+                sim.error(
+                    "valve",
+                    no,
+                    f"T{key}'s valve opened while T{tool} is the active tool (a tool's valve "
+                    "may only be open while that tool is active)",
+                )
+            if opening != valves.get(key, False):
+                sim.valve_changes += 1
+                if fenced.get(key, False) and last_cmd != "M400":
+                    sim.error(
+                        "fence",
+                        no,
+                        f"valve {'opened' if opening else 'closed'} without "
+                        "an M400 fence before it (moves still queued would run with the "
+                        "wrong valve state)",
+                    )
+            valves[key] = opening
             last_cmd = upper
             continue
-        if pset is not None and (m := pset.match(line)):
-            t = int(m.group("tool")) if "tool" in m.groupdict() else tool
-            pressure[t] = float(m.group("value")) > 0
+        if what is not None:  # a pressure command
+            pressure[what[1]] = (what[2] or 0.0) > 0
             last_cmd = upper
             continue
-        if (poff is not None and poff.match(line)) or (poff_plain and upper == poff_plain):
-            m = poff.match(line) if poff is not None else None
-            t = int(m.group("tool")) if m is not None and "tool" in m.groupdict() else tool
-            pressure[t] = False
-            last_cmd = upper
-            continue
+        valve_open = any(valves.values())
         words = dict((k.upper(), float(v)) for k, v in _WORD.findall(line))
         if head in ("G0", "G1", "G00", "G01"):
             target = pos.copy()
@@ -211,6 +196,7 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
                             "valve open on a Z move (deposition must be in the layer plane)",
                         )
                     elif np.hypot(*(target[:2] - pos[:2])) > 1e-9:
+                        layer_z = float(pos[2])
                         sim.deposits.append(
                             Deposit(
                                 line=no,
@@ -221,6 +207,15 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
                         )
                 else:
                     sim.crosslinker_moves += 1
+                    if np.hypot(*(target[:2] - pos[:2])) > 1e-9:
+                        sim.crosslinks.append(
+                            Deposit(
+                                line=no,
+                                z=float(layer_z),
+                                p0=(float(pos[0]), float(pos[1])),
+                                p1=(float(target[0]), float(target[1])),
+                            )
+                        )
             if not np.isnan(pos).any() and not np.isnan(target).any() and feed > 0:
                 sim.time_s += float(np.linalg.norm(target - pos)) / feed * 60.0
             pos = target
@@ -253,10 +248,15 @@ def simulate(text: str, profile: PrinterProfile) -> Simulation:
                 "G0 G1 G4 G21 G28 G90 G91, M codes and tool selects)",
             )
         last_cmd = upper
-    sim.end_valve_open = valve_open
+    open_at_end = sorted(t for t, is_open in valves.items() if is_open)
+    sim.end_valve_open = bool(open_at_end)
     sim.end_pressure_on = sorted(t for t, on in pressure.items() if on)
-    if valve_open:
-        sim.error("valve", 0, "the program ends with the valve open")
+    if open_at_end:
+        sim.error(
+            "valve",
+            0,
+            f"the program ends with the valve of {', '.join(f'T{t}' for t in open_at_end)} open",
+        )
     if sim.end_pressure_on:
         sim.error(
             "pressure",
@@ -322,6 +322,27 @@ def min_strand_gap(deposits: list[Deposit], *, diameter: float) -> tuple[float, 
                     best, where = float(gap), int(lines[idx[j]])
                     break
     return best, where
+
+
+def uncovered_strands(
+    deposits: list[Deposit], passes: list[Deposit], *, width: float
+) -> list[Deposit]:
+    """The deposits (of one layer) not wholly within ``width / 2`` [mm] (in the plane) of the
+    cross-linker's passes."""
+    import shapely
+
+    if not deposits:
+        return []
+    if not passes:
+        return list(deposits)
+    wet = shapely.buffer(
+        shapely.multilinestrings([[d.p0, d.p1] for d in passes]),
+        width / 2.0 + GCODE_RESOLUTION_MM,
+        quad_segs=4,
+    )
+    shapely.prepare(wet)
+    printed = shapely.linestrings([[d.p0, d.p1] for d in deposits])
+    return [d for d, ok in zip(deposits, shapely.covers(wet, printed), strict=True) if not ok]
 
 
 def _layers(deposits: list[Deposit]) -> dict[float, list[Deposit]]:
@@ -419,6 +440,22 @@ def verify_gcode(
             )
     else:
         checks["strand_gap"] = "skipped: no diameter (no plan and no nozzle_mm header)"
+    xl = profile.crosslinker
+    if xl.mode == "none":
+        checks["crosslink"] = "skipped: the profile dispenses no cross-linker"
+    elif by_z:
+        checks["crosslink"] = "checked"
+        passes = _layers(sim.crosslinks)
+        for z in sorted(by_z) if xl.mode == "per-layer" else sorted(by_z)[-1:]:
+            bad = uncovered_strands(by_z[z], passes.get(z, []), width=xl.spray_width_mm)
+            if bad:
+                sim.error(
+                    "crosslink",
+                    bad[0].line,
+                    f"layer at Z{z:.3f}: {len(bad)} of its {len(by_z[z])} deposition moves are "
+                    f"not covered by the cross-linker ({xl.select}: no pass within "
+                    f"{xl.spray_width_mm / 2:g} mm of them)",
+                )
     outside = 0
     regions_out = []
     if plan is not None:

@@ -312,9 +312,19 @@ def paint_spheres_sorted(
         x0 = wp.max(c[2] - mxx, 0)
         x1 = wp.min(c[2] + mxx, nx - 1)
         for bz in range(z0 // block, z1 // block + 1):
+            # squared distance from the centre to the block's nearest voxel, per axis
+            gz = float(wp.max(wp.max(bz * block - c[0], c[0] - (bz * block + block - 1)), 0))
+            gz = gz * spacing[0]
             for by in range(y0 // block, y1 // block + 1):
+                gy = float(wp.max(wp.max(by * block - c[1], c[1] - (by * block + block - 1)), 0))
+                gy = gy * spacing[1]
                 for bx in range(x0 // block, x1 // block + 1):
-                    if free[bz, by, bx] > 0:
+                    gx = float(
+                        wp.max(wp.max(bx * block - c[2], c[2] - (bx * block + block - 1)), 0)
+                    )
+                    gx = gx * spacing[2]
+                    # a block the sphere does not reach, or with nothing left to paint: skip
+                    if free[bz, by, bx] > 0 and gz * gz + gy * gy + gx * gx < r2:
                         kb0 = bx * block
                         kb1 = wp.min(kb0 + block - 1, x1)
                         kb0 = wp.max(kb0, x0)

@@ -559,27 +559,37 @@ def analyze(
             stats = {}
             for phase in ("bone", "pores"):
                 name = f"local thickness ({phase})"
-                found = stage(f"{name}: reach", th.max_radius_brick, bricks, inp=inp, phase=phase)
-                if not any(f[3] for f in found):
-                    raise ValueError("the region holds only one phase; local thickness needs both")
-                radius = max(f[0] for f in found)
-                _, t_halo = th.paint_halo(radius, vox[0], morph.RIDGE_HOOD)
-                t_bricks = bk.plan_bricks(
+                one = bk.plan_bricks(
                     lazy.shape,
                     budget_bytes=budget,
                     bytes_per_voxel=th.THICKNESS_BYTES_PER_VOXEL,
-                    halo=t_halo + inp.smooth_reach,
+                    halo=inp.smooth_reach,
                     core_slices=brick_slices,
                 )
-                parts_t = stage(
-                    name,
-                    th.thickness_brick,
-                    t_bricks,
-                    inp=inp,
-                    phase=phase,
-                    radius_mm=radius,
-                    shown=k,
-                )
+                if len(one) == 1:  # the whole volume at once: its own largest sphere
+                    t_bricks, t_halo = one, 0
+                    parts_t = stage(name, th.thickness_brick, one, inp=inp, phase=phase,
+                                    radius_mm=None, shown=k)  # fmt: skip
+                    radius = parts_t[0].radius_mm
+                else:
+                    found = stage(
+                        f"{name}: reach", th.max_radius_brick, bricks, inp=inp, phase=phase
+                    )
+                    if not any(f[3] for f in found):
+                        raise ValueError(
+                            "the region holds only one phase; local thickness needs both"
+                        )
+                    radius = max(f[0] for f in found)
+                    _, t_halo = th.paint_halo(radius, vox[0], morph.RIDGE_HOOD)
+                    t_bricks = bk.plan_bricks(
+                        lazy.shape,
+                        budget_bytes=budget,
+                        bytes_per_voxel=th.THICKNESS_BYTES_PER_VOXEL,
+                        halo=t_halo + inp.smooth_reach,
+                        core_slices=brick_slices,
+                    )
+                    parts_t = stage(name, th.thickness_brick, t_bricks, inp=inp, phase=phase,
+                                    radius_mm=radius, shown=k)  # fmt: skip
                 table = th.ValueCounts.merge(p.table for p in parts_t)
                 stats[phase] = th.thickness_stats(table)
                 shown[phase] = next(p.shown for p in parts_t if p.shown is not None)

@@ -179,6 +179,7 @@ class BrickThickness:
     shown: np.ndarray | None  # (Y, X) float32 map of the shown slice, when it is in the core
     ridge_spheres: int
     core_map: np.ndarray | None = None  # (core, Y, X) float32, when asked for
+    radius_mm: float = 0.0  # the largest sphere the brick was painted for
 
 
 def thickness_brick(
@@ -186,7 +187,8 @@ def thickness_brick(
 ) -> BrickThickness:
     """Local thickness [mm] of the core's ``phase`` voxels (pass 2, see the module doc).
 
-    ``keep`` returns the core's whole map too (``core_map``).
+    ``keep`` returns the core's whole map too (``core_map``). ``radius_mm=None`` takes a brick
+    that is the whole volume and finds the largest sphere itself (no first pass needed).
     """
     from kernels.imaging import paint_spheres
     from scaffold.imaging import morphometry as morph
@@ -196,7 +198,10 @@ def thickness_brick(
     vol = inp.volume
     nz = vol.shape[0]
     vox = vol.voxel_size_mm
-    reach, halo = paint_halo(radius_mm, vox[0], morph.RIDGE_HOOD)
+    whole = radius_mm is None
+    if whole and (brick.z0, brick.z1) != (0, nz):
+        raise ValueError("radius_mm=None (found here) needs the brick to be the whole volume")
+    reach, halo = (nz, nz) if whole else paint_halo(radius_mm, vox[0], morph.RIDGE_HOOD)
     a, b = brick.reach(halo, nz)
     s = _phase_slab(inp, a, b, phase)
     c0, c1 = brick.z0 - a, brick.z1 - a
@@ -206,8 +211,12 @@ def thickness_brick(
         inside = shown is not None and brick.z0 <= shown < brick.z1
         view = zero[shown - brick.z0] if inside else None
         return BrickThickness(ValueCounts.of(zero[:0]), view, 0, zero if keep else None)
+    if whole and not s.other.any():
+        raise ValueError("the region holds only one phase; local thickness needs both")
     dist = distance_to_other(s.other, vox, device=dev)
     dist[~s.target] = 0.0
+    if whole:  # the whole volume: every distance is exact, the largest is the reach
+        radius_mm = float(dist.max())
     # centres that can reach the core, and the ridge test on them
     p0, p1 = max(0, c0 - reach), min(b - a, c1 + reach)
     h0, h1 = max(0, p0 - morph.RIDGE_HOOD), min(b - a, p1 + morph.RIDGE_HOOD)
@@ -248,5 +257,9 @@ def thickness_brick(
     if shown is not None and brick.z0 <= shown < brick.z1:
         view = thick[shown - brick.z0].copy()
     return BrickThickness(
-        ValueCounts.of(thick[target_core]), view, len(centres), thick if keep else None
+        ValueCounts.of(thick[target_core]),
+        view,
+        len(centres),
+        thick if keep else None,
+        radius_mm=float(radius_mm),
     )

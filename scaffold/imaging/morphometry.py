@@ -197,7 +197,6 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     skipping painted runs of a row (``kernels.imaging.paint_spheres_sorted``). Both equal the
     maximum over every voxel's own sphere, the brute-force definition.
     """
-    from kernels.imaging import paint_spheres
     from scaffold.imaging.distance import distance_transform
 
     phase, vox, roi = _prepare(phase, voxel_size_mm, roi)
@@ -212,7 +211,6 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     dist = distance_transform(other, vox, device=dev)
     del other
     dist[~target] = 0.0  # spheres are centred in the phase, inside the ROI
-    spacing = wp.vec3(*vox)
     dist_w = wp.array(dist, dtype=float, device=dev)
     ridge_w = distance_ridge_flags(dist_w, float(dist.max()), vox)
     ridge = ridge_w.numpy()
@@ -223,23 +221,35 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     radii = dist[tuple(centres.T)].astype(np.float32)
     del dist
     dist_w.zero_()  # reuse as the radius map
-    if dist_w.device.is_cpu:
-        _paint_sorted_cpu(centres, radii, target, vox, dist_w)
-    else:
-        wp.launch(
-            paint_spheres,
-            dim=len(centres),
-            inputs=[
-                wp.array(centres, dtype=wp.vec3i, device=dev),
-                wp.array(radii, dtype=float, device=dev),
-                spacing,
-            ],
-            outputs=[dist_w],
-            device=dev,
-        )
+    paint_ridge_spheres(centres, radii, target, vox, dist_w)
     radius = dist_w.numpy()
     radius[~target] = 0.0
     return 2.0 * radius
+
+
+def paint_ridge_spheres(centres, radii, target, voxel_size_mm, radius_map) -> None:
+    """Paint spheres into ``radius_map`` (zeros, float32 Warp array) on its device: the largest
+    radius of the spheres holding each voxel. On the CPU largest first, each ``target`` voxel
+    once (:func:`_paint_sorted_cpu`); on CUDA every sphere at once with an atomic maximum."""
+    from kernels.imaging import paint_spheres
+
+    wp = warp()
+    vox = voxel_triple(voxel_size_mm)
+    if radius_map.device.is_cpu:
+        _paint_sorted_cpu(centres, radii, target, vox, radius_map)
+        return
+    dev = radius_map.device
+    wp.launch(
+        paint_spheres,
+        dim=len(centres),
+        inputs=[
+            wp.array(centres, dtype=wp.vec3i, device=dev),
+            wp.array(radii, dtype=float, device=dev),
+            wp.vec3(*vox),
+        ],
+        outputs=[radius_map],
+        device=dev,
+    )
 
 
 def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:

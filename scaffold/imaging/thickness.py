@@ -190,7 +190,6 @@ def thickness_brick(
     ``keep`` returns the core's whole map too (``core_map``). ``radius_mm=None`` takes a brick
     that is the whole volume and finds the largest sphere itself (no first pass needed).
     """
-    from kernels.imaging import paint_spheres
     from scaffold.imaging import morphometry as morph
 
     wp = warp()
@@ -223,7 +222,6 @@ def thickness_brick(
     sub = np.ascontiguousarray(dist[h0:h1])
     sub[~np.isfinite(sub)] = 0.0  # cannot happen for a phase voxel with an other phase
     del dist
-    spacing = wp.vec3(*vox)
     dist_w = wp.array(sub, dtype=float, device=dev)
     ridge_w = morph.distance_ridge_flags(dist_w, float(radius_mm), vox)
     ridge = ridge_w.numpy()
@@ -237,20 +235,7 @@ def thickness_brick(
     centres[:, 0] += h0 - c0  # into core coordinates
     on_device = PAINT_ON_DEVICE and not wp.get_device(dev).is_cpu
     radius = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
-    if radius.device.is_cpu:
-        morph._paint_sorted_cpu(centres, radii, target_core, vox, radius)
-    else:
-        wp.launch(
-            paint_spheres,
-            dim=len(centres),
-            inputs=[
-                wp.array(centres, dtype=wp.vec3i, device=dev),
-                wp.array(radii, dtype=float, device=dev),
-                spacing,
-            ],
-            outputs=[radius],
-            device=dev,
-        )
+    morph.paint_ridge_spheres(centres, radii, target_core, vox, radius)
     thick = 2.0 * radius.numpy()
     thick[~target_core] = 0.0
     view = None

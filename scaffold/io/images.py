@@ -55,7 +55,7 @@ import numpy as np
 from scaffold.imaging.volume import LazyVolume, Volume, voxel_triple
 from scaffold.io.dicom import open_dicom
 from scaffold.io.nrrd_nifti import open_nifti, open_nrrd
-from scaffold.io.slabs import Opened, check_length, native
+from scaffold.io.slabs import Opened, check_length, grey2d, native
 from scaffold.io.tiff import Z_ASSUMED, open_tiff
 
 IMAGE_EXTENSIONS = (".png", ".bmp", ".jpg", ".jpeg")
@@ -73,16 +73,6 @@ def _names(items, limit: int = 5) -> str:
     items = list(items)
     text = ", ".join(str(i) for i in items[:limit])
     return text + (f" and {len(items) - limit} more" if len(items) > limit else "")
-
-
-def _grey(img: np.ndarray, name: str) -> np.ndarray:
-    """A 2-D grey image from a grey, RGB or RGBA one (ITU-R 709 luma, the scale kept)."""
-    if img.ndim == 3 and img.shape[-1] in (3, 4):
-        rgb = img[..., :3].astype(np.float64)
-        img = rgb @ np.array([0.2125, 0.7154, 0.0721])
-    if img.ndim != 2:
-        raise ValueError(f"{name}: expected a 2-D image, got shape {img.shape}")
-    return img
 
 
 # --- PNG / BMP / JPEG ---
@@ -118,7 +108,7 @@ class PictureSlabs:
             raise ValueError(
                 f"{self.path}: not a readable image ({type(exc).__name__}: {exc})"
             ) from None
-        return _grey(np.asarray(img), self.path)[np.newaxis]
+        return grey2d(np.asarray(img), self.path)[np.newaxis]
 
 
 def _open_picture(path: Path) -> Opened:

@@ -161,3 +161,13 @@ def rescale(raw: np.ndarray, slope: float, intercept: float, dtype) -> np.ndarra
         return (raw.astype(np.int64) * int(slope) + int(intercept)).astype(dtype)
     f = np.float64 if dtype == np.float64 else np.float32
     return (raw.astype(f) * f(slope) + f(intercept)).astype(dtype, copy=False)
+
+
+def grey2d(img: np.ndarray, name: str) -> np.ndarray:
+    """A 2-D grey image from a grey, RGB or RGBA one (ITU-R 709 luma, the scale kept)."""
+    if img.ndim == 3 and img.shape[-1] in (3, 4):
+        rgb = img[..., :3].astype(np.float64)
+        img = rgb @ np.array([0.2125, 0.7154, 0.0721])
+    if img.ndim != 2:
+        raise ValueError(f"{name}: expected a 2-D image, got shape {img.shape}")
+    return img

@@ -18,7 +18,7 @@ import unicodedata
 
 import numpy as np
 
-from scaffold.io.slabs import Opened, RawSlabs, check_length, native
+from scaffold.io.slabs import Opened, RawSlabs, check_length, grey2d, native
 
 # lengths in mm per unit, keyed by the unit's NFKC-normalised lower-case name (NFKC maps the
 # micro sign U+00B5 to the Greek mu U+03BC)
@@ -74,16 +74,6 @@ def _tifffile_errors():
         yield catcher.messages
     finally:
         log.removeHandler(catcher)
-
-
-def _grey(img: np.ndarray, name: str) -> np.ndarray:
-    """A 2-D grey image from a grey, RGB or RGBA one (ITU-R 709 luma, the scale kept)."""
-    if img.ndim == 3 and img.shape[-1] in (3, 4):
-        rgb = img[..., :3].astype(np.float64)
-        img = rgb @ np.array([0.2125, 0.7154, 0.0721])
-    if img.ndim != 2:
-        raise ValueError(f"{name}: expected a 2-D image, got shape {img.shape}")
-    return img
 
 
 def _calibration(tif) -> tuple[tuple | None, dict]:
@@ -228,7 +218,7 @@ class WholeTiffSlabs:
         except (tifffile.TiffFileError, ValueError, KeyError, IndexError, OSError) as exc:
             raise ValueError(f"{self.path}: not a readable TIFF ({exc})") from None
         if self.grey:
-            return _grey(data, self.path)[np.newaxis]
+            return grey2d(data, self.path)[np.newaxis]
         if data.ndim == 2:
             data = data[np.newaxis]
         return native_array(data[z0:z1])

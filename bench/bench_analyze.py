@@ -100,9 +100,11 @@ def case_tiff(n, opts):
 
 
 def case_whole(n, opts):
+    from scaffold.imaging import thickness
     from scaffold.imaging.analysis import AnalysisOptions, analyze
     from scaffold.imaging.volume import Volume
 
+    thickness.PAINT_ON_DEVICE = opts.get("paint", "device") == "device"
     data, vox = phantom(n)
     t0 = time.perf_counter()
     a = analyze(
@@ -213,6 +215,10 @@ def main() -> None:
     p.add_argument("--size", type=int, nargs="+", default=[512])
     p.add_argument("--max-memory", type=float, default=1.5, help="GB, the tiff case's budget")
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--paint", choices=["device", "host"], default="device",
+        help="on CUDA, paint the spheres on the GPU or with the host's sorted painter (whole)",
+    )  # fmt: skip
     p.add_argument("--timeout", type=int, default=3600)
     p.add_argument("--json", help="write all results here")
     p.add_argument("--only", nargs="+", choices=list(CASES), help="run only these cases")
@@ -228,7 +234,8 @@ def main() -> None:
     from scaffold import __version__
 
     tmp = args.tmp or tempfile.mkdtemp(prefix="bench-analyze-")
-    opts = {"tmp": tmp, "max_memory": args.max_memory, "device": args.device}
+    opts = {"tmp": tmp, "max_memory": args.max_memory, "device": args.device,
+            "paint": args.paint}  # fmt: skip
     run_case("whole", 64, opts, args.timeout)  # warm Warp's kernel cache
     results = []
     for n in args.size:

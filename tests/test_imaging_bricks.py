@@ -325,3 +325,20 @@ def test_segment_slices_equals_segmenting_the_whole_volume(threshold):
     assert got.bone_fraction == float(whole.mask.mean())
     np.testing.assert_array_equal(got.masks, whole.mask[idx])
     np.testing.assert_array_equal(got.grey, vol.data[idx])
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, bool, np.int16])
+def test_quantize_by_table_equals_the_formula(dtype):
+    """8- and 16-bit scans are quantised through a table of their possible values: the same
+    levels as floor(l (v - lo) / (hi - lo)) on every voxel."""
+    from scaffold.imaging.profiles import quantize
+
+    rng = np.random.default_rng(2)
+    top = {np.uint8: 255, np.uint16: 60000, bool: 2, np.int16: 3000}[dtype]
+    a = rng.integers(0, top, (7, 9, 11)).astype(dtype)
+    mask = rng.random(a.shape) > 0.3
+    for value_range in (None, (3.0, 200.5)):
+        img = a.astype(np.float64)
+        lo, hi = (img[mask].min(), img[mask].max()) if value_range is None else value_range
+        want = np.clip(np.floor(8 * (img - lo) / (hi - lo)), 0, 7).astype(np.int32)
+        np.testing.assert_array_equal(quantize(a, 8, mask=mask, value_range=value_range), want)

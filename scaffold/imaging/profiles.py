@@ -48,13 +48,19 @@ def quantize(image, levels: int = 8, *, mask=None, value_range=None) -> np.ndarr
     levels = int(levels)
     if levels < 2:
         raise ValueError(f"quantisation needs at least 2 levels, got {levels}")
-    img = np.asarray(image, dtype=np.float64)
-    values = img if mask is None else img[np.asarray(mask, dtype=bool)]
+    raw = np.asarray(image)
+    values = raw if mask is None else raw[np.asarray(mask, dtype=bool)]
     if values.size == 0:
         raise ValueError("nothing to quantise: the image (or its mask) is empty")
     lo, hi = (float(values.min()), float(values.max())) if value_range is None else value_range
     if not hi > lo:
-        return np.zeros(img.shape, dtype=np.int32)
+        return np.zeros(raw.shape, dtype=np.int32)
+    if raw.dtype.kind in "ub" and raw.dtype.itemsize <= 2:
+        # 8- and 16-bit scans: the same formula on each possible value, then a table lookup
+        table = np.arange(2 ** (8 * raw.dtype.itemsize), dtype=np.float64)
+        q = np.clip(np.floor(levels * (table - lo) / (hi - lo)), 0, levels - 1).astype(np.int32)
+        return q[raw.astype(np.intp) if raw.dtype == bool else raw]
+    img = raw.astype(np.float64)
     q = np.floor(levels * (img - lo) / (hi - lo))
     return np.clip(q, 0, levels - 1).astype(np.int32)
 

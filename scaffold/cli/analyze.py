@@ -203,11 +203,27 @@ def summary(report: dict, written: list[str]) -> str:
         f"{len(pr['fit_x']['segments'])} Bezier segments along x, "
         f"{len(pr['fit_y']['segments'])} along y"
     )
+    if "bricks" in report:
+        plan = report["brick_plan"]
+        lines.append(
+            f"bricks    {report['bricks']} of {plan['slices_per_brick']} slices within "
+            f"{plan['max_memory_gb']:.3g} GB ({plan['scheduler']})"
+        )
     if report["skipped"]:
         lines.append(f"skipped   {', '.join(report['skipped'])} (reasons in the report)")
     if written:
         lines.append(f"wrote     {', '.join(written)}")
     return "\n".join(lines)
+
+
+def _print_plan(plan: dict) -> None:
+    """The brick plan, on stderr, before any brick is read."""
+    print(
+        f"plan: {plan['bricks']} brick(s) of {plan['slices_per_brick']} slices "
+        f"(+{plan['halo_slices']} halo) within {plan['max_memory_gb']:.3g} GB for a "
+        f"{plan['volume_gb']:.3g} GB scan; local thickness adds the halo its spheres need",
+        file=sys.stderr,
+    )
 
 
 class BrickProgress:
@@ -300,6 +316,7 @@ def run(args) -> int:
             client=client,
             progress=bars,
             brick_slices=args.brick_slices,
+            on_plan=None if args.quiet else _print_plan,
         )
     finally:
         bars.close()

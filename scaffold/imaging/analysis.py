@@ -359,6 +359,7 @@ def analyze(
     client=None,
     progress=None,
     brick_slices: int | None = None,
+    on_plan=None,
 ) -> Analysis:
     """Segment and measure a scan brick by brick, with the whole volume's answers.
 
@@ -380,6 +381,9 @@ def analyze(
         Called as each stage starts (``done = 0``) and as its bricks finish.
     brick_slices : int, optional
         Force bricks of this many core slices whatever the budget (tests, tuning).
+    on_plan : callable(dict), optional
+        Called once before any brick is read, with the plan: ``bricks``, ``slices_per_brick``,
+        ``halo_slices``, ``max_memory_gb`` and ``volume_gb`` (the scan in its own dtype).
 
     Returns
     -------
@@ -445,6 +449,16 @@ def analyze(
         halo=halo,
         core_slices=brick_slices,
     )
+    if on_plan is not None:
+        on_plan(
+            {
+                "bricks": len(bricks),
+                "slices_per_brick": bricks[0].z1 - bricks[0].z0,
+                "halo_slices": halo,
+                "max_memory_gb": budget / 1e9,
+                "volume_gb": lazy.nbytes / 1e9,
+            }
+        )
     timings, skipped, notes = {}, {}, []
     clock = time.perf_counter
 

@@ -217,7 +217,8 @@ def summary(report: dict, written: list[str]) -> str:
 
 
 def _print_plan(plan: dict) -> None:
-    """The brick plan, on stderr, before any brick is read."""
+    """The brick plan, on stderr (a terminal, beside the progress bars), before any brick is
+    read."""
     print(
         f"plan: {plan['bricks']} brick(s) of {plan['slices_per_brick']} slices "
         f"(+{plan['halo_slices']} halo) within {plan['max_memory_gb']:.3g} GB for a "
@@ -316,7 +317,7 @@ def run(args) -> int:
             client=client,
             progress=bars,
             brick_slices=args.brick_slices,
-            on_plan=None if args.quiet else _print_plan,
+            on_plan=_print_plan if not args.quiet and sys.stderr.isatty() else None,
         )
     finally:
         bars.close()

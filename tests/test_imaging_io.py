@@ -11,6 +11,7 @@ import pytest
 import tifffile
 
 from scaffold.imaging.porosity_map import PorosityMap
+from scaffold.imaging.volume import Volume
 from scaffold.io.images import load_volume, open_volume
 from scaffold.io.maps import load_porosity_map, save_porosity_map
 
@@ -313,3 +314,19 @@ def test_open_volume_numpy(tmp_path):
 def test_open_volume_real_files():
     lazy = _same_lazily(SHREW)
     assert lazy.dtype == np.uint8 and lazy.shape == (115, 114, 114)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.uint16, np.float32])
+def test_raw_nrrd_written_slab_by_slab_reads_back_the_same(tmp_path, dtype):
+    """``scaffold run`` hands a cropped scan to the toolpath stage this way, never whole."""
+    from scaffold.imaging.volume import LazyVolume
+    from scaffold.io.nrrd_nifti import write_raw_nrrd
+
+    a = (np.random.default_rng(0).random((7, 5, 6)) * 100).astype(dtype)
+    lazy = LazyVolume.from_volume(Volume(data=a, voxel_size_mm=(0.03, 0.02, 0.01)))
+    path = tmp_path / "x.nrrd"
+    write_raw_nrrd(path, lazy, slab_bytes=50)  # several slabs
+    back = load_volume(path)
+    np.testing.assert_array_equal(back.data, a)
+    assert back.data.dtype == a.dtype
+    assert back.voxel_size_mm == pytest.approx((0.03, 0.02, 0.01))

@@ -154,16 +154,17 @@ def _toolpath_argv(args, source: str, scale: float, folder: Path, threshold) -> 
 
 def _run_toolpath(args, volume, scale: float, folder: Path, threshold) -> dict:
     """Plan and write the G-code with ``scaffold toolpath``; returns its report and argv."""
-    import numpy as np
 
     from scaffold.cli import toolpath
 
     with tempfile.TemporaryDirectory() as tmp:
         source = args.input
         if args.roi_box is not None or args.voxel_size is not None:
-            source = str(Path(tmp) / "scan.npz")  # exactly the voxels (and size) analysed
-            data = volume.load().data
-            np.savez(source, data=data, voxel_size_mm=np.asarray(volume.voxel_size_mm))
+            from scaffold.io.nrrd_nifti import write_raw_nrrd
+
+            # exactly the voxels (and size) analysed, streamed: never whole in memory
+            source = str(Path(tmp) / "scan.nrrd")
+            write_raw_nrrd(source, volume)
         argv = _toolpath_argv(args, source, scale, folder, threshold)
         sub = argparse.ArgumentParser(prog="scaffold toolpath")
         toolpath.add_arguments(sub)

@@ -345,3 +345,45 @@ class NiftiSlabs:
                 f"{self.path}: the NIfTI data is truncated or damaged ({exc})"
             ) from None
         return np.ascontiguousarray(data.transpose(2, 1, 0)).astype(self.dtype, copy=False)
+
+
+_NRRD_WRITE_TYPES = {
+    "uint8": "uint8", "int8": "int8", "uint16": "uint16", "int16": "int16",
+    "uint32": "uint32", "int32": "int32", "float32": "float", "float64": "double",
+}  # fmt: skip
+
+
+def write_raw_nrrd(path, volume, *, slab_bytes: float = 2.5e8) -> None:
+    """Write a (lazy) volume as a raw little-endian NRRD, slab by slab (never whole in memory).
+
+    The header carries ``spacings`` (x y z, mm) and no space directions, so reading it back
+    gives the same ``[z, y, x]`` array and voxel size.
+
+    Parameters
+    ----------
+    path : path-like
+    volume : LazyVolume
+    slab_bytes : float [bytes]
+        How much is read and written at a time.
+    """
+    dtype = np.dtype(volume.dtype)
+    if dtype.name not in _NRRD_WRITE_TYPES:
+        raise ValueError(f"cannot write {dtype} as NRRD; allowed: {', '.join(_NRRD_WRITE_TYPES)}")
+    nz, ny, nx = volume.shape
+    hz, hy, hx = volume.voxel_size_mm
+    header = (
+        "NRRD0004\n"
+        f"type: {_NRRD_WRITE_TYPES[dtype.name]}\n"
+        "dimension: 3\n"
+        f"sizes: {nx} {ny} {nz}\n"
+        f"spacings: {hx!r} {hy!r} {hz!r}\n"
+        "encoding: raw\n"
+        "endian: little\n\n"
+    )
+    step = max(1, int(slab_bytes // max(1, ny * nx * dtype.itemsize)))
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        for z in range(0, nz, step):
+            f.write(
+                np.ascontiguousarray(volume.slab(z, min(z + step, nz)), dtype.newbyteorder("<"))
+            )

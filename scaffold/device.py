@@ -3,12 +3,18 @@
 Every computation takes a device name: ``'cpu'`` (the default), ``'cuda'`` / ``'cuda:N'``, or
 ``'auto'`` (the first CUDA device if there is one, else the CPU). Functions that receive arrays
 take the device from the arrays; ``device=`` is only used to create them.
+
+CPU threads: Warp runs each CPU launch on one core, so the package splits launches into z-slabs
+over the cores this process may use (its CPU affinity); VTK's flying edges and NumPy's BLAS keep
+thread pools of their own. :func:`thread_limit` sets all three to one number for a block.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+from collections.abc import Iterator
 
 DEVICE_CHOICES = ("cpu", "cuda", "cuda:N", "auto")
 
@@ -87,3 +93,86 @@ def available_memory_bytes() -> int:
     except OSError:
         pass
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def thread_limit(threads: int | None = None) -> Iterator[dict]:
+    """Run a block with ``threads`` CPU threads for Warp's slabs, VTK and NumPy/BLAS.
+
+    The process is held to ``threads`` of its cores (CPU affinity, which the slab split and the
+    distance transforms follow), VTK's SMP pool is sized to match and BLAS / OpenMP pools are
+    limited (threadpoolctl); all are restored when the block ends. Yields
+    :func:`thread_counts` as set.
+
+    Parameters
+    ----------
+    threads : int, optional
+        1 to the number of usable cores; ``None`` means all of them.
+
+    Raises
+    ------
+    ValueError
+        ``threads`` below 1 or above the usable cores, or a limit this OS cannot set.
+    """
+    from threadpoolctl import threadpool_limits
+
+    cores = usable_cores()
+    n = cores if threads is None else threads
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= cores:
+        raise ValueError(
+            f"threads must be a whole number from 1 to {cores} (usable cores), got {n!r}"
+        )
+    saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if n < cores and saved is None:
+        raise ValueError(f"threads {n}: this OS has no CPU affinity to hold the process to")
+    vtk = _vtk_smp()
+    vtk_before = None
+    if vtk is not None and vtk.GetBackend() != "Sequential":
+        vtk_before = vtk.GetEstimatedNumberOfThreads()
+    try:
+        if saved is not None and n < cores:
+            os.sched_setaffinity(0, sorted(saved)[:n])
+        if vtk is not None:
+            if vtk.GetBackend() == "Sequential":
+                vtk.SetBackend("STDThread")
+            vtk.Initialize(n)
+        with threadpool_limits(limits=n):
+            yield thread_counts()
+    finally:
+        if saved is not None:
+            os.sched_setaffinity(0, saved)
+        if vtk is not None:
+            vtk.Initialize(vtk_before or 0)  # 0: VTK's default, all hardware threads
+
+
+def _vtk_smp():
+    """VTK's ``vtkSMPTools`` where VTK is installed, else None (imported only if present)."""
+    import importlib.util
+
+    if importlib.util.find_spec("vtkmodules") is None:
+        return None
+    from vtkmodules.vtkCommonCore import vtkSMPTools
+
+    return vtkSMPTools
+
+
+def thread_counts() -> dict:
+    """CPU threads each pool uses now: ``cores`` (usable), ``warp_cpu_slabs``, ``vtk`` (None
+    without VTK) and ``blas`` (the largest BLAS pool; None if NumPy has none loaded)."""
+    from threadpoolctl import threadpool_info
+
+    vtk = _vtk_smp()
+    blas = [p["num_threads"] for p in threadpool_info() if p.get("user_api") == "blas"]
+    return {
+        "cores": usable_cores(),
+        "warp_cpu_slabs": usable_cores(),
+        "vtk": vtk.GetEstimatedNumberOfThreads() if vtk is not None else None,
+        "blas": max(blas) if blas else None,
+    }

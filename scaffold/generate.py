@@ -72,6 +72,31 @@ def check_resolution(lattice: Lattice, grid: Grid) -> None:
         )
 
 
+def check_cell_fits(lattice: Lattice, domain: Domain) -> None:
+    """Refuse a part smaller than one unit cell along every edge: it would hold a fragment of a
+    cell, not a lattice (nearly solid or nearly empty, whatever the target)."""
+    cell = min(lattice.cell_size) if isinstance(lattice.cell_size, tuple) else lattice.min_cell_size
+    longest = max(domain.size)
+    if cell > longest:
+        size = " x ".join(f"{s:g}" for s in domain.size)
+        raise ValueError(
+            f"cell size {cell:g} mm is larger than the part ({size} mm): it would hold less "
+            f"than one cell; use --cell-size {longest:g} or smaller (or a larger part)"
+        )
+
+
+def check_region_size(region_size) -> tuple[float, float, float] | None:
+    """``region_size`` as (x, y, z) mm, each positive and finite; None stays None."""
+    if region_size is None:
+        return None
+    sizes = (region_size,) * 3 if np.ndim(region_size) == 0 else tuple(region_size)
+    if len(sizes) != 3 or not all(np.isfinite(s) and s > 0 for s in sizes):
+        raise ValueError(
+            f"region size must be one positive number or three (x y z), mm; got {region_size!r}"
+        )
+    return tuple(float(s) for s in sizes)
+
+
 def check_memory(grid: Grid, *, limit_bytes: int | None = None) -> None:
     """Refuse a grid whose estimated peak memory exceeds what is available."""
     need = grid.nodes * BYTES_PER_NODE
@@ -323,9 +348,10 @@ def generate(
         return time.perf_counter()
 
     dev = resolve_device(device)
+    check_cell_fits(lattice, domain)
     check_resolution(lattice, grid)
     check_memory(grid)
-    region_size = region_size or default_region_size(lattice, domain)
+    region_size = check_region_size(region_size) or default_region_size(lattice, domain)
     timings = {}
 
     t = stage("calibrate")
@@ -346,6 +372,7 @@ def generate(
     timings["field"] = time.perf_counter() - t - timings["islands"]
     if achieved >= 1.0:
         raise ValueError("the design has no solid inside the domain; make the domain larger")
+    check_porosity_met(builder, achieved, iterations)
     regions = region_porosity(field_arr, domain, grid, builder.target, region_size)
 
     t = stage("mesh")
@@ -493,6 +520,23 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
             return field_arr, host, islands, achieved, iterations
         builder.step(achieved, builder.regions if correct_regions else None)
         iterations += 1
+
+
+def check_porosity_met(builder, achieved: float, iterations: int) -> None:
+    """Refuse a result whose voxel porosity missed the target by more than
+    :data:`POROSITY_TOLERANCE` after the corrections (the promise is kept or nothing is made)."""
+    target = builder.target_mean
+    if abs(achieved - target) <= POROSITY_TOLERANCE:
+        return
+    lat = builder.lattice
+    lo, hi = builder.describe()["porosity_reachable"]
+    raise ValueError(
+        f"a {lat.surface} {lat.kind} reached voxel porosity {achieved:.3f} for a target of "
+        f"{target:.3f} (+-{POROSITY_TOLERANCE:g}) after {iterations} level corrections; near "
+        f"the ends of its range ({lo:.2f}-{hi:.2f}) or with few cells in the part the solid "
+        "falls apart on the grid: choose a porosity further inside the range, a smaller "
+        "--cell-size or a finer --voxel"
+    )
 
 
 def _region_error(builder) -> float:

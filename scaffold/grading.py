@@ -9,7 +9,9 @@ Warp kernel) and clamped at its edges. Specs are parsed from the strings a user 
   end, linear between (exact under trilinear sampling);
 * ``radial:V_CENTRE:V_EDGE`` — linear in the distance from the domain's z axis, ``V_EDGE`` at the
   inscribed radius ``min(X, Y) / 2`` and beyond;
-* a map (:class:`SampledField` from a file, e.g. ``scaffold analyze --porosity-map``).
+* a map (:class:`SampledField` from a file, e.g. ``scaffold analyze --porosity-map``), read as
+  an image (:meth:`SampledField.from_voxels`): N voxels of size v cover N v, each value at its
+  voxel's centre.
 
 Cell-size grading keeps the surface continuous by integrating the local frequency: the lattice
 coordinate along each axis is ``u_i(r) = integral_0^{r_i} ds / a(..., s, ...)`` (cumulative
@@ -71,6 +73,37 @@ class SampledField:
         """A single value everywhere."""
         return cls(
             values=np.full((1, 1, 1), value, np.float32), description=f"{value:g}", analytic=True
+        )
+
+    @classmethod
+    def from_voxels(
+        cls,
+        values: np.ndarray,
+        *,
+        voxel: tuple[float, float, float],
+        corner: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        description: str = "",
+    ) -> SampledField:
+        """A map read as an image: each value is its voxel's, at the voxel's centre.
+
+        ``N`` voxels of size ``v`` with their outer corner at ``corner`` cover ``corner`` to
+        ``corner + N v`` (as ImageJ, tifffile and ITK extents do); node ``[0, 0, 0]`` is at
+        ``corner + v / 2``, and the half voxel beyond the outer centres holds the edge value.
+
+        Parameters
+        ----------
+        values : (nz, ny, nx) float
+        voxel : (3,) float [mm]
+            Voxel size (x, y, z).
+        corner : (3,) float [mm]
+            Outer corner of voxel ``[0, 0, 0]``, from the domain's corner (x, y, z).
+        """
+        voxel = tuple(float(v) for v in voxel)
+        return cls(
+            values=values,
+            origin=tuple(float(c) + 0.5 * v for c, v in zip(corner, voxel, strict=True)),
+            spacing=voxel,
+            description=description,
         )
 
     @property

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from scaffold.design import KIND_NAMES, SURFACE_NAMES
@@ -39,15 +42,15 @@ def add_design_arguments(p: argparse.ArgumentParser) -> None:
         nargs="+",
         metavar="MM",
         help="voxel of a porosity / cell-size map: one value or z y x (a .npz from "
-        "'scaffold analyze --porosity-map' carries its own)",
+        "'scaffold analyze --porosity-map' carries its own); N voxels of V mm cover N*V mm",
     )
     g.add_argument(
         "--map-origin",
         type=float,
         nargs=3,
         metavar=("X", "Y", "Z"),
-        help="where the map's first voxel sits, mm from the domain's corner "
-        "(default: at the corner)",
+        help="where the map's corner (the outer corner of its first voxel) sits, mm from the "
+        "domain's corner (default: at the corner)",
     )
     g.add_argument(
         "--cell-size",
@@ -104,6 +107,12 @@ def add_design_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--voxel", type=float, metavar="MM", help="voxel (node spacing), mm")
     r.add_argument("--grid", type=int, metavar="N", help="nodes along the longest domain edge")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N or auto")
+    p.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="CPU threads for Warp's CPU slabs, VTK and NumPy/BLAS (default: all usable cores)",
+    )
 
 
 MAP_SUFFIXES = (".npz", ".npy", ".tif", ".tiff")
@@ -124,11 +133,10 @@ def _map_or_spec(text: str, args, what: str):
     )
     pmap = load_porosity_map(text, voxel_size=voxel)
     values = pmap.porosity if pmap.porosity.ndim == 3 else pmap.porosity[None]
-    origin = tuple(args.map_origin) if args.map_origin else (0.0, 0.0, 0.0)
-    return SampledField(
-        values=values,
-        origin=origin,
-        spacing=tuple(pmap.voxel_size_mm[::-1]),
+    return SampledField.from_voxels(
+        values,
+        voxel=tuple(pmap.voxel_size_mm[::-1]),
+        corner=tuple(args.map_origin) if args.map_origin else (0.0, 0.0, 0.0),
         description=f"{what} map {Path(text).name}",
     )
 
@@ -253,14 +261,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_hex_mesh_arguments(p)
 
 
-def check_output_paths(*paths) -> None:
-    """Refuse before any work if an output folder is missing."""
-    for path in paths:
-        if path is None:
-            continue
-        folder = Path(path).resolve().parent
-        if not folder.is_dir():
-            raise ValueError(f"cannot write {path}: folder {folder} does not exist")
+def check_output_paths(*paths, inputs=()) -> None:
+    """Refuse before any work an output that cannot be written whole (missing folder, a folder
+    in its place, a read-only file), two outputs of one name, or an output naming an input."""
+    from scaffold.io.files import check_writable
+
+    seen = {}
+    given = [Path(p) for p in paths if p is not None]
+    for path in given:
+        check_writable(path)
+        key = path.resolve()
+        if key in seen:
+            raise ValueError(
+                f"the report and the mesh would both be written to {path}; give --report "
+                "another name"
+            )
+        seen[key] = path
+    for source in inputs:
+        if source is not None and Path(source).resolve() in seen:
+            raise ValueError(f"the output {source} is also an input; give the output another name")
 
 
 def stage_progress(total: int, *, quiet: bool):
@@ -312,12 +331,37 @@ def summary(report: dict, output: Path, report_path: str | None) -> str:
 
 
 def _region(args):
+    from scaffold.generate import check_region_size
+
     region = args.region_size
     if region is None:
         return None
     if len(region) not in (1, 3):
         raise ValueError(f"--region-size takes one value or three (x y z), got {len(region)}")
-    return region[0] if len(region) == 1 else tuple(region)
+    try:
+        return check_region_size(region[0] if len(region) == 1 else tuple(region))
+    except ValueError:
+        raise ValueError(
+            f"--region-size {' '.join(f'{r:g}' for r in region)}: each size must be a positive "
+            "number of mm"
+        ) from None
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM handled as Ctrl-C for the block: temporary files are removed on the way out."""
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _needs_tiling(args, grid) -> bool:
@@ -330,48 +374,73 @@ def _needs_tiling(args, grid) -> bool:
 
 
 def run(args) -> int:
-    from scaffold.generate import generate
-    from scaffold.io.files import write_json
-    from scaffold.io.mesh import export_mesh, exporter_for
+    from scaffold.device import thread_limit
 
     if getattr(args, "hex_mesh", None):
         from scaffold.cli.bionic import run_hex_mesh
 
         return run_hex_mesh(args)
-    lattice, domain, grid = design_from_args(args)
-    exporter_for(args.output, ascii_stl=args.ascii)
-    check_output_paths(args.output, args.report)
-    if _needs_tiling(args, grid):
-        from scaffold.cli.tiled import run_tiled
+    with _sigterm_as_interrupt(), thread_limit(args.threads) as threads:
+        return _run(args, threads)
 
-        report = run_tiled(args, lattice, domain, grid, region_size=_region(args))
-        out = Path(args.output)
-    else:
-        step, close = stage_progress(4, quiet=args.quiet)
-        try:
-            result = generate(
-                lattice,
-                domain,
-                grid,
-                device=args.device,
-                keep_islands=args.keep_islands,
-                mesher=args.mesher,
-                region_size=_region(args),
-                correct_regions=args.correct,
-                progress=step,
+
+def _run(args, threads: dict) -> int:
+    from scaffold.generate import check_cell_fits
+    from scaffold.io.files import json_text, output_set
+    from scaffold.io.mesh import exporter_for
+
+    exporter_for(args.output, ascii_stl=args.ascii)
+    check_output_paths(
+        args.output,
+        args.report,
+        inputs=[args.domain]
+        + [t for t in (args.porosity, *args.cell_size) if Path(t).suffix.lower() in MAP_SUFFIXES],
+    )
+    region_size = _region(args)
+    lattice, domain, grid = design_from_args(args)
+    check_cell_fits(lattice, domain)
+    with output_set() as outputs:
+        if _needs_tiling(args, grid):
+            from scaffold.cli.tiled import run_tiled
+
+            report = run_tiled(
+                args, lattice, domain, grid, region_size=region_size, outputs=outputs
             )
-        finally:
-            close()
-        if not result.report["watertight"]:
-            raise ValueError(
-                "the mesh is not watertight; nothing was written (try a finer --voxel)"
-            )
-        out = export_mesh(result.mesh, args.output, ascii_stl=args.ascii)
-        report = result.report
-    if args.report:
-        write_json(args.report, report)
+            out = Path(args.output)
+        else:
+            report, out = _untiled(args, lattice, domain, grid, region_size, outputs)
+        report["threads"] = threads
+        if args.report:
+            with outputs.open(args.report, "w") as fh:
+                fh.write(json_text(report))
     if args.json:
         print(json.dumps(report, indent=2))
     elif not args.quiet:
         print(summary(report, out, args.report))
     return 0
+
+
+def _untiled(args, lattice, domain, grid, region_size, outputs):
+    """Generate in memory and add the mesh to ``outputs``; returns (report, mesh path)."""
+    from scaffold.generate import generate
+    from scaffold.io.mesh import export_mesh
+
+    step, close = stage_progress(4, quiet=args.quiet)
+    try:
+        result = generate(
+            lattice,
+            domain,
+            grid,
+            device=args.device,
+            keep_islands=args.keep_islands,
+            mesher=args.mesher,
+            region_size=region_size,
+            correct_regions=args.correct,
+            progress=step,
+        )
+    finally:
+        close()
+    if not result.report["watertight"]:
+        raise ValueError("the mesh is not watertight; nothing was written (try a finer --voxel)")
+    out = export_mesh(result.mesh, args.output, ascii_stl=args.ascii, outputs=outputs)
+    return result.report, out

@@ -40,8 +40,9 @@ def _client(address: str | None):
     return Client(address), None
 
 
-def run_tiled(args, lattice, domain, grid, region_size=None) -> dict:
-    """Generate brick by brick into ``args.output``; returns the report."""
+def run_tiled(args, lattice, domain, grid, region_size=None, outputs=None) -> dict:
+    """Generate brick by brick into ``args.output`` (as part of ``outputs``, an
+    :class:`~scaffold.io.files.OutputSet`, when given); returns the report."""
     from tqdm import tqdm
 
     from scaffold.generate import _versions, design_report, region_report
@@ -73,7 +74,7 @@ def run_tiled(args, lattice, domain, grid, region_size=None) -> dict:
     seams_ok = True
     summary = {}
     try:
-        with stl_stream(args.output) as add:
+        with stl_stream(args.output, outputs=outputs) as add:
             for item in iter_tiled(
                 lattice,
                 domain,

@@ -1,18 +1,24 @@
 """Mesh export by file extension (``EXPORTERS``), every file written whole or not at all.
 
 Coordinates are millimetres. Binary STL, ASCII STL, PLY (binary) and OBJ are written with NumPy,
-never per-triangle Python; 3MF goes through trimesh and declares ``unit="millimeter"``.
+never per-triangle Python. 3MF is the core specification's package (one model part, its
+relationships and content types), ``unit="millimeter"``, written the same way every time: the
+production extension's ``p:UUID`` values are derived from the mesh, and the zip entries carry a
+fixed time, so the same design gives the same file byte for byte.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
+import uuid
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from scaffold.io.files import atomic_write
+from scaffold.io.files import OutputSet, atomic_write
 from scaffold.meshing import Mesh
 
 STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
@@ -55,10 +61,21 @@ def stl_header(text: str = "warp-scaffold binary STL, units mm") -> bytes:
 
 
 @contextlib.contextmanager
-def stl_stream(path: str | os.PathLike):
+def _opened(path, outputs: OutputSet | None):
+    if outputs is None:
+        with atomic_write(path, "wb") as fh:
+            yield fh
+    else:
+        with outputs.open(path, "wb") as fh:
+            yield fh
+
+
+@contextlib.contextmanager
+def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
     """Write a binary STL piece by piece; yields ``add(mesh)``. The triangle count in the header
-    is patched at the end; the file appears only when the block finishes (atomic)."""
-    with atomic_write(path, "wb") as fh:
+    is patched at the end; the file appears only when the block finishes (atomic), or with the
+    rest of ``outputs`` (:func:`scaffold.io.files.output_set`) when given."""
+    with _opened(path, outputs) as fh:
         fh.write(stl_header())
         fh.write(np.uint32(0).tobytes())
         total = [0]
@@ -130,11 +147,75 @@ def write_obj(mesh: Mesh, fh) -> None:
     fh.write(buf.getvalue().encode("ascii"))
 
 
-def write_3mf(mesh: Mesh, fh) -> None:
-    """3MF (zip of XML) through trimesh, unit millimetre."""
-    from trimesh.exchange.threemf import export_3MF
+_3MF_CORE = "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"
+_3MF_PRODUCTION = "http://schemas.microsoft.com/3dmanufacturing/production/2015/06"
+_3MF_CONTENT_TYPES = (
+    '<?xml version="1.0" encoding="UTF-8"?>\n'
+    '<Types xmlns="http://schemas.openxmlformats.org/package/2006/content-types">'
+    '<Default Extension="rels" '
+    'ContentType="application/vnd.openxmlformats-package.relationships+xml"/>'
+    '<Default Extension="model" '
+    'ContentType="application/vnd.ms-package.3dmanufacturing-3dmodel+xml"/>'
+    "</Types>\n"
+)
+_3MF_RELS = (
+    '<?xml version="1.0" encoding="UTF-8"?>\n'
+    '<Relationships xmlns="http://schemas.openxmlformats.org/package/2006/relationships">'
+    '<Relationship Target="/3D/3dmodel.model" Id="rel0" '
+    'Type="http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"/>'
+    "</Relationships>\n"
+)
+ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+"""Time stamp of every 3MF zip entry (the earliest a zip holds): files differ only by content."""
 
-    fh.write(export_3MF(mesh.to_trimesh()))
+
+def _uuid(digest: bytes, what: str) -> str:
+    """A version-4-shaped UUID derived from ``digest`` and a role name (deterministic)."""
+    return str(uuid.UUID(bytes=hashlib.sha256(digest + what.encode()).digest()[:16], version=4))
+
+
+def _xml_rows(fmt: str, values: np.ndarray) -> bytes:
+    """One XML element per row of ``values`` (NumPy's formatting in blocks, no per-row calls)."""
+    import io
+
+    out = io.StringIO()
+    for start in range(0, len(values), 1 << 18):
+        np.savetxt(out, values[start : start + (1 << 18)], fmt=fmt, newline="")
+    return out.getvalue().encode("ascii")
+
+
+def write_3mf(mesh: Mesh, fh) -> None:
+    """3MF (core specification, unit millimetre): one object, one build item."""
+    verts = np.ascontiguousarray(mesh.vertices, dtype="<f4")
+    faces = np.ascontiguousarray(mesh.faces, dtype="<i8")
+    digest = hashlib.sha256(verts.tobytes() + faces.tobytes()).digest()
+    model = b"".join(
+        [
+            b'<?xml version="1.0" encoding="UTF-8"?>\n',
+            f'<model unit="millimeter" xml:lang="en-US" xmlns="{_3MF_CORE}" '
+            f'xmlns:p="{_3MF_PRODUCTION}">'.encode(),
+            b'<metadata name="Application">warp-scaffold</metadata>',
+            f'<resources><object id="1" type="model" p:UUID="{_uuid(digest, "object")}">'.encode(),
+            b"<mesh><vertices>",
+            _xml_rows('<vertex x="%.9g" y="%.9g" z="%.9g"/>', verts.astype(np.float64)),
+            b"</vertices><triangles>",
+            _xml_rows('<triangle v1="%d" v2="%d" v3="%d"/>', faces),
+            b"</triangles></mesh></object></resources>",
+            f'<build p:UUID="{_uuid(digest, "build")}">'.encode(),
+            f'<item objectid="1" p:UUID="{_uuid(digest, "item")}"/>'.encode(),
+            b"</build></model>\n",
+        ]
+    )
+    with zipfile.ZipFile(fh, "w") as z:
+        for name, data in (
+            ("[Content_Types].xml", _3MF_CONTENT_TYPES.encode()),
+            ("_rels/.rels", _3MF_RELS.encode()),
+            ("3D/3dmodel.model", model),
+        ):
+            info = zipfile.ZipInfo(name, date_time=ZIP_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            z.writestr(info, data)
 
 
 EXPORTERS = {
@@ -160,7 +241,13 @@ def exporter_for(path: str | os.PathLike, *, ascii_stl: bool = False):
     return EXPORTERS[ext]
 
 
-def export_mesh(mesh: Mesh, path: str | os.PathLike, *, ascii_stl: bool = False) -> Path:
+def export_mesh(
+    mesh: Mesh,
+    path: str | os.PathLike,
+    *,
+    ascii_stl: bool = False,
+    outputs: OutputSet | None = None,
+) -> Path:
     """Write ``mesh`` to ``path`` in the format its extension names, atomically.
 
     Parameters
@@ -168,9 +255,12 @@ def export_mesh(mesh: Mesh, path: str | os.PathLike, *, ascii_stl: bool = False)
     mesh : Mesh
     path : path-like
         ``.stl`` (binary, or ASCII with ``ascii_stl``), ``.ply``, ``.obj`` or ``.3mf``.
+    outputs : OutputSet, optional
+        Write as part of this set (:func:`scaffold.io.files.output_set`): the file appears with
+        the others, when the set commits.
     """
     writer = exporter_for(path, ascii_stl=ascii_stl)
-    with atomic_write(path, "wb") as fh:
+    with _opened(path, outputs) as fh:
         writer(mesh, fh)
     return Path(path)
 
@@ -200,5 +290,27 @@ def load_domain(path: str | os.PathLike, *, shell: float = 0.0):
     except Exception as exc:  # trimesh raises many types for malformed files
         raise ValueError(f"domain mesh {p.name!r} could not be read: {exc}") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise ValueError(f"domain mesh {p.name!r} is empty")
+        if p.suffix.lower() == ".stl" and not _looks_like_stl(p):
+            raise ValueError(
+                f"domain mesh {p.name!r} is not an STL file (neither binary: 84 bytes + 50 per "
+                "triangle, nor ASCII: 'solid' ... 'facet')"
+            )
+        if p.stat().st_size > 0 and p.suffix.lower() != ".stl":
+            raise ValueError(
+                f"domain mesh {p.name!r}: no triangles could be read from it as "
+                f"{p.suffix.lower()}; is it a mesh file?"
+            )
+        raise ValueError(f"domain mesh {p.name!r} holds no triangles")
     return Domain.from_mesh(loaded.vertices, loaded.faces, shell=shell, name=p.name)
+
+
+def _looks_like_stl(path: Path) -> bool:
+    """Whether ``path`` is laid out as a binary STL or starts as an ASCII one."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+        rest = fh.read(4096) if size > 84 else b""
+    if len(head) == 84 and size == 84 + 50 * int(np.frombuffer(head[80:], "<u4")[0]):
+        return True
+    text = (head + rest).lstrip().lower()
+    return text.startswith(b"solid") and (b"facet" in text or b"endsolid" in text)

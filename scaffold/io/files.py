@@ -97,12 +97,13 @@ class OutputSet:
                             os.link(target, backup)
                         except OSError:  # a file system without hard links
                             shutil.copy2(target, backup)
+                    done.append((target, backup))  # before: the rename may be cut short
                     os.replace(tmp, target)
-                    done.append((target, backup))
             except BaseException:
                 for target, backup in reversed(done):  # put the earlier files back
                     if backup is None:
-                        os.unlink(target)
+                        with contextlib.suppress(FileNotFoundError):
+                            os.unlink(target)
                     else:
                         os.replace(backup, target)
                 raise
@@ -137,16 +138,29 @@ def output_set() -> Iterator[OutputSet]:
 
 @contextlib.contextmanager
 def _signals_held():
-    """Hold SIGINT and SIGTERM (delivered when the block ends) in the main thread."""
-    held = {signal.SIGINT, signal.SIGTERM}
+    """Hold SIGINT and SIGTERM for the block: one that arrives is acted on when it ends (by the
+    handler that was in place), so a few renames are never cut in half. Python runs signal
+    handlers in the main thread only; elsewhere the block runs as it is."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    caught = []
+
+    def hold(signum, frame):
+        caught.append(signum)
+
+    previous = {s: signal.signal(s, hold) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if caught:
+            handler = previous[caught[0]]
+            if callable(handler):
+                handler(caught[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(caught[0])
 
 
 @contextlib.contextmanager

@@ -1,0 +1,442 @@
+"""``scaffold generate`` tried as an outside user would (issue 21): outputs written whole and as
+one unit, bad input refused before any work, promises kept or refused, files that strict
+readers accept and that are the same for the same design."""
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+import numpy as np
+import pytest
+import trimesh
+
+from scaffold.cli import main
+
+SMALL = ["generate", "--box", "4", "4", "4", "--cell-size", "2", "--grid", "32", "-q"]
+
+
+def _run(capsys, *args):
+    rc = main([*SMALL, *args])
+    return rc, capsys.readouterr().err.strip()
+
+
+def _one_line_refusal(rc, err, message):
+    assert rc == 2, err
+    assert message in err, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def _leftovers(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+# item 2 ---------------------------------------------------------------------------------------
+
+
+def test_report_naming_the_mesh_file_is_refused(tmp_path, capsys):
+    out = tmp_path / "o.stl"
+    rc, err = _run(capsys, "-o", str(out), "--report", str(out))
+    _one_line_refusal(rc, err, "would both be written to")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_output_naming_an_input_is_refused(tmp_path, capsys):
+    shape = tmp_path / "part.stl"
+    trimesh.creation.box((4, 4, 4)).export(shape)
+    before = shape.read_bytes()
+    rc = main(["generate", "--domain", str(shape), "--cell-size", "2", "-o", str(shape), "-q"])
+    _one_line_refusal(rc, capsys.readouterr().err.strip(), "is also an input")
+    assert shape.read_bytes() == before
+
+
+# item 3 ---------------------------------------------------------------------------------------
+
+
+def _old_pair(tmp_path):
+    out, rep = tmp_path / "o.stl", tmp_path / "o.json"
+    out.write_bytes(b"old mesh")
+    rep.write_text('{"old": true}\n')
+    return out, rep
+
+
+def test_interrupt_between_the_renames_leaves_the_old_pair(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C just after the mesh is renamed into place: the old mesh and report stay."""
+    import scaffold.io.files as files
+
+    out, rep = _old_pair(tmp_path)
+    real = os.replace
+    calls = []
+
+    def replace(src, dst):
+        calls.append(dst)
+        real(src, dst)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(files.os, "replace", replace)
+    rc = main([*SMALL, "-o", str(out), "--report", str(rep)])
+    assert rc == 130
+    assert out.read_bytes() == b"old mesh" and rep.read_text() == '{"old": true}\n'
+    assert _leftovers(tmp_path) == []
+
+
+def test_sigint_during_the_renames_is_held_until_both_are_in_place(tmp_path, capsys, monkeypatch):
+    """A real SIGINT that arrives while the files are renamed comes after both renames."""
+    import signal
+
+    import scaffold.io.files as files
+
+    out, rep = _old_pair(tmp_path)
+    real = os.replace
+
+    def replace(src, dst):
+        real(src, dst)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(files.os, "replace", replace)
+    rc = main([*SMALL, "-o", str(out), "--report", str(rep)])
+    assert rc == 130
+    report = json.loads(rep.read_text())
+    assert trimesh.load(out).faces.shape[0] == report["triangles"]  # a matching, new pair
+    assert _leftovers(tmp_path) == []
+
+
+# item 4 ---------------------------------------------------------------------------------------
+
+_SIGTERM_SCRIPT = """
+import os, signal, sys
+import scaffold.io.mesh as m
+from scaffold.cli import main
+
+real = m.stl_records
+calls = []
+
+def records(mesh):
+    calls.append(1)
+    if len(calls) == 2:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return real(mesh)
+
+m.stl_records = records
+if "--tiled" not in sys.argv:
+    real_write = m.EXPORTERS[".stl"]
+
+    def write(mesh, fh):
+        fh.write(b"x" * 1000)
+        os.kill(os.getpid(), signal.SIGTERM)
+        real_write(mesh, fh)
+
+    m.EXPORTERS[".stl"] = write
+sys.exit(main([a for a in sys.argv[1:] if a != "--tiled"]))
+"""
+
+
+@pytest.mark.parametrize("tiled", [False, True], ids=["untiled", "tiled"])
+def test_sigterm_while_writing_leaves_no_part_file(tmp_path, tiled):
+    script = tmp_path / "run.py"
+    script.write_text(textwrap.dedent(_SIGTERM_SCRIPT))
+    work = tmp_path / "work"
+    work.mkdir()
+    extra = ["--tiled", "--max-memory", "0.0003"] if tiled else []
+    proc = subprocess.run(
+        [sys.executable, str(script), *SMALL, "-o", str(work / "o.stl"), *extra],
+        capture_output=True,
+        text=True,
+        cwd=os.getcwd(),
+        env={**os.environ, "PYTHONPATH": os.getcwd()},
+        timeout=300,
+    )
+    assert proc.returncode == 130, proc.stderr
+    assert "interrupted" in proc.stderr and "Traceback" not in proc.stderr
+    assert list(work.iterdir()) == []
+
+
+# item 5 ---------------------------------------------------------------------------------------
+
+
+def test_read_only_output_is_refused_and_left_alone(tmp_path, capsys):
+    out = tmp_path / "o.stl"
+    out.write_bytes(b"keep me")
+    out.chmod(0o444)
+    rc, err = _run(capsys, "-o", str(out))
+    _one_line_refusal(rc, err, "read-only")
+    assert out.read_bytes() == b"keep me"
+    assert stat.S_IMODE(out.stat().st_mode) == 0o444
+    assert _leftovers(tmp_path) == []
+
+
+def test_replaced_output_keeps_its_mode(tmp_path, capsys):
+    out = tmp_path / "o.stl"
+    out.write_bytes(b"old")
+    out.chmod(0o600)
+    rc, err = _run(capsys, "-o", str(out))
+    assert rc == 0, err
+    assert stat.S_IMODE(out.stat().st_mode) == 0o600
+    assert trimesh.load(out).is_watertight
+
+
+# item 6 ---------------------------------------------------------------------------------------
+
+
+def test_rod_at_the_end_of_its_range_meets_the_promise_or_is_refused(tmp_path, capsys):
+    out, rep = tmp_path / "rod.stl", tmp_path / "rod.json"
+    rc = main(
+        [
+            "generate",
+            "--surface",
+            "rod",
+            "--porosity",
+            "0.5",
+            "--box",
+            "8",
+            "8",
+            "8",
+            "--grid",
+            "48",
+            "-o",
+            str(out),
+            "--report",
+            str(rep),
+            "-q",
+        ]
+    )
+    err = capsys.readouterr().err.strip()
+    if rc == 0:
+        assert abs(json.loads(rep.read_text())["porosity_voxel"] - 0.5) <= 0.002
+    else:
+        _one_line_refusal(rc, err, "reached voxel porosity")
+        assert list(tmp_path.iterdir()) == []
+
+
+def test_library_refuses_a_missed_porosity():
+    from scaffold.design import Domain, Grid, Lattice
+    from scaffold.generate import generate
+
+    domain = Domain.box(8.0, 8.0, 8.0)
+    lattice = Lattice(surface="rod", porosity=0.5, cell_size=2.5)
+    with pytest.raises(ValueError, match=r"reached voxel porosity 0\.\d+ for a target of 0\.500"):
+        generate(lattice, domain, Grid.covering(domain, nodes=48))
+
+
+# item 7 ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("voxel", [["--voxel", "0.1"], []], ids=["voxel", "default"])
+def test_cell_larger_than_the_part_is_refused(tmp_path, capsys, voxel):
+    out = tmp_path / "o.stl"
+    rc = main(
+        ["generate", "--box", "4", "4", "4", "--cell-size", "20", *voxel, "-o", str(out), "-q"]
+    )
+    err = capsys.readouterr().err.strip()
+    _one_line_refusal(rc, err, "larger than the part")
+    assert "--cell-size 4 or smaller" in err and "finer --voxel" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+# item 8 ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sizes", [["0"], ["-1"], ["2", "0", "2"]])
+def test_region_size_must_be_positive(tmp_path, capsys, sizes):
+    rc, err = _run(capsys, "-o", str(tmp_path / "o.stl"), "--region-size", *sizes)
+    _one_line_refusal(rc, err, "each size must be a positive number")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_output_naming_a_folder_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    import scaffold.generate
+
+    folder = tmp_path / "DIR.stl"
+    folder.mkdir()
+
+    def never(*a, **k):
+        raise AssertionError("generated before refusing the output")
+
+    monkeypatch.setattr(scaffold.generate, "generate", never)
+    rc, err = _run(capsys, "-o", str(folder))
+    _one_line_refusal(rc, err, "it is a folder")
+    assert "errno" not in err.lower() and ".part" not in err
+    assert list(folder.iterdir()) == [] and _leftovers(tmp_path) == []
+
+
+def test_text_file_as_domain_is_called_what_it_is(tmp_path, capsys):
+    text = tmp_path / "notes.stl"
+    text.write_text("these are my notes\nnot a mesh\n")
+    rc = main(["generate", "--domain", str(text), "-o", str(tmp_path / "o.stl"), "-q"])
+    err = capsys.readouterr().err.strip()
+    _one_line_refusal(rc, err, "is not an STL file")
+    assert "empty" not in err
+
+
+def test_domain_file_without_triangles_says_so(tmp_path, capsys):
+    empty = tmp_path / "e.stl"
+    empty.write_text("solid nothing\nendsolid nothing\n")
+    rc = main(["generate", "--domain", str(empty), "-o", str(tmp_path / "o.stl"), "-q"])
+    _one_line_refusal(rc, capsys.readouterr().err.strip(), "holds no triangles")
+
+
+# item 9 ---------------------------------------------------------------------------------------
+
+
+def test_3mf_is_the_same_file_for_the_same_design(tmp_path, capsys):
+    a, b = tmp_path / "a.3mf", tmp_path / "b.3mf"
+    assert _run(capsys, "-o", str(a))[0] == 0
+    assert _run(capsys, "-o", str(b))[0] == 0
+    assert a.read_bytes() == b.read_bytes()
+    with zipfile.ZipFile(a) as z:
+        assert {i.date_time for i in z.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+        model = z.read("3D/3dmodel.model").decode()
+    # one namespace declaration of each, at the model root; p:UUIDs are present and distinct
+    assert model.count('xmlns="') == 1 and model.count("xmlns:p=") == 1
+    assert model.index("xmlns:p=") < model.index("<resources>")
+    uuids = [part.split('"')[1] for part in model.split('p:UUID="')[1:]]
+    assert len(uuids) == 3 and len(set(uuids)) == 3
+
+
+def test_3mf_uuids_follow_the_content(tmp_path):
+    from scaffold.io.mesh import export_mesh
+    from scaffold.meshing import Mesh
+
+    box = trimesh.creation.box((1, 2, 3))
+    export_mesh(Mesh(box.vertices.astype(np.float32), box.faces), tmp_path / "a.3mf")
+    export_mesh(Mesh(box.vertices.astype(np.float32) * 2, box.faces), tmp_path / "b.3mf")
+    ua, ub = (
+        zipfile.ZipFile(tmp_path / n).read("3D/3dmodel.model").split(b'p:UUID="')[1][:36]
+        for n in ("a.3mf", "b.3mf")
+    )
+    assert ua != ub
+
+
+def test_3mf_passes_lib3mf_strict_reader(tmp_path, capsys):
+    lib3mf = pytest.importorskip("lib3mf")
+    out, rep = tmp_path / "s.3mf", tmp_path / "s.json"
+    assert _run(capsys, "-o", str(out), "--report", str(rep))[0] == 0
+    wrapper = lib3mf.get_wrapper()
+    model = wrapper.CreateModel()
+    reader = model.QueryReader("3mf")
+    reader.SetStrictModeActive(True)
+    reader.ReadFromFile(str(out))
+    assert reader.GetWarningCount() == 0
+    objects = model.GetMeshObjects()
+    assert objects.MoveNext()
+    mesh = objects.GetCurrentMeshObject()
+    report = json.loads(rep.read_text())
+    assert mesh.GetTriangleCount() == report["triangles"]
+    assert mesh.GetVertexCount() == report["vertices"]
+    assert model.GetUnit() == lib3mf.ModelUnit.MilliMeter
+    loaded = trimesh.load(out, force="mesh")
+    assert loaded.is_watertight
+    assert loaded.volume == pytest.approx(report["solid_volume_mm3"], rel=1e-5)
+
+
+# porosity maps as images ----------------------------------------------------------------------
+
+
+def test_map_of_n_voxels_covers_n_voxels(tmp_path, capsys):
+    """An 8x8x8 map of 1 mm voxels fills an 8 mm box; each value is its voxel's."""
+    values = np.full((8, 8, 8), 0.6, np.float32)
+    values[:, :, 4:] = 0.8  # x >= 4 mm
+    path = tmp_path / "map.npy"
+    np.save(path, values)
+    rep = tmp_path / "r.json"
+    rc, err = _run(
+        capsys,
+        "--porosity",
+        str(path),
+        "--map-voxel",
+        "1.0",
+        "--box",
+        "8",
+        "8",
+        "8",
+        "--grid",
+        "48",
+        "--region-size",
+        "4",
+        "-o",
+        str(tmp_path / "m.stl"),
+        "--report",
+        str(rep),
+    )
+    assert rc == 0, err
+    rows = json.loads(rep.read_text())["porosity_regions"]
+    low = [r["target"] for r in rows if r["bounds_mm"][1][0] <= 4.0 + 1e-9]
+    high = [r["target"] for r in rows if r["bounds_mm"][0][0] >= 4.0 - 1e-9]
+    assert len(low) == len(high) == 4
+    # region x 0..4: voxels 0-3 (0.6 up to the centre of voxel 3, 3.5 mm), then half of the
+    # ramp between the centres 3.5 and 4.5 mm (mean 0.65 over 3.5..4 mm)
+    np.testing.assert_allclose(low, (0.6 * 3.5 + 0.65 * 0.5) / 4, atol=2e-4)
+    np.testing.assert_allclose(high, (0.8 * 3.5 + 0.75 * 0.5) / 4, atol=2e-4)
+
+
+def test_sampled_field_from_voxels_puts_values_at_voxel_centres():
+    from scaffold.grading import SampledField
+
+    values = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
+    f = SampledField.from_voxels(values, voxel=(1.0, 2.0, 0.5), corner=(10.0, 0.0, 1.0))
+    z, y, x = np.meshgrid(range(2), range(3), range(4), indexing="ij")
+    centres = np.stack([10.0 + (x + 0.5), (y + 0.5) * 2.0, 1.0 + (z + 0.5) * 0.5], -1)
+    np.testing.assert_allclose(f.sample(centres.reshape(-1, 3)), values.ravel())
+    # the outer corners hold the corner voxels' values
+    np.testing.assert_allclose(f.sample([[10.0, 0.0, 1.0], [14.0, 6.0, 2.0]]), [0.0, 23.0])
+
+
+def test_map_short_of_the_box_is_still_refused(tmp_path, capsys):
+    path = tmp_path / "map.npy"
+    np.save(path, np.full((7, 7, 7), 0.7, np.float32))
+    box = ["--box", "8", "8", "8", "--grid", "48"]
+    rc, err = _run(
+        capsys, "--porosity", str(path), "--map-voxel", "1", *box, "-o", str(tmp_path / "m.stl")
+    )
+    _one_line_refusal(rc, err, "covers x 0..7 mm")
+
+
+# --threads ------------------------------------------------------------------------------------
+
+
+def test_threads_option_sets_every_pool_and_is_reported(tmp_path, capsys):
+    from scaffold.device import usable_cores
+
+    reports = {}
+    for n in sorted({1, usable_cores()}):
+        rep = tmp_path / f"r{n}.json"
+        out = tmp_path / f"o{n}.stl"
+        rc, err = _run(capsys, "-o", str(out), "--report", str(rep), "--threads", str(n))
+        assert rc == 0, err
+        reports[n] = json.loads(rep.read_text())
+        threads = reports[n]["threads"]
+        assert threads["cores"] == threads["warp_cpu_slabs"] == n
+        assert threads["blas"] in (n, None) and threads["vtk"] in (n, None)
+    # the slab split is bitwise: the same mesh whatever the thread count
+    meshes = [(tmp_path / f"o{n}.stl").read_bytes() for n in reports]
+    assert all(m == meshes[0] for m in meshes)
+    default = tmp_path / "d.json"
+    assert _run(capsys, "-o", str(tmp_path / "d.stl"), "--report", str(default))[0] == 0
+    assert json.loads(default.read_text())["threads"]["cores"] == usable_cores()
+
+
+def test_thread_limit_holds_warp_vtk_and_blas_then_restores():
+    from threadpoolctl import threadpool_info
+
+    from scaffold.device import thread_counts, thread_limit, usable_cores
+    from scaffold.fields import cpu_threads
+
+    before = usable_cores()
+    with thread_limit(1) as counts:
+        assert counts == thread_counts()
+        assert cpu_threads() == 1
+        assert all(p["num_threads"] == 1 for p in threadpool_info() if p["user_api"] == "blas")
+        vtk = pytest.importorskip("vtkmodules.vtkCommonCore")
+        assert vtk.vtkSMPTools.GetEstimatedNumberOfThreads() == 1
+    assert usable_cores() == before == cpu_threads()
+
+
+@pytest.mark.parametrize("n", ["0", "-2", "100000"])
+def test_threads_out_of_range_is_refused(tmp_path, capsys, n):
+    rc, err = _run(capsys, "-o", str(tmp_path / "o.stl"), "--threads", n)
+    _one_line_refusal(rc, err, "threads must be a whole number from 1 to")
+    assert list(tmp_path.iterdir()) == []

@@ -399,10 +399,9 @@ def test_map_short_of_the_box_is_still_refused(tmp_path, capsys):
 
 
 def test_threads_option_sets_every_pool_and_is_reported(tmp_path, capsys):
-    from scaffold.device import usable_cores
-
+    cores = len(os.sched_getaffinity(0))
     reports = {}
-    for n in sorted({1, usable_cores()}):
+    for n in sorted({1, cores}):
         rep = tmp_path / f"r{n}.json"
         out = tmp_path / f"o{n}.stl"
         rc, err = _run(capsys, "-o", str(out), "--report", str(rep), "--threads", str(n))
@@ -416,7 +415,7 @@ def test_threads_option_sets_every_pool_and_is_reported(tmp_path, capsys):
     assert all(m == meshes[0] for m in meshes)
     default = tmp_path / "d.json"
     assert _run(capsys, "-o", str(tmp_path / "d.stl"), "--report", str(default))[0] == 0
-    assert json.loads(default.read_text())["threads"]["cores"] == usable_cores()
+    assert json.loads(default.read_text())["threads"]["cores"] == cores
 
 
 def test_thread_limit_holds_warp_vtk_and_blas_then_restores():

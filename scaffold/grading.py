@@ -322,9 +322,8 @@ def check_target(target: SampledField, domain: Domain, reachable, name: str) -> 
             half = 0.5 * target.spacing[i]  # a node is its voxel's centre
             raise ValueError(
                 f"the porosity map covers {a} {extent_lo[i] - half:g}..{extent_hi[i] + half:g} mm "
-                "but the "
-                f"domain spans 0..{domain.size[i]:g} mm; give --map-origin / --map-voxel or a "
-                "larger map"
+                f"(its voxels) but the domain spans 0..{domain.size[i]:g} mm; give --map-origin / "
+                "--map-voxel or a larger map"
             )
     bad = ~np.isfinite(v)
     where = _where(target, bad)

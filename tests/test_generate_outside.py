@@ -392,7 +392,7 @@ def test_map_short_of_the_box_is_still_refused(tmp_path, capsys):
     rc, err = _run(
         capsys, "--porosity", str(path), "--map-voxel", "1", *box, "-o", str(tmp_path / "m.stl")
     )
-    _one_line_refusal(rc, err, "covers x 0..7 mm")
+    _one_line_refusal(rc, err, "covers x 0..7 mm (its voxels) but the domain spans 0..8 mm")
 
 
 # --threads ------------------------------------------------------------------------------------

@@ -207,7 +207,8 @@ def test_map_nan_and_range_handling():
     assert "1 NaN values" in text and "clamped" in text and "x y z from" in text
     assert rep["watertight"]
     small = SampledField(values=np.full((2, 2, 2), 0.7, np.float32), spacing=(1.0, 1.0, 1.0))
-    with pytest.raises(ValueError, match="covers x 0..1 mm but the domain spans 0..4"):
+    # nodes at 0 and 1 mm are the centres of voxels reaching from -0.5 to 1.5 mm
+    with pytest.raises(ValueError, match=r"covers x -0\.5\.\.1\.5 mm \(its voxels\) but"):
         generate(
             Lattice(surface="gyroid", porosity=small, cell_size=2.0),
             domain,

@@ -87,12 +87,14 @@ class OutputSet:
         with _signals_held():
             for _, target in self._pending:
                 check_writable(target)  # it may have changed while the data was computed
-            done = []
+            done = []  # (target, its backup or None where it is new), each about to be renamed
+            backups = []
             try:
                 for tmp, target in self._pending:
                     backup = None
                     if target.exists():
-                        backup = tmp[: -len(".part")] + ".old"  # unique: mkstemp's name
+                        backup = tmp[: -len(".part")] + ".old"  # unique name: mkstemp's
+                        backups.append(backup)
                         try:
                             os.link(target, backup)
                         except OSError:  # a file system without hard links
@@ -108,10 +110,9 @@ class OutputSet:
                         os.replace(backup, target)
                 raise
             finally:
-                for _, backup in done:
-                    if backup is not None:
-                        with contextlib.suppress(FileNotFoundError):
-                            os.unlink(backup)
+                for backup in backups:
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(backup)
         self._pending.clear()
 
 
@@ -149,7 +150,9 @@ def _signals_held():
     def hold(signum, frame):
         caught.append(signum)
 
-    previous = {s: signal.signal(s, hold) for s in (signal.SIGINT, signal.SIGTERM)}
+    # a handler installed outside Python (getsignal: None) cannot be put back; leave it be
+    ours = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) is not None]
+    previous = {s: signal.signal(s, hold) for s in ours}
     try:
         yield
     finally:

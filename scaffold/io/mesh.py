@@ -175,13 +175,13 @@ def _uuid(digest: bytes, what: str) -> str:
 
 
 def _xml_rows(fmt: str, values: np.ndarray) -> bytes:
-    """One XML element per row of ``values`` (NumPy's formatting in blocks, no per-row calls)."""
-    import io
-
-    out = io.StringIO()
-    for start in range(0, len(values), 1 << 18):
-        np.savetxt(out, values[start : start + (1 << 18)], fmt=fmt, newline="")
-    return out.getvalue().encode("ascii")
+    """One XML element per row of ``values``: one C-level ``%`` per block of rows."""
+    parts = []
+    step = 1 << 16
+    for start in range(0, len(values), step):
+        block = values[start : start + step]
+        parts.append((fmt * len(block)) % tuple(block.ravel().tolist()))
+    return "".join(parts).encode("ascii")
 
 
 def write_3mf(mesh: Mesh, fh) -> None:

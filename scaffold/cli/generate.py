@@ -261,24 +261,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_hex_mesh_arguments(p)
 
 
-def check_output_paths(*paths, inputs=()) -> None:
-    """Refuse before any work an output that cannot be written whole (missing folder, a folder
-    in its place, a read-only file), two outputs of one name, or an output naming an input."""
+def check_output_paths(*paths) -> None:
+    """Refuse before any work if an output folder is missing."""
+    for path in paths:
+        if path is None:
+            continue
+        folder = Path(path).resolve().parent
+        if not folder.is_dir():
+            raise ValueError(f"cannot write {path}: folder {folder} does not exist")
+
+
+def check_mesh_and_report_paths(output, report, *, inputs=()) -> None:
+    """Refuse before any work a mesh or report file that cannot be written whole (missing
+    folder, a folder in its place, a read-only file), the two of one name, or either naming an
+    input file."""
     from scaffold.io.files import check_writable
 
-    seen = {}
-    given = [Path(p) for p in paths if p is not None]
-    for path in given:
-        check_writable(path)
-        key = path.resolve()
-        if key in seen:
-            raise ValueError(
-                f"the report and the mesh would both be written to {path}; give --report "
-                "another name"
-            )
-        seen[key] = path
+    written = {}
+    for path in (output, report):
+        if path is not None:
+            check_writable(path)
+            written.setdefault(Path(path).resolve(), []).append(path)
+    if any(len(names) > 1 for names in written.values()):
+        raise ValueError(
+            f"the report and the mesh would both be written to {report}; give --report another name"
+        )
     for source in inputs:
-        if source is not None and Path(source).resolve() in seen:
+        if source is not None and Path(source).resolve() in written:
             raise ValueError(f"the output {source} is also an input; give the output another name")
 
 
@@ -376,11 +385,11 @@ def _needs_tiling(args, grid) -> bool:
 def run(args) -> int:
     from scaffold.device import thread_limit
 
-    if getattr(args, "hex_mesh", None):
-        from scaffold.cli.bionic import run_hex_mesh
-
-        return run_hex_mesh(args)
     with _sigterm_as_interrupt(), thread_limit(args.threads) as threads:
+        if getattr(args, "hex_mesh", None):
+            from scaffold.cli.bionic import run_hex_mesh
+
+            return run_hex_mesh(args)
         return _run(args, threads)
 
 
@@ -390,7 +399,7 @@ def _run(args, threads: dict) -> int:
     from scaffold.io.mesh import exporter_for
 
     exporter_for(args.output, ascii_stl=args.ascii)
-    check_output_paths(
+    check_mesh_and_report_paths(
         args.output,
         args.report,
         inputs=[args.domain]

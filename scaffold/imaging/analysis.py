@@ -474,8 +474,9 @@ def analyze(
 
     # 1. grey values: ranges, and the threshold from the whole volume's histogram
     method, _ = parse_threshold(opt.threshold)
+    # integer scans, unsmoothed: the distinct values give the histogram in the same pass
     want_uniques = (
-        (method in ("otsu",) or method.startswith("multi-otsu"))
+        (method == "otsu" or method.startswith("multi-otsu") or lazy.meta.get("units") == "HU")
         and inp.smooth_sigma == 0
         and np.issubdtype(lazy.dtype, np.integer)
     )

@@ -587,9 +587,12 @@ def analyze(
                                     radius_mm=None, shown=k)  # fmt: skip
                     radius = parts_t[0].radius_mm
                 else:
+                    # the first brick finds the halo the others start from
                     found = stage(
-                        f"{name}: reach", th.max_radius_brick, bricks, inp=inp, phase=phase
+                        f"{name}: reach", th.max_radius_brick, bricks[:1], inp=inp, phase=phase
                     )
+                    found += stage(f"{name}: reach", th.max_radius_brick, bricks[1:], inp=inp,
+                                   phase=phase, first_halo=found[0][1])  # fmt: skip
                     if not any(f[3] for f in found):
                         raise ValueError(
                             "the region holds only one phase; local thickness needs both"

@@ -144,12 +144,14 @@ def _phase_slab(inp, a: int, b: int, phase: str) -> PhaseSlab:
     return PhaseSlab(bone, pores) if phase == "bone" else PhaseSlab(pores, bone)
 
 
-def max_radius_brick(brick, *, inp, phase: str) -> tuple[float, int, bool, bool]:
+def max_radius_brick(
+    brick, *, inp, phase: str, first_halo: int = FIRST_HALO
+) -> tuple[float, int, bool, bool]:
     """(largest exact distance over the core's phase voxels [mm], halo used, any target,
-    any other-phase voxel) for one brick: pass 1."""
+    any other-phase voxel) for one brick: pass 1, starting from ``first_halo`` slices."""
     nz = inp.volume.shape[0]
     hz = inp.volume.voxel_size_mm[0]
-    halo = FIRST_HALO
+    halo = max(1, int(first_halo))
     while True:
         a, b = brick.reach(halo, nz)
         s = _phase_slab(inp, a, b, phase)

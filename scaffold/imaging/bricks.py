@@ -79,7 +79,8 @@ def plan_bricks(
         need = (1 + 2 * min(halo, nz)) * slice_bytes
         raise ValueError(
             f"a memory budget of {budget_bytes / 1e9:.3g} GB is too small for one brick: one "
-            f"{ny} x {nx} slice with its halo of {halo} slices each side needs "
+            f"{ny} x {nx} slice with its halo of {halo} slice{'s' if halo != 1 else ''} each side "
+            f"needs "
             f"{need / 1e9:.3g} GB; give --max-memory {math.ceil(need / 1e8) / 10:g} or more"
         )
     # equal bricks (the last no smaller than needed): the plan depends on the budget only

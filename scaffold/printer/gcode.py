@@ -42,14 +42,18 @@ def _f(v: float) -> str:
 
 @dataclass
 class _Emitter:
-    """Writes commands while tracking position, time and bounds (mm, mm/min, s)."""
+    """Writes commands while tracking position, time and bounds (mm, mm/min, s).
+
+    The state is plain Python floats (``pos`` NaN until an axis is first set): a program has a
+    few hundred thousand moves, and per-move NumPy calls were most of its emission time.
+    """
 
     profile: PrinterProfile
     lines: list[str] = field(default_factory=list)
-    pos: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    pos: list[float] = field(default_factory=lambda: [math.nan] * 3)
     time_s: float = 0.0
-    lo: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
-    hi: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
+    lo: list[float] = field(default_factory=lambda: [math.inf] * 3)
+    hi: list[float] = field(default_factory=lambda: [-math.inf] * 3)
     feed: float = math.nan
 
     def raw(self, *cmds: str) -> None:
@@ -60,9 +64,36 @@ class _Emitter:
             self.raw(self.profile.fill(self.profile.dwell, ms=seconds * 1000.0))
             self.time_s += round(seconds * 1000.0) / 1000.0
 
+    def _outside(self, target) -> ValueError | None:
+        p = self.profile
+        for t, lim in zip(target, (p.bed_x, p.bed_y, p.bed_z), strict=True):
+            if not math.isnan(t) and not (lim[0] - 1e-9 <= t <= lim[1] + 1e-9):
+                return ValueError(
+                    f"move to X{target[0]:.3f} Y{target[1]:.3f} Z{target[2]:.3f} is outside the "
+                    f"bed of {p.name} (X {p.bed_x[0]:g}..{p.bed_x[1]:g}, Y {p.bed_y[0]:g}.."
+                    f"{p.bed_y[1]:g}, Z {p.bed_z[0]:g}..{p.bed_z[1]:g} mm): move the part with "
+                    "--at or scale it down"
+                )
+        return None
+
+    def _advance(self, target: list[float], known, feed: float) -> None:
+        """Time of the straight move to ``target``, then the position and the bounds."""
+        pos = self.pos
+        if not (math.isnan(pos[0]) or math.isnan(pos[1]) or math.isnan(pos[2])):
+            dx, dy, dz = target[0] - pos[0], target[1] - pos[1], target[2] - pos[2]
+            self.time_s += math.sqrt(dx * dx + dy * dy + dz * dz) / feed * 60.0
+        self.pos = target
+        lo, hi = self.lo, self.hi
+        for i in known:  # the axes this move sets
+            if target[i] < lo[i]:
+                lo[i] = target[i]
+            if target[i] > hi[i]:
+                hi[i] = target[i]
+
     def move(self, code: str, *, x=None, y=None, z=None, feed: float) -> None:
-        target = self.pos.copy()
+        target = list(self.pos)
         words = [code]
+        known = []
         for i, (axis, v) in enumerate((("X", x), ("Y", y), ("Z", z))):
             if v is None:
                 continue
@@ -72,29 +103,69 @@ class _Emitter:
             if math.isnan(self.pos[i]) or abs(v - self.pos[i]) > 5e-4:
                 words.append(f"{axis}{_f(v)}")
             target[i] = v
+            known.append(i)
         if len(words) == 1:
             return
         if feed != self.feed:
             words.append(f"F{feed:g}")
             self.feed = feed
-        p = self.profile
-        limits = (p.bed_x, p.bed_y, p.bed_z)
-        if any(
-            not math.isnan(t) and not (lim[0] - 1e-9 <= t <= lim[1] + 1e-9)
-            for t, lim in zip(target, limits, strict=True)
-        ):
-            raise ValueError(
-                f"move to X{target[0]:.3f} Y{target[1]:.3f} Z{target[2]:.3f} is outside the bed "
-                f"of {p.name} (X {p.bed_x[0]:g}..{p.bed_x[1]:g}, Y {p.bed_y[0]:g}..{p.bed_y[1]:g},"
-                f" Z {p.bed_z[0]:g}..{p.bed_z[1]:g} mm): move the part with --at or scale it down"
-            )
-        if not np.isnan(self.pos).any():
-            self.time_s += float(np.linalg.norm(target - self.pos)) / feed * 60.0
-        self.pos = target
-        known = np.array([x is not None, y is not None, z is not None])  # axes this move sets
-        self.lo[known] = np.minimum(self.lo[known], target[known])
-        self.hi[known] = np.maximum(self.hi[known], target[known])
+        err = self._outside(target)
+        if err is not None:
+            raise err
+        self._advance(target, known, feed)
         self.lines.append(" ".join(words))
+
+    def moves_xy(self, code: str, points, *, feed: float) -> None:
+        """``move(code, x=x, y=y, feed=feed)`` for each ``(x, y)`` of ``points``, in order."""
+        p = self.profile
+        (x0, x1), (y0, y1) = p.bed_x, p.bed_y
+        x0, x1, y0, y1 = x0 - 1e-9, x1 + 1e-9, y0 - 1e-9, y1 + 1e-9
+        z = self.pos[2]
+        z_ok = math.isnan(z) or p.bed_z[0] - 1e-9 <= z <= p.bed_z[1] + 1e-9
+        lines = self.lines
+        px, py = self.pos[0], self.pos[1]
+        lox, loy, hix, hiy = self.lo[0], self.lo[1], self.hi[0], self.hi[1]
+        timed = not math.isnan(z)
+        t = self.time_s
+        try:
+            for x, y in points:
+                if not (math.isfinite(x) and math.isfinite(y)):
+                    raise ValueError(
+                        f"non-finite {'X' if not math.isfinite(x) else 'Y'} coordinate in the "
+                        "toolpath"
+                    )
+                wx = math.isnan(px) or abs(x - px) > 5e-4
+                wy = math.isnan(py) or abs(y - py) > 5e-4
+                if not (wx or wy):
+                    continue
+                if wx and wy:
+                    line = f"{code} X{_f(x)} Y{_f(y)}"
+                elif wx:
+                    line = f"{code} X{_f(x)}"
+                else:
+                    line = f"{code} Y{_f(y)}"
+                if feed != self.feed:
+                    line = f"{line} F{feed:g}"
+                    self.feed = feed
+                if not (x0 <= x <= x1 and y0 <= y <= y1 and z_ok):
+                    raise self._outside([x, y, z])
+                if timed and not (math.isnan(px) or math.isnan(py)):
+                    dx, dy, dz = x - px, y - py, z - z
+                    t += math.sqrt(dx * dx + dy * dy + dz * dz) / feed * 60.0
+                px, py = x, y
+                if x < lox:
+                    lox = x
+                if x > hix:
+                    hix = x
+                if y < loy:
+                    loy = y
+                if y > hiy:
+                    hiy = y
+                lines.append(line)
+        finally:
+            self.pos = [px, py, z]
+            self.lo[0], self.lo[1], self.hi[0], self.hi[1] = lox, loy, hix, hiy
+            self.time_s = t
 
     def valve(self, opened: bool, tool: Tool) -> None:
         p = self.profile
@@ -165,8 +236,7 @@ def _crosslink(em: _Emitter, layer, z: float) -> None:
     for points in crosslink_passes(layer, xl):
         em.move("G0", x=points[0][0], y=points[0][1], feed=p.travel_feed)
         em.valve(True, xl)
-        for x, y in points[1:]:
-            em.move("G1", x=x, y=y, feed=feed)
+        em.moves_xy("G1", points[1:].tolist(), feed=feed)
         em.valve(False, xl)
     _tool_on(em, xl, on=False)
     em.dwell(xl.dwell_s)
@@ -213,7 +283,8 @@ def to_gcode(
     em.lines.append("; bio-ink")
     _tool_on(em, ink, on=True)
     if any(c.split(";")[0].strip().upper().split()[:1] == ["G28"] for c in p.start_code):
-        em.pos[:] = (p.bed_x[0], p.bed_y[0], p.bed_z[0])  # homed: at the bed's minimum corner
+        # homed: at the bed's minimum corner
+        em.pos = [float(p.bed_x[0]), float(p.bed_y[0]), float(p.bed_z[0])]
     th = p.travel_height
     for layer in toolpath.layers:
         z = layer.z_mm
@@ -227,8 +298,7 @@ def to_gcode(
             em.move("G0", x=x0, y=y0, feed=p.travel_feed)
             em.move("G1", z=z, feed=p.z_feed)
             em.valve(True, ink)
-            for x, y in path.points[1:]:
-                em.move("G1", x=x, y=y, feed=p.print_feed)
+            em.moves_xy("G1", path.points[1:].tolist(), feed=p.print_feed)
             em.valve(False, ink)
             em.move("G0", z=z + th, feed=p.z_feed)
         if xl.mode == "per-layer" and layer.paths:

@@ -115,57 +115,67 @@ class _Emitter:
         self._advance(target, known, feed)
         self.lines.append(" ".join(words))
 
-    def moves_xy(self, code: str, points, *, feed: float) -> None:
-        """``move(code, x=x, y=y, feed=feed)`` for each ``(x, y)`` of ``points``, in order."""
+    def moves_xy(self, code: str, points: np.ndarray, *, feed: float) -> None:
+        """``move(code, x=x, y=y, feed=feed)`` for each row ``(x, y)`` of ``points``, in order.
+
+        In arrays, run by run: a run ends before a move that changes neither X nor Y by more
+        than the 0.5 um the words resolve (``move`` drops it and the next move is measured
+        from the position before it). One by one where a point is outside the bed, not
+        finite, or the position is not yet known. The time is summed in the same order either
+        way, so it is the same float.
+        """
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         p = self.profile
-        (x0, x1), (y0, y1) = p.bed_x, p.bed_y
-        x0, x1, y0, y1 = x0 - 1e-9, x1 + 1e-9, y0 - 1e-9, y1 + 1e-9
-        z = self.pos[2]
-        z_ok = math.isnan(z) or p.bed_z[0] - 1e-9 <= z <= p.bed_z[1] + 1e-9
-        lines = self.lines
-        px, py = self.pos[0], self.pos[1]
-        lox, loy, hix, hiy = self.lo[0], self.lo[1], self.hi[0], self.hi[1]
-        timed = not math.isnan(z)
-        t = self.time_s
-        try:
-            for x, y in points:
-                if not (math.isfinite(x) and math.isfinite(y)):
-                    raise ValueError(
-                        f"non-finite {'X' if not math.isfinite(x) else 'Y'} coordinate in the "
-                        "toolpath"
-                    )
-                wx = math.isnan(px) or abs(x - px) > 5e-4
-                wy = math.isnan(py) or abs(y - py) > 5e-4
-                if not (wx or wy):
-                    continue
-                if wx and wy:
-                    line = f"{code} X{_f(x)} Y{_f(y)}"
-                elif wx:
-                    line = f"{code} X{_f(x)}"
-                else:
-                    line = f"{code} Y{_f(y)}"
-                if feed != self.feed:
-                    line = f"{line} F{feed:g}"
-                    self.feed = feed
-                if not (x0 <= x <= x1 and y0 <= y <= y1 and z_ok):
-                    raise self._outside([x, y, z])
-                if timed and not (math.isnan(px) or math.isnan(py)):
-                    dx, dy, dz = x - px, y - py, z - z
-                    t += math.sqrt(dx * dx + dy * dy + dz * dz) / feed * 60.0
-                px, py = x, y
-                if x < lox:
-                    lox = x
-                if x > hix:
-                    hix = x
-                if y < loy:
-                    loy = y
-                if y > hiy:
-                    hiy = y
-                lines.append(line)
-        finally:
-            self.pos = [px, py, z]
-            self.lo[0], self.lo[1], self.hi[0], self.hi[1] = lox, loy, hix, hiy
-            self.time_s = t
+        while len(pts):
+            px, py, z = self.pos
+            xs, ys = pts[:, 0], pts[:, 1]
+            dx = np.diff(xs, prepend=px)
+            dy = np.diff(ys, prepend=py)
+            ok = (
+                math.isfinite(px)
+                and math.isfinite(py)
+                and math.isfinite(z)
+                and p.bed_z[0] - 1e-9 <= z <= p.bed_z[1] + 1e-9
+                and bool(np.isfinite(pts).all())
+                and p.bed_x[0] - 1e-9 <= float(xs.min())
+                and float(xs.max()) <= p.bed_x[1] + 1e-9
+                and p.bed_y[0] - 1e-9 <= float(ys.min())
+                and float(ys.max()) <= p.bed_y[1] + 1e-9
+            )
+            if not ok:
+                for x, y in pts.tolist():
+                    self.move(code, x=x, y=y, feed=feed)
+                return
+            wx, wy = np.abs(dx) > 5e-4, np.abs(dy) > 5e-4
+            dropped = np.flatnonzero(~(wx | wy))
+            run = int(dropped[0]) if dropped.size else len(pts)
+            if run:
+                self._run(code, xs[:run], ys[:run], dx[:run], dy[:run], wx, wy, feed)
+            pts = pts[run + 1 :]
+
+    def _run(self, code, xs, ys, dx, dy, wx, wy, feed) -> None:
+        """Moves to ``(xs, ys)``, each changing X or Y (``wx``, ``wy``), from a known position."""
+        step = np.sqrt(dx * dx + dy * dy + 0.0) / feed * 60.0  # + dz * dz, z stays
+        self.time_s = float(np.cumsum(np.concatenate([[self.time_s], step]))[-1])
+        both = (wx[: len(xs)] & wy[: len(xs)]).tolist()
+        only_x = wx[: len(xs)].tolist()
+        xl, yl = xs.tolist(), ys.tolist()
+        if np.signbit(xs).any() or np.signbit(ys).any():  # -0.000 is written 0.000
+            xw, yw = [_f(v) for v in xl], [_f(v) for v in yl]
+        else:
+            xw, yw = [f"{v:.3f}" for v in xl], [f"{v:.3f}" for v in yl]
+        lines = [
+            f"{code} X{x} Y{y}" if b else f"{code} X{x}" if a else f"{code} Y{y}"
+            for x, y, a, b in zip(xw, yw, only_x, both, strict=True)
+        ]
+        if feed != self.feed:
+            lines[0] = f"{lines[0]} F{feed:g}"
+            self.feed = feed
+        self.lines.extend(lines)
+        self.pos = [xl[-1], yl[-1], self.pos[2]]
+        lo, hi = self.lo, self.hi
+        lo[0], hi[0] = min(lo[0], float(xs.min())), max(hi[0], float(xs.max()))
+        lo[1], hi[1] = min(lo[1], float(ys.min())), max(hi[1], float(ys.max()))
 
     def valve(self, opened: bool, tool: Tool) -> None:
         p = self.profile
@@ -236,7 +246,7 @@ def _crosslink(em: _Emitter, layer, z: float) -> None:
     for points in crosslink_passes(layer, xl):
         em.move("G0", x=points[0][0], y=points[0][1], feed=p.travel_feed)
         em.valve(True, xl)
-        em.moves_xy("G1", points[1:].tolist(), feed=feed)
+        em.moves_xy("G1", points[1:], feed=feed)
         em.valve(False, xl)
     _tool_on(em, xl, on=False)
     em.dwell(xl.dwell_s)
@@ -298,7 +308,7 @@ def to_gcode(
             em.move("G0", x=x0, y=y0, feed=p.travel_feed)
             em.move("G1", z=z, feed=p.z_feed)
             em.valve(True, ink)
-            em.moves_xy("G1", path.points[1:].tolist(), feed=p.print_feed)
+            em.moves_xy("G1", path.points[1:], feed=p.print_feed)
             em.valve(False, ink)
             em.move("G0", z=z + th, feed=p.z_feed)
         if xl.mode == "per-layer" and layer.paths:

@@ -64,6 +64,89 @@ def _components_below(mask: np.ndarray, max_pixels: float, *, drop_border: bool)
     return small[labels]
 
 
+def _disc_rows(radius: float, pixel_mm: tuple[float, float]) -> np.ndarray | None:
+    """Half-width ``w[dy]`` of each row ``dy = -R..R`` of the disc a closing uses, or None.
+
+    The disc is the set of pixel offsets whose distance, computed as
+    :func:`scipy.ndimage.distance_transform_edt` computes it (``sqrt((dy py)^2 + (dx px)^2)``),
+    is at most ``radius``. None when an offset outside the disc lies within rounding of an
+    offset inside it: only with a clear gap is "some feature within the disc" the same
+    decision as "the distance transform at most ``radius``" (the transform finds a nearest
+    feature; any feature in the disc is then as near, up to rounding).
+    """
+    py, px = pixel_mm
+    ry, rx = int(math.floor(radius / py)) + 1, int(math.floor(radius / px)) + 1
+    dy = np.arange(-ry, ry + 1, dtype=np.float64)[:, None] * py
+    dx = np.arange(-rx, rx + 1, dtype=np.float64)[None, :] * px
+    sq = dy * dy + dx * dx
+    inside = np.sqrt(sq) <= radius
+    if inside[0].any() or inside[-1].any() or inside[:, 0].any() or inside[:, -1].any():
+        return None  # the window is too small (cannot happen; be safe)
+    if not inside.any() or sq[inside].max() * (1 + 1e-9) >= sq[~inside].min():
+        return None
+    w = np.where(inside.any(axis=1), inside.sum(axis=1) // 2, -1)
+    if not np.array_equal(inside, np.abs(np.arange(-rx, rx + 1))[None, :] <= w[:, None]):
+        return None  # not one run per row around the centre
+    rows = w[1:-1]
+    return rows
+
+
+def _dilate_bits(mask: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Pixels with a pixel of ``mask`` at an offset in the disc of :func:`_disc_rows`.
+
+    On the rows packed 64 pixels to a word: the mask widened along the rows by ``w`` (one
+    pixel a step, carrying across words), then each disc row ``dy`` of half-width ``w`` ORs
+    row ``y + dy`` of that widening into row ``y``. Exact (it is the union of the shifted
+    discs), in a few hundred word-array operations.
+    """
+    ny, nx = mask.shape
+    words = (nx + 63) // 64
+    packed = np.zeros((ny, 8 * words), dtype=np.uint8)
+    packed[:, : (nx + 7) // 8] = np.packbits(mask, axis=1, bitorder="little")
+    cur = packed.view("<u8")
+    radius = (len(rows) - 1) // 2
+    widened = [cur]
+    for _ in range(int(rows.max())):
+        up = cur << 1
+        up[:, 1:] |= cur[:, :-1] >> 63
+        down = cur >> 1
+        down[:, :-1] |= cur[:, 1:] << 63
+        cur = cur | up | down
+        widened.append(cur)
+    out = np.zeros_like(cur)
+    for i, w in enumerate(rows.tolist()):
+        if w < 0:
+            continue
+        dy = i - radius
+        if dy >= 0:
+            out[: ny - dy] |= widened[w][dy:]
+        else:
+            out[-dy:] |= widened[w][: ny + dy]
+    return np.unpackbits(out.view(np.uint8), axis=1, count=nx, bitorder="little").view(bool)
+
+
+def _closing(m: np.ndarray, radius: float, pixel_mm: tuple[float, float]) -> np.ndarray:
+    """``skimage.morphology.isotropic_closing(m, radius, spacing=pixel_mm)``, the same pixels.
+
+    Both of skimage's distance transforms are only compared with ``radius``, so each is a
+    dilation by the disc of offsets within ``radius`` (:func:`_disc_rows`): the dilation of
+    ``m``, then the complement of the dilation of the dilated mask's complement (the
+    erosion). skimage's own where that disc is not clear-cut, or where a transform would have
+    no feature at all.
+    """
+    rows = _disc_rows(radius, pixel_mm)
+    if rows is None or not m.any():
+        from skimage.morphology import isotropic_closing
+
+        return isotropic_closing(m, radius, spacing=pixel_mm)
+    dilated = _dilate_bits(m, rows)
+    if dilated.all():
+        from skimage.morphology import isotropic_erosion
+
+        return isotropic_erosion(dilated, radius, spacing=pixel_mm)
+    return ~_dilate_bits(~dilated, rows)
+
+
 def clean_mask(mask: np.ndarray, *, pixel_mm: tuple[float, float], options: OutlineOptions):
     """The mask after closing, hole filling and island removal (the outline's raster).
 
@@ -79,8 +162,6 @@ def clean_mask(mask: np.ndarray, *, pixel_mm: tuple[float, float], options: Outl
     -------
     (ny, nx) bool
     """
-    from skimage.morphology import isotropic_closing
-
     m = np.asarray(mask, dtype=bool)
     if m.ndim != 2:
         raise ValueError(f"a slice mask must be 2-D (ny, nx), got shape {m.shape}")
@@ -89,7 +170,7 @@ def clean_mask(mask: np.ndarray, *, pixel_mm: tuple[float, float], options: Outl
     if options.close_mm > 0:
         pad = int(math.ceil(options.close_mm / min(py, px))) + 1
         padded = np.pad(m, pad)
-        padded = isotropic_closing(padded, options.close_mm, spacing=(py, px))
+        padded = _closing(padded, options.close_mm, (py, px))
         m = padded[pad:-pad, pad:-pad]
     if options.min_hole_mm2 > 0:
         m = m | _components_below(~m, options.min_hole_mm2 / area_px, drop_border=True)

@@ -20,6 +20,7 @@ the valve is open along a path and closed between paths.
 
 from __future__ import annotations
 
+import bisect
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -229,6 +230,9 @@ class _Rings:
             np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
             for xy in self.xy
         ]
+        # the same values as Python lists: an arc is cut per link, a few thousand per layer
+        self._cum_list = [cum.tolist() for cum in self.cum]
+        self._xy_list = [xy.tolist() for xy in self.xy]
 
     def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ring index and distance along it of each point (points on the boundary)."""
@@ -253,19 +257,24 @@ class _Rings:
         pos = cum_of_edge[nearest] + np.clip(along, 0.0, length)
         return ring_of_edge[nearest], pos
 
-    def _at(self, r: int, s: float) -> np.ndarray:
+    def _at(self, r: int, s: float) -> tuple[float, float]:
         """The point at distance ``s`` along ring ``r``."""
-        cum, xy = self.cum[r], self.xy[r]
-        j = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(cum) - 2)
+        cum, xy = self._cum_list[r], self._xy_list[r]
+        j = min(max(bisect.bisect_right(cum, s) - 1, 0), len(cum) - 2)
         seg = cum[j + 1] - cum[j]
         f = 0.0 if seg <= 0 else (s - cum[j]) / seg
-        return xy[j] + f * (xy[j + 1] - xy[j])
+        (x0, y0), (x1, y1) = xy[j], xy[j + 1]
+        return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
 
     def _span(self, r: int, a: float, b: float) -> np.ndarray:
         """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
-        cum, xy = self.cum[r], self.xy[r]
-        inner = xy[np.searchsorted(cum, a, side="right") : np.searchsorted(cum, b, side="left")]
-        return np.vstack([self._at(r, a), inner, self._at(r, b)])
+        cum = self._cum_list[r]
+        i0, i1 = bisect.bisect_right(cum, a), bisect.bisect_left(cum, b)
+        out = np.empty((max(i1 - i0, 0) + 2, 2))
+        out[0] = self._at(r, a)
+        out[1:-1] = self.xy[r][i0:i1]
+        out[-1] = self._at(r, b)
+        return out
 
     def arc(self, r: int, s0: float, s1: float, forward: bool) -> np.ndarray:
         """Points of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
@@ -330,13 +339,30 @@ def join_strands(
     import shapely
 
     tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
-    discs = shapely.buffer(shapely.points(ends), 2 * clearance) if clearance > 0 else None
+    discs: dict[int, object] = {}  # the 2 D disc around a strand end, buffered when needed
+    inside = 0.0
+    if clearance > 0:
+        first = shapely.buffer(shapely.points(ends[0]), 2 * clearance)
+        # a radius every disc (the same polygon about its centre) surely contains: its
+        # inscribed circle, less rounding
+        inside = shapely.distance(first.exterior, shapely.points(ends[0])) * (1 - 1e-9)
+
+    def disc(e: int):
+        if e not in discs:
+            discs[e] = shapely.buffer(shapely.points(ends[e]), 2 * clearance)
+        return discs[e]
 
     def clear(arc: np.ndarray, e: int, f: int) -> bool:
         if clearance <= 0 or len(arc) < 2:
             return True
+        # most links lie inside their two end discs (nothing is left to clear): each edge with
+        # both points well inside one disc is inside it (a disc is convex)
+        near_e = ((arc - ends[e]) ** 2).sum(axis=1) <= inside * inside
+        near_f = ((arc - ends[f]) ** 2).sum(axis=1) <= inside * inside
+        if np.all((near_e[:-1] & near_e[1:]) | (near_f[:-1] & near_f[1:])):
+            return True
         # near its two ends a link meets its strands; allowed down to 30 degrees (2 D discs)
-        rest = shapely.difference(shapely.difference(shapely.linestrings(arc), discs[e]), discs[f])
+        rest = shapely.difference(shapely.difference(shapely.linestrings(arc), disc(e)), disc(f))
         if rest.is_empty:
             return True
         hits = tree.query(rest, predicate="dwithin", distance=clearance * (1 - 1e-3))

@@ -55,13 +55,17 @@ class _Emitter:
     lo: list[float] = field(default_factory=lambda: [math.inf] * 3)
     hi: list[float] = field(default_factory=lambda: [-math.inf] * 3)
     feed: float = math.nan
+    _valves: dict = field(default_factory=dict)
+    _dwells: dict = field(default_factory=dict)
 
     def raw(self, *cmds: str) -> None:
         self.lines.extend(c for c in cmds if c)
 
     def dwell(self, seconds: float) -> None:
         if seconds > 0:
-            self.raw(self.profile.fill(self.profile.dwell, ms=seconds * 1000.0))
+            if seconds not in self._dwells:
+                self._dwells[seconds] = self.profile.fill(self.profile.dwell, ms=seconds * 1000.0)
+            self.raw(self._dwells[seconds])
             self.time_s += round(seconds * 1000.0) / 1000.0
 
     def _outside(self, target) -> ValueError | None:
@@ -179,8 +183,110 @@ class _Emitter:
 
     def valve(self, opened: bool, tool: Tool) -> None:
         p = self.profile
-        self.raw(*p.valve_commands(tool, opened=opened))
+        key = (tool.number, opened)
+        if key not in self._valves:  # filled once per tool: thousands of paths use them
+            self._valves[key] = p.valve_commands(tool, opened=opened)
+        self.raw(*self._valves[key])
         self.dwell(p.open_lead_s if opened else p.close_lag_s)
+
+
+class _Batch:
+    """The ``G1`` moves of many polylines, worked out together, each from its first point.
+
+    What ``moves_xy`` would write for ``points[1:]`` of each polyline when the head stands on
+    ``points[0]``: the words (one list comprehension for them all), the time of each move
+    and the bounds, in arrays over every polyline of a layer at once. A polyline with a
+    move that would be dropped (within 0.5 um of the last), a point off the bed or not
+    finite is left to ``moves_xy``, and so is one the head does not stand at the start of.
+    """
+
+    def __init__(self, code: str, polylines, *, feed: float, profile: PrinterProfile):
+        self.code, self.feed, self.polylines = code, feed, polylines
+        n = len(polylines)
+        self.count = np.array([max(len(pl) - 1, 0) for pl in polylines], dtype=np.intp)
+        self.offset = np.concatenate([[0], np.cumsum(self.count)])
+        self.start = [(float(pl[0][0]), float(pl[0][1])) if len(pl) else None for pl in polylines]
+        self.ok = np.zeros(n, dtype=bool)
+        total = int(self.offset[-1])
+        if total == 0:
+            self.lines, self.step = [], []
+            return
+        pts = np.concatenate([np.asarray(pl, dtype=np.float64)[1:] for pl in polylines if len(pl)])
+        firsts = np.array([s for s in self.start if s is not None], dtype=np.float64)
+        run = np.repeat(np.arange(n), self.count)
+        prev = np.empty_like(pts)
+        prev[1:] = pts[:-1]
+        heads = self.offset[:-1][self.count > 0]
+        prev[heads] = firsts[self.count[[s is not None for s in self.start]] > 0]
+        dx, dy = pts[:, 0] - prev[:, 0], pts[:, 1] - prev[:, 1]
+        wx, wy = np.abs(dx) > 5e-4, np.abs(dy) > 5e-4
+        (x0, x1), (y0, y1) = profile.bed_x, profile.bed_y
+        good = (
+            (wx | wy)
+            & np.isfinite(pts).all(axis=1)
+            & (pts[:, 0] >= x0 - 1e-9)
+            & (pts[:, 0] <= x1 + 1e-9)
+            & (pts[:, 1] >= y0 - 1e-9)
+            & (pts[:, 1] <= y1 + 1e-9)
+        )
+        bad = np.bincount(run[~good], minlength=n) > 0
+        self.ok = (~bad) & (self.count > 0)
+        self.step = (np.sqrt(dx * dx + dy * dy + 0.0) / feed * 60.0).tolist()  # dz = 0
+        safe = np.where(np.isfinite(pts), pts, 0.0)
+        heads_all = self.offset[:-1][self.ok]
+        self.lo = np.full((n, 2), np.inf)
+        self.hi = np.full((n, 2), -np.inf)
+        if heads_all.size:
+            self.lo[self.ok] = np.minimum.reduceat(safe, heads_all, axis=0)
+            self.hi[self.ok] = np.maximum.reduceat(safe, heads_all, axis=0)
+        # reduceat runs to the next head, past a skipped polyline: recompute those few
+        for i in np.flatnonzero(self.ok).tolist():
+            a, b = self.offset[i], self.offset[i + 1]
+            nxt = np.searchsorted(heads_all, a, side="right")
+            if nxt < heads_all.size and heads_all[nxt] != b:
+                self.lo[i] = safe[a:b].min(axis=0)
+                self.hi[i] = safe[a:b].max(axis=0)
+        self.lo, self.hi = self.lo.tolist(), self.hi.tolist()
+        self.end = pts[np.maximum(self.offset[1:] - 1, 0)].tolist()
+        xl, yl = safe[:, 0].tolist(), safe[:, 1].tolist()
+        if np.signbit(safe).any():  # -0.000 is written 0.000
+            xw, yw = [_f(v) for v in xl], [_f(v) for v in yl]
+        else:
+            xw, yw = [f"{v:.3f}" for v in xl], [f"{v:.3f}" for v in yl]
+        self.lines = [
+            f"{code} X{x} Y{y}" if b else f"{code} X{x}" if a else f"{code} Y{y}"
+            for x, y, a, b in zip(xw, yw, wx.tolist(), (wx & wy).tolist(), strict=True)
+        ]
+
+    def emit(self, em: _Emitter, i: int) -> None:
+        """``em.moves_xy(code, polylines[i][1:], feed=feed)``."""
+        z = em.pos[2]
+        p = em.profile
+        if not (
+            self.ok[i]
+            and em.pos[0] == self.start[i][0]
+            and em.pos[1] == self.start[i][1]
+            and math.isfinite(z)
+            and p.bed_z[0] - 1e-9 <= z <= p.bed_z[1] + 1e-9
+        ):
+            pl = self.polylines[i]
+            if len(pl) > 1:
+                em.moves_xy(self.code, np.asarray(pl, dtype=np.float64)[1:], feed=self.feed)
+            return
+        a, b = int(self.offset[i]), int(self.offset[i + 1])
+        lines = self.lines[a:b]
+        if self.feed != em.feed:
+            lines[0] = f"{lines[0]} F{self.feed:g}"
+            em.feed = self.feed
+        em.lines.extend(lines)
+        t = em.time_s
+        for v in self.step[a:b]:
+            t += v
+        em.time_s = t
+        em.pos = [self.end[i][0], self.end[i][1], z]
+        lo, hi = em.lo, em.hi
+        lo[0], hi[0] = min(lo[0], self.lo[i][0]), max(hi[0], self.hi[i][0])
+        lo[1], hi[1] = min(lo[1], self.lo[i][1]), max(hi[1], self.hi[i][1])
 
 
 def tool_valves(profile: PrinterProfile) -> str:
@@ -243,10 +349,12 @@ def _crosslink(em: _Emitter, layer, z: float) -> None:
     em.raw(f"; cross-linker {xl.select} over layer {layer.index} ({xl.coverage})")
     em.move("G0", z=z, feed=p.z_feed)
     _tool_on(em, xl, on=True)
-    for points in crosslink_passes(layer, xl):
+    passes = crosslink_passes(layer, xl)
+    batch = _Batch("G1", passes, feed=feed, profile=p)
+    for i, points in enumerate(passes):
         em.move("G0", x=points[0][0], y=points[0][1], feed=p.travel_feed)
         em.valve(True, xl)
-        em.moves_xy("G1", points[1:], feed=feed)
+        batch.emit(em, i)
         em.valve(False, xl)
     _tool_on(em, xl, on=False)
     em.dwell(xl.dwell_s)
@@ -302,13 +410,14 @@ def to_gcode(
             f"; layer {layer.index} z {_f(z)} walk {layer.walk_deg:g} deg, "
             f"{len(layer.offsets_mm)} strands, {len(layer.paths)} paths"
         )
-        for path in layer.paths:
+        batch = _Batch("G1", [path.points for path in layer.paths], feed=p.print_feed, profile=p)
+        for i, path in enumerate(layer.paths):
             x0, y0 = path.points[0]
             em.move("G0", z=z + th, feed=p.z_feed)
             em.move("G0", x=x0, y=y0, feed=p.travel_feed)
             em.move("G1", z=z, feed=p.z_feed)
             em.valve(True, ink)
-            em.moves_xy("G1", path.points[1:], feed=p.print_feed)
+            batch.emit(em, i)
             em.valve(False, ink)
             em.move("G0", z=z + th, feed=p.z_feed)
         if xl.mode == "per-layer" and layer.paths:

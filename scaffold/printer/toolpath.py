@@ -339,6 +339,7 @@ def join_strands(
     import shapely
 
     tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
+    end_list = ends.tolist()
     discs: dict[int, object] = {}  # the 2 D disc around a strand end, buffered when needed
     inside = 0.0
     if clearance > 0:
@@ -357,9 +358,16 @@ def join_strands(
             return True
         # most links lie inside their two end discs (nothing is left to clear): each edge with
         # both points well inside one disc is inside it (a disc is convex)
-        near_e = ((arc - ends[e]) ** 2).sum(axis=1) <= inside * inside
-        near_f = ((arc - ends[f]) ** 2).sum(axis=1) <= inside * inside
-        if np.all((near_e[:-1] & near_e[1:]) | (near_f[:-1] & near_f[1:])):
+        (ex, ey), (fx, fy) = end_list[e], end_list[f]
+        r2 = inside * inside
+        was_e = was_f = None
+        for x, y in arc.tolist():
+            in_e = (x - ex) * (x - ex) + (y - ey) * (y - ey) <= r2
+            in_f = (x - fx) * (x - fx) + (y - fy) * (y - fy) <= r2
+            if was_e is not None and not ((was_e and in_e) or (was_f and in_f)):
+                break
+            was_e, was_f = in_e, in_f
+        else:
             return True
         # near its two ends a link meets its strands; allowed down to 30 degrees (2 D discs)
         rest = shapely.difference(shapely.difference(shapely.linestrings(arc), disc(e)), disc(f))

@@ -146,6 +146,10 @@ def spacing_from_porosity(porosity, *, diameter: float, theta: float = 90.0):
         A porosity that needs ``L < D`` (overlapping strands), or one not below 1.
     """
     d = _check_diameter(diameter)
+    if isinstance(porosity, float) and min_porosity(theta=theta) - 1e-12 <= porosity < 1.0:
+        # one value in range (Algorithm 2 asks once per strand): the same arithmetic in floats
+        spacing = math.pi * d * _cell_factor(theta) / (8.0 * (1.0 - float(porosity)))
+        return spacing if spacing >= d else d
     p = np.asarray(check_porosity(porosity, theta=theta, on_overlap="raise"), dtype=np.float64)
     spacing = math.pi * d * _cell_factor(theta) / (8.0 * (1.0 - p))
     spacing = np.maximum(spacing, d)  # rounding at exactly the minimum

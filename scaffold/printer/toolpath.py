@@ -452,9 +452,10 @@ def walk_porosity(walk_deg: float, porosity_x: PorosityFn, porosity_y: PorosityF
     n, _ = _frame(walk_deg)
     c = np.asarray(centre, dtype=np.float64)
     wx, wy = n[0] ** 2, n[1] ** 2
+    cn = c @ n
 
     def porosity_at(v):
-        q = c + (np.asarray(v, dtype=np.float64)[..., None] - c @ n) * n
+        q = c + (np.asarray(v, dtype=np.float64)[..., None] - cn) * n
         out = 0.0
         if wx > 1e-12:
             out = out + wx * np.asarray(porosity_x(q[..., 0]), dtype=np.float64)

@@ -940,21 +940,29 @@ class SliceDesign:
 
 def _profile(values: np.ndarray, region: np.ndarray, axis: int, scope: str) -> np.ndarray:
     """Mean of ``values`` along ``axis`` (over ``region`` for 'part'); gaps from the nearest."""
+    return _profiles(values, region, scope)[axis]
+
+
+def _profiles(values: np.ndarray, region: np.ndarray, scope: str) -> tuple[np.ndarray, ...]:
+    """:func:`_profile` along axis 0 and along axis 1, the masked slice made once."""
     from scaffold.imaging.profiles import mean_profiles
 
     if scope == "image":
-        px, py = mean_profiles(np.nan_to_num(values))
-        return px if axis == 0 else py
+        return mean_profiles(np.nan_to_num(values))
     w = region.astype(np.float64)
-    num = np.where(region, np.nan_to_num(values), 0.0).sum(axis=axis)
-    den = w.sum(axis=axis)
-    prof = np.full(num.shape, np.nan)
-    ok = den > 0
-    prof[ok] = num[ok] / den[ok]
-    if not ok.any():
-        raise ValueError("the slice's part region is empty: nothing to take a profile of")
-    idx = np.arange(prof.size)
-    return np.interp(idx, idx[ok], prof[ok])
+    masked = np.where(region, np.nan_to_num(values), 0.0)
+    out = []
+    for axis in (0, 1):
+        num = masked.sum(axis=axis)
+        den = w.sum(axis=axis)
+        prof = np.full(num.shape, np.nan)
+        ok = den > 0
+        prof[ok] = num[ok] / den[ok]
+        if not ok.any():
+            raise ValueError("the slice's part region is empty: nothing to take a profile of")
+        idx = np.arange(prof.size)
+        out.append(np.interp(idx, idx[ok], prof[ok]))
+    return tuple(out)
 
 
 def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -1410,13 +1418,14 @@ def design_from_slices(
                 f"slice of layer {i} has no part left after cleaning the outline (empty "
                 "segmentation, or islands smaller than --min-area)"
             )
+        prof_x, prof_y = _profiles(values[i], region, profile_scope)
         fx = fit_bezier(
-            _profile(values[i], region, 0, profile_scope),
+            prof_x,
             initial_points=bezier_points,
             mse_threshold=bezier_mse,
         )
         fy = fit_bezier(
-            _profile(values[i], region, 1, profile_scope),
+            prof_y,
             initial_points=bezier_points,
             mse_threshold=bezier_mse,
         )

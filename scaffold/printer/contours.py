@@ -61,6 +61,8 @@ def _components_below(mask: np.ndarray, max_pixels: float, *, drop_border: bool)
     if drop_border:
         border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
         small[border] = False
+    if not small.any():  # nothing to change (a cleaned mask): no per-pixel lookup
+        return np.zeros_like(mask)
     return small[labels]
 
 

@@ -11,11 +11,13 @@ Measured in one process, each against a baseline:
 
 * the issue-19 stack case: ``scaffold toolpath`` on a 100-slice 512^2 stack (the shrew scan
   mirror-tiled), ``--nozzle 0.25 --scale 20 --layers N``, wall time in a fresh process, this
-  tree against a baseline tree (``--baseline PATH``, e.g. a checkout of the previous commit).
+  tree against a baseline tree (``--baseline PATH``, e.g. a checkout of the previous commit),
+  ``--repeat`` times each, alternating; with the same layer count the two trees' G-code is
+  compared byte for byte and their reports key by key (run times and paths aside).
 
 Run: ``python bench/bench_toolpath.py`` (prints a Markdown table for bench/RESULTS.md);
-``python bench/bench_toolpath.py --stack 100 [--baseline /path/to/old/tree --baseline-layers 20]``
-for the stack case only.
+``python bench/bench_toolpath.py --stack 100 [--baseline /path/to/old/tree --baseline-layers 100
+--repeat 3]`` for the stack case only.
 """
 
 from __future__ import annotations
@@ -215,12 +217,16 @@ def tiled_shrew_stack(path: Path) -> Path:
 
 
 def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, dict]:
-    """Wall time of ``scaffold toolpath`` on the stack in a fresh process with ``tree`` first."""
+    """Wall time of ``scaffold toolpath`` on the stack in a fresh process with ``tree`` first.
+
+    Writes ``out/o-LAYERS.gcode`` and ``out/report-LAYERS.json``.
+    """
     import json
     import os
     import subprocess
     import sys
 
+    out.mkdir(parents=True, exist_ok=True)
     report = out / f"report-{layers}.json"
     rss = out / "maxrss.txt"
     code = (
@@ -241,27 +247,51 @@ def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, 
     return wall, r
 
 
-def main_stack(layers: int, baseline: Path | None, baseline_layers: int) -> None:
+def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str]]:
+    """Whether two runs wrote the same G-code bytes, and the report keys that differ."""
+    import json
+
+    same_gcode = (a / f"o-{layers}.gcode").read_bytes() == (b / f"o-{layers}.gcode").read_bytes()
+    ra, rb = (json.loads((d / f"report-{layers}.json").read_text()) for d in (a, b))
+    skip = {"time_s", "output", "plan", "previews"}
+    keys = sorted(k for k in ra.keys() | rb.keys() if k not in skip and ra.get(k) != rb.get(k))
+    return same_gcode, keys
+
+
+def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat: int) -> None:
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stack = tiled_shrew_stack(tmp / "shrew512.npy")
-        print("| tree | layers | wall [s] (fresh process, imports included) | peak RSS [MB] | "
-              "error proposed [%] | fit / paper / uniform [%] |")  # fmt: skip
-        print("|---|---|---|---|---|---|")
+        print("| tree | layers | run | wall [s] (fresh process, imports included) | "
+              "peak RSS [MB] | error proposed [%] | fit / paper / uniform [%] |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|")
         runs = [("this tree", ROOT, layers)]
         if baseline is not None:
             runs.append(("baseline", baseline, baseline_layers))
-        for label, tree, n in runs:
-            wall, r = stack_case(n, tree, stack, tmp)
-            errs = " / ".join(
-                f"{r[k]:.1f}" if k in r else "-"
-                for k in ("porosity_error_fit", "porosity_error_paper", "porosity_error_uniform")
-            )
+        for rep in range(max(1, repeat)):  # alternating, so both see the same machine load
+            for label, tree, n in runs:
+                wall, r = stack_case(n, tree, stack, tmp / label.replace(" ", "-"))
+                errs = " / ".join(
+                    f"{r[k]:.1f}" if k in r else "-"
+                    for k in (
+                        "porosity_error_fit",
+                        "porosity_error_paper",
+                        "porosity_error_uniform",
+                    )
+                )
+                print(
+                    f"| {label} | {n} | {rep + 1} | {wall:.1f} | {r['_maxrss_mb']:.0f} | "
+                    f"{r['porosity_error_proposed']:.1f} | {errs} |",
+                    flush=True,
+                )
+        if baseline is not None and baseline_layers == layers:
+            same, keys = same_outputs(tmp / "this-tree", tmp / "baseline", layers)
+            print()
             print(
-                f"| {label} | {n} | {wall:.1f} | {r['_maxrss_mb']:.0f} | "
-                f"{r['porosity_error_proposed']:.1f} | {errs} |"
+                f"G-code byte-equal to the baseline's: {'yes' if same else 'NO'}; report keys "
+                f"that differ (run time and paths aside): {', '.join(keys) or 'none'}"
             )
 
 
@@ -272,8 +302,9 @@ if __name__ == "__main__":
     ap.add_argument("--stack", type=int, metavar="LAYERS", help="only the 512^2 stack case")
     ap.add_argument("--baseline", type=Path, help="tree of the baseline (stack case)")
     ap.add_argument("--baseline-layers", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each tree (stack case)")
     a = ap.parse_args()
     if a.stack:
-        main_stack(a.stack, a.baseline, a.baseline_layers)
+        main_stack(a.stack, a.baseline, a.baseline_layers, a.repeat)
     else:
         main()

@@ -25,6 +25,7 @@ import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -57,8 +58,8 @@ class DepositionPath:
     points: np.ndarray
     spacing_mm: np.ndarray
 
-    @property
-    def length_mm(self) -> float:
+    @cached_property
+    def length_mm(self) -> float:  # asked for by the header, the report and the volume
         return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
 
 

@@ -289,6 +289,27 @@ class _Rings:
         return np.concatenate([self._span(r, 0.0, s0)[::-1], self._span(r, s1, total)[::-1][1:]])
 
 
+def _edge_in_discs(px, py, qx, qy, a, b, r2) -> bool:
+    """Whether the edge ``p -> q`` (``p`` in disc ``a``, ``q`` in disc ``b``, radius^2 ``r2``)
+    lies in the two discs: the part in ``a`` runs from ``p`` to the far root, the part in ``b``
+    from the near root to ``q``; they must meet."""
+    dx, dy = qx - px, qy - py
+    dd = dx * dx + dy * dy
+    if dd <= 0:
+        return True
+    roots = []
+    for cx, cy in (a, b):
+        ox, oy = px - cx, py - cy
+        half_b = ox * dx + oy * dy
+        disc = half_b * half_b - dd * (ox * ox + oy * oy - r2)
+        if disc < 0:
+            return False
+        roots.append((-half_b, math.sqrt(disc)))
+    far_a = (roots[0][0] + roots[0][1]) / dd
+    near_b = (roots[1][0] - roots[1][1]) / dd
+    return near_b <= far_a
+
+
 def join_strands(
     region,
     strands,
@@ -361,13 +382,24 @@ def join_strands(
         # both points well inside one disc is inside it (a disc is convex)
         (ex, ey), (fx, fy) = end_list[e], end_list[f]
         r2 = inside * inside
-        was_e = was_f = None
+        was = None
         for x, y in arc.tolist():
             in_e = (x - ex) * (x - ex) + (y - ey) * (y - ey) <= r2
             in_f = (x - fx) * (x - fx) + (y - fy) * (y - fy) <= r2
-            if was_e is not None and not ((was_e and in_e) or (was_f and in_f)):
-                break
-            was_e, was_f = in_e, in_f
+            if was is not None:
+                px, py, was_e, was_f = was
+                if not ((was_e and in_e) or (was_f and in_f)):
+                    # from one disc into the other: inside both while the part of the edge in
+                    # the first disc reaches the part in the second
+                    if was_e and in_f:
+                        reach = _edge_in_discs(px, py, x, y, (ex, ey), (fx, fy), r2)
+                    elif was_f and in_e:
+                        reach = _edge_in_discs(px, py, x, y, (fx, fy), (ex, ey), r2)
+                    else:
+                        reach = False
+                    if not reach:
+                        break
+            was = (x, y, in_e, in_f)
         else:
             return True
         # near its two ends a link meets its strands; allowed down to 30 degrees (2 D discs)

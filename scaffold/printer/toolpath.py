@@ -20,10 +20,12 @@ the valve is open along a path and closed between paths.
 
 from __future__ import annotations
 
+import bisect
 import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -56,8 +58,8 @@ class DepositionPath:
     points: np.ndarray
     spacing_mm: np.ndarray
 
-    @property
-    def length_mm(self) -> float:
+    @cached_property
+    def length_mm(self) -> float:  # asked for by the header, the report and the volume
         return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
 
 
@@ -229,6 +231,9 @@ class _Rings:
             np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
             for xy in self.xy
         ]
+        # the same values as Python lists: an arc is cut per link, a few thousand per layer
+        self._cum_list = [cum.tolist() for cum in self.cum]
+        self._xy_list = [xy.tolist() for xy in self.xy]
 
     def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ring index and distance along it of each point (points on the boundary)."""
@@ -253,19 +258,24 @@ class _Rings:
         pos = cum_of_edge[nearest] + np.clip(along, 0.0, length)
         return ring_of_edge[nearest], pos
 
-    def _at(self, r: int, s: float) -> np.ndarray:
+    def _at(self, r: int, s: float) -> tuple[float, float]:
         """The point at distance ``s`` along ring ``r``."""
-        cum, xy = self.cum[r], self.xy[r]
-        j = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(cum) - 2)
+        cum, xy = self._cum_list[r], self._xy_list[r]
+        j = min(max(bisect.bisect_right(cum, s) - 1, 0), len(cum) - 2)
         seg = cum[j + 1] - cum[j]
         f = 0.0 if seg <= 0 else (s - cum[j]) / seg
-        return xy[j] + f * (xy[j + 1] - xy[j])
+        (x0, y0), (x1, y1) = xy[j], xy[j + 1]
+        return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
 
     def _span(self, r: int, a: float, b: float) -> np.ndarray:
         """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
-        cum, xy = self.cum[r], self.xy[r]
-        inner = xy[np.searchsorted(cum, a, side="right") : np.searchsorted(cum, b, side="left")]
-        return np.vstack([self._at(r, a), inner, self._at(r, b)])
+        cum = self._cum_list[r]
+        i0, i1 = bisect.bisect_right(cum, a), bisect.bisect_left(cum, b)
+        out = np.empty((max(i1 - i0, 0) + 2, 2))
+        out[0] = self._at(r, a)
+        out[1:-1] = self.xy[r][i0:i1]
+        out[-1] = self._at(r, b)
+        return out
 
     def arc(self, r: int, s0: float, s1: float, forward: bool) -> np.ndarray:
         """Points of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
@@ -277,6 +287,27 @@ class _Rings:
         if s1 <= s0:
             return self._span(r, s1, s0)[::-1]
         return np.concatenate([self._span(r, 0.0, s0)[::-1], self._span(r, s1, total)[::-1][1:]])
+
+
+def _edge_in_discs(px, py, qx, qy, a, b, r2) -> bool:
+    """Whether the edge ``p -> q`` (``p`` in disc ``a``, ``q`` in disc ``b``, radius^2 ``r2``)
+    lies in the two discs: the part in ``a`` runs from ``p`` to the far root, the part in ``b``
+    from the near root to ``q``; they must meet."""
+    dx, dy = qx - px, qy - py
+    dd = dx * dx + dy * dy
+    if dd <= 0:
+        return True
+    roots = []
+    for cx, cy in (a, b):
+        ox, oy = px - cx, py - cy
+        half_b = ox * dx + oy * dy
+        disc = half_b * half_b - dd * (ox * ox + oy * oy - r2)
+        if disc < 0:
+            return False
+        roots.append((-half_b, math.sqrt(disc)))
+    far_a = (roots[0][0] + roots[0][1]) / dd
+    near_b = (roots[1][0] - roots[1][1]) / dd
+    return near_b <= far_a
 
 
 def join_strands(
@@ -330,13 +361,49 @@ def join_strands(
     import shapely
 
     tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
-    discs = shapely.buffer(shapely.points(ends), 2 * clearance) if clearance > 0 else None
+    end_list = ends.tolist()
+    discs: dict[int, object] = {}  # the 2 D disc around a strand end, buffered when needed
+    inside = 0.0
+    if clearance > 0:
+        first = shapely.buffer(shapely.points(ends[0]), 2 * clearance)
+        # a radius every disc (the same polygon about its centre) surely contains: its
+        # inscribed circle, less rounding
+        inside = shapely.distance(first.exterior, shapely.points(ends[0])) * (1 - 1e-9)
+
+    def disc(e: int):
+        if e not in discs:
+            discs[e] = shapely.buffer(shapely.points(ends[e]), 2 * clearance)
+        return discs[e]
 
     def clear(arc: np.ndarray, e: int, f: int) -> bool:
         if clearance <= 0 or len(arc) < 2:
             return True
+        # most links lie inside their two end discs (nothing is left to clear): each edge with
+        # both points well inside one disc is inside it (a disc is convex)
+        (ex, ey), (fx, fy) = end_list[e], end_list[f]
+        r2 = inside * inside
+        was = None
+        for x, y in arc.tolist():
+            in_e = (x - ex) * (x - ex) + (y - ey) * (y - ey) <= r2
+            in_f = (x - fx) * (x - fx) + (y - fy) * (y - fy) <= r2
+            if was is not None:
+                px, py, was_e, was_f = was
+                if not ((was_e and in_e) or (was_f and in_f)):
+                    # from one disc into the other: inside both while the part of the edge in
+                    # the first disc reaches the part in the second
+                    if was_e and in_f:
+                        reach = _edge_in_discs(px, py, x, y, (ex, ey), (fx, fy), r2)
+                    elif was_f and in_e:
+                        reach = _edge_in_discs(px, py, x, y, (fx, fy), (ex, ey), r2)
+                    else:
+                        reach = False
+                    if not reach:
+                        break
+            was = (x, y, in_e, in_f)
+        else:
+            return True
         # near its two ends a link meets its strands; allowed down to 30 degrees (2 D discs)
-        rest = shapely.difference(shapely.difference(shapely.linestrings(arc), discs[e]), discs[f])
+        rest = shapely.difference(shapely.difference(shapely.linestrings(arc), disc(e)), disc(f))
         if rest.is_empty:
             return True
         hits = tree.query(rest, predicate="dwithin", distance=clearance * (1 - 1e-3))
@@ -418,9 +485,10 @@ def walk_porosity(walk_deg: float, porosity_x: PorosityFn, porosity_y: PorosityF
     n, _ = _frame(walk_deg)
     c = np.asarray(centre, dtype=np.float64)
     wx, wy = n[0] ** 2, n[1] ** 2
+    cn = c @ n
 
     def porosity_at(v):
-        q = c + (np.asarray(v, dtype=np.float64)[..., None] - c @ n) * n
+        q = c + (np.asarray(v, dtype=np.float64)[..., None] - cn) * n
         out = 0.0
         if wx > 1e-12:
             out = out + wx * np.asarray(porosity_x(q[..., 0]), dtype=np.float64)
@@ -905,21 +973,29 @@ class SliceDesign:
 
 def _profile(values: np.ndarray, region: np.ndarray, axis: int, scope: str) -> np.ndarray:
     """Mean of ``values`` along ``axis`` (over ``region`` for 'part'); gaps from the nearest."""
+    return _profiles(values, region, scope)[axis]
+
+
+def _profiles(values: np.ndarray, region: np.ndarray, scope: str) -> tuple[np.ndarray, ...]:
+    """:func:`_profile` along axis 0 and along axis 1, the masked slice made once."""
     from scaffold.imaging.profiles import mean_profiles
 
     if scope == "image":
-        px, py = mean_profiles(np.nan_to_num(values))
-        return px if axis == 0 else py
+        return mean_profiles(np.nan_to_num(values))
     w = region.astype(np.float64)
-    num = np.where(region, np.nan_to_num(values), 0.0).sum(axis=axis)
-    den = w.sum(axis=axis)
-    prof = np.full(num.shape, np.nan)
-    ok = den > 0
-    prof[ok] = num[ok] / den[ok]
-    if not ok.any():
-        raise ValueError("the slice's part region is empty: nothing to take a profile of")
-    idx = np.arange(prof.size)
-    return np.interp(idx, idx[ok], prof[ok])
+    masked = np.where(region, np.nan_to_num(values), 0.0)
+    out = []
+    for axis in (0, 1):
+        num = masked.sum(axis=axis)
+        den = w.sum(axis=axis)
+        prof = np.full(num.shape, np.nan)
+        ok = den > 0
+        prof[ok] = num[ok] / den[ok]
+        if not ok.any():
+            raise ValueError("the slice's part region is empty: nothing to take a profile of")
+        idx = np.arange(prof.size)
+        out.append(np.interp(idx, idx[ok], prof[ok]))
+    return tuple(out)
 
 
 def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -1375,13 +1451,14 @@ def design_from_slices(
                 f"slice of layer {i} has no part left after cleaning the outline (empty "
                 "segmentation, or islands smaller than --min-area)"
             )
+        prof_x, prof_y = _profiles(values[i], region, profile_scope)
         fx = fit_bezier(
-            _profile(values[i], region, 0, profile_scope),
+            prof_x,
             initial_points=bezier_points,
             mse_threshold=bezier_mse,
         )
         fy = fit_bezier(
-            _profile(values[i], region, 1, profile_scope),
+            prof_y,
             initial_points=bezier_points,
             mse_threshold=bezier_mse,
         )

@@ -189,3 +189,23 @@ def test_clip_strands_agrees_with_shapely_intersection(walk):
     assert [s[0] for s in ours] == [s[0] for s in ref]
     np.testing.assert_allclose([s[1] for s in ours], [s[1] for s in ref], atol=1e-9)
     np.testing.assert_allclose([s[2] for s in ours], [s[2] for s in ref], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_bit_packed_closing_equals_scikit_images(seed):
+    """The outline's closing (rows packed 64 pixels a word) gives scikit-image's
+    ``isotropic_closing`` pixel for pixel, square and rectangular pixels, masks up to and past
+    one 64-bit word."""
+    from skimage.morphology import isotropic_closing
+
+    from scaffold.printer.contours import _closing, _disc_rows
+
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(20, 90)), int(rng.integers(20, 150)))
+    mask = rng.random(shape) > rng.uniform(0.4, 0.9)
+    pixel = (float(rng.uniform(0.05, 0.2)), float(rng.uniform(0.05, 0.2)))
+    radius = float(rng.uniform(0.1, 0.8))
+    assert _disc_rows(radius, pixel) is not None  # the packed path, not the fallback
+    np.testing.assert_array_equal(
+        _closing(mask, radius, pixel), isotropic_closing(mask, radius, spacing=pixel)
+    )

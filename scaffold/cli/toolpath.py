@@ -222,7 +222,7 @@ def _inputs(args, options, d: float):
             bone_fraction=float(seg.bone_fraction),
         )
         masks = seg.masks
-        grey = seg.grey.astype(np.float64)
+        grey = seg.grey  # the file's dtype: 8- and 16-bit scans quantise by table
     else:
         masks = seg_mask[idx]
     pixel = (vox[1] * args.scale, vox[2] * args.scale)

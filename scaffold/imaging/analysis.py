@@ -307,6 +307,7 @@ def _threshold(opt, inp, bricks, parts, client):
         check_threshold,
         parse_threshold,
         threshold_from_histogram,
+        threshold_histogram,
     )
 
     lo = min(p.smooth_min for p in parts)
@@ -331,9 +332,7 @@ def _threshold(opt, inp, bricks, parts, client):
                     bins=HISTOGRAM_BINS,
                 )
             )  # fmt: skip
-            edges = np.histogram_bin_edges(
-                np.array([lo32, hi32]), bins=HISTOGRAM_BINS, range=(lo32, hi32)
-            )
+            edges = threshold_histogram(np.zeros(0, np.float32), value_range=(lo32, hi32))[1]
         hist = (np.asarray(counts).astype(np.int64), edges)
     if method == "number":
         return method, choose(None, None), (lo, hi), hist

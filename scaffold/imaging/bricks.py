@@ -193,25 +193,29 @@ class SlabInput:
             return np.ones(shape, dtype=bool)
         return self.roi.slab(a, b) != 0
 
-    def grey(self, a: int, b: int) -> tuple[np.ndarray, int]:
+    def grey(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         """Smoothed float32 grey values of slices ``[a, b)`` (exact there: read with the halo
-        the Gaussian needs) and the raw slab's offset inside the read."""
+        the Gaussian needs) and the same slices as read, in the file's dtype."""
         nz = self.volume.shape[0]
         r = self.smooth_reach
         ra, rb = max(0, a - r), min(nz, b + r)
-        img = self.volume.slab(ra, rb).astype(np.float32)
+        raw = self.volume.slab(ra, rb)
+        img = raw.astype(np.float32)
         if self.smooth_sigma > 0:
             from scipy import ndimage
 
             s = self.smooth_sigma
             img = ndimage.gaussian_filter(img, sigma=(0.0, s, s) if nz == 1 else s)
-        return img[a - ra : b - ra], ra
+        return img[a - ra : b - ra], raw[a - ra : b - ra]
+
+    def segment(self, img: np.ndarray) -> np.ndarray:
+        """Bone of (smoothed) grey values: the threshold's side."""
+        return img > self.threshold if self.bone_above else img <= self.threshold
 
     def bone(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         """(segmentation, ROI) of slices ``[a, b)``; the segmentation is not cut to the ROI."""
         img, _ = self.grey(a, b)
-        mask = img > self.threshold if self.bone_above else img <= self.threshold
-        return mask, self.roi_slab(a, b)
+        return self.segment(img), self.roi_slab(a, b)
 
 
 @dataclass
@@ -253,7 +257,9 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
     z0, z1 = brick.z0, brick.z1
     hz = inp.map_half[0] if inp.map_half is not None else 0
     a, b = brick.reach(max(1, hz), nz)
-    mask, roi = inp.bone(a, b)
+    img, raw = inp.grey(a, b)  # one read of the slab: segmented, and quantised for the GLCM
+    mask, roi = inp.segment(img), inp.roi_slab(a, b)
+    del img
     c0, c1 = z0 - a, z1 - a  # core inside the slab
     core_bone = mask[c0:c1] & roi[c0:c1]
     out = BrickMeasures(
@@ -267,8 +273,7 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
         n, cents = morph.slice_regions(core_bone[z], z0 + z, vox, origin_mm=vol.origin_mm)
         out.tn.append(n)
         out.tn_centroids.extend(cents)
-    raw = vol.slab(z0, z1)
-    q = quantize(raw, inp.glcm_levels, value_range=inp.grey_range)
+    q = quantize(raw[c0:c1], inp.glcm_levels, value_range=inp.grey_range)
     out.glcm = glcm_features(
         q,
         levels=inp.glcm_levels,
@@ -425,10 +430,9 @@ class GreyPart:
 
 def grey_brick(brick: Brick, *, inp: SlabInput, uniques: bool) -> GreyPart:
     """Ranges (and optionally the distinct values) of one brick's grey values."""
-    raw = inp.volume.slab(brick.z0, brick.z1)
+    img, raw = inp.grey(brick.z0, brick.z1)
     roi = inp.roi_slab(brick.z0, brick.z1)
     inside = raw[roi]
-    img, _ = inp.grey(brick.z0, brick.z1)
     vals = img[roi]
     part = GreyPart(
         raw_min=float(raw.min()),
@@ -447,11 +451,13 @@ def grey_brick(brick: Brick, *, inp: SlabInput, uniques: bool) -> GreyPart:
 
 def histogram_brick(brick: Brick, *, inp: SlabInput, lo, hi, bins: int) -> np.ndarray:
     """Counts of the smoothed float32 ROI values in ``bins`` equal bins over ``[lo, hi]``
-    (NumPy's binning of each value, so the counts of bricks add up to the whole volume's)."""
+    (:func:`scaffold.imaging.segment.threshold_histogram`: the bricks' counts add up to the
+    whole volume's)."""
+    from scaffold.imaging.segment import threshold_histogram
+
     img, _ = inp.grey(brick.z0, brick.z1)
     vals = img[inp.roi_slab(brick.z0, brick.z1)]
-    counts, _ = np.histogram(vals, bins=bins, range=(lo, hi))
-    return counts.astype(np.int64)
+    return threshold_histogram(vals, value_range=(lo, hi), bins=bins)[0].astype(np.int64)
 
 
 def bone_count_brick(brick: Brick, *, inp: SlabInput) -> int:

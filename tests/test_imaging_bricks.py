@@ -162,8 +162,8 @@ def test_brick_thickness_maps_equal_the_whole_volume_map(phase):
 def test_value_table_statistics_equal_numpys():
     rng = np.random.default_rng(1)
     values = rng.choice(np.float32([0.1, 0.2, 0.25, 0.7, 1.3]), size=1001)
-    parts = [th.ValueCounts.of(values[:300]), th.ValueCounts.of(values[300:])]
-    s = th.thickness_stats(th.ValueCounts.merge(parts))
+    parts = [M.ValueCounts.of(values[:300]), M.ValueCounts.of(values[300:])]
+    s = M.table_stats(M.ValueCounts.merge(parts))
     v64 = values.astype(np.float64)
     assert s["mean_mm"] == pytest.approx(v64.mean(), rel=1e-12)
     assert s["sd_mm"] == pytest.approx(v64.std(), rel=1e-12)

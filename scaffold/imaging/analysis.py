@@ -607,8 +607,8 @@ def analyze(
                     )
                     parts_t = stage(name, th.thickness_brick, t_bricks, inp=inp, phase=phase,
                                     radius_mm=radius, shown=k)  # fmt: skip
-                table = th.ValueCounts.merge(p.table for p in parts_t)
-                stats[phase] = th.thickness_stats(table)
+                table = morph.ValueCounts.merge(p.table for p in parts_t)
+                stats[phase] = morph.table_stats(table)
                 shown[phase] = next(p.shown for p in parts_t if p.shown is not None)
                 report.setdefault("thickness_bricks", {})[phase] = {
                     "bricks": len(t_bricks),

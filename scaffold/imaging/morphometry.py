@@ -39,6 +39,8 @@ Conventions, stated once:
 from __future__ import annotations
 
 import itertools
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -319,26 +321,77 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
             list(pool.map(paint, jobs))
 
 
-def thickness_stats(thickness: np.ndarray, phase: np.ndarray, *, bins: int = 20) -> dict:
-    """Mean, SD, max, percentiles and a volume-weighted histogram of a local-thickness map [mm]."""
-    values = thickness[phase]
-    if values.size == 0:
+@dataclass
+class ValueCounts:
+    """Distinct values of a map over a phase and how many voxels hold each (summable)."""
+
+    values: np.ndarray  # (K,) float32, ascending
+    counts: np.ndarray  # (K,) int64
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> ValueCounts:
+        v, c = np.unique(np.asarray(values, dtype=np.float32), return_counts=True)
+        return cls(v, c.astype(np.int64))
+
+    @classmethod
+    def merge(cls, parts) -> ValueCounts:
+        parts = list(parts)
+        if not parts:
+            return cls(np.zeros(0, np.float32), np.zeros(0, np.int64))
+        v = np.concatenate([p.values for p in parts])
+        c = np.concatenate([p.counts for p in parts])
+        u, inv = np.unique(v, return_inverse=True)
+        return cls(u, np.bincount(inv, weights=c, minlength=len(u)).astype(np.int64))
+
+    @property
+    def total(self) -> int:
+        return int(self.counts.sum())
+
+    def quantile(self, q: float) -> float:
+        """``np.percentile(values, 100 q)`` of the expanded values (linear interpolation)."""
+        pos = q * (self.total - 1)
+        lo, frac = int(math.floor(pos)), pos - math.floor(pos)
+        cum = np.cumsum(self.counts)
+        a = self.values[np.searchsorted(cum, lo, side="right")]
+        b = self.values[np.searchsorted(cum, min(lo + 1, self.total - 1), side="right")]
+        return float(a) + (float(b) - float(a)) * frac
+
+
+def table_stats(table: ValueCounts, *, bins: int = 20) -> dict:
+    """Mean, SD, max, percentiles and a volume-weighted histogram of a local-thickness map [mm].
+
+    From the value table, so bricks and the whole volume give identical numbers;
+    :func:`thickness_stats` is the same for a map held whole.
+    """
+    n = table.total
+    if n == 0:
         raise ValueError("the phase is empty; no thickness to summarise")
-    hi = float(values.max())
-    counts, edges = np.histogram(values, bins=bins, range=(0.0, hi if hi > 0 else 1.0))
-    p10, p50, p90 = np.percentile(values, [10, 50, 90])
+    v = table.values.astype(np.float64)
+    c = table.counts
+    mean = float((v * c).sum() / n)
+    sd = float(math.sqrt(max(0.0, float((c * (v - mean) ** 2).sum()) / n)))
+    hi = float(v[-1])
+    counts, edges = np.histogram(
+        table.values, bins=bins, range=(0.0, hi if hi > 0 else 1.0), weights=c
+    )
     return {
-        "mean_mm": float(values.mean()),
-        "sd_mm": float(values.std()),
+        "mean_mm": mean,
+        "sd_mm": sd,
         "max_mm": hi,
-        "d10_mm": float(p10),
-        "d50_mm": float(p50),
-        "d90_mm": float(p90),
+        "d10_mm": table.quantile(0.10),
+        "d50_mm": table.quantile(0.50),
+        "d90_mm": table.quantile(0.90),
         "histogram": {
             "edges_mm": edges.tolist(),
-            "volume_fraction": (counts / values.size).tolist(),
+            "volume_fraction": (counts / n).tolist(),
         },
     }
+
+
+def thickness_stats(thickness: np.ndarray, phase: np.ndarray, *, bins: int = 20) -> dict:
+    """Mean, SD, max, percentiles and a volume-weighted histogram of a local-thickness map [mm]
+    over ``phase`` (:func:`table_stats` of its values)."""
+    return table_stats(ValueCounts.of(thickness[phase]), bins=bins)
 
 
 # --- surface ---------------------------------------------------------------------------------

@@ -199,14 +199,19 @@ def distance_ridge(
     nx = dist.shape[2]
     row = last_below(ball_keys, d * d * SHRINK)
     w = hood + 1
-    for di in range(-hood, hood + 1):
-        for dj in range(-hood, hood + 1):
-            for dk in range(-hood, hood + 1):
-                a = i + di
-                b = j + dj
-                c = k + dk
-                if a >= 0 and a < nz and b >= 0 and b < ny and c >= 0 and c < nx:
-                    if di != 0 or dj != 0 or dk != 0:
+    # the 26 nearest neighbours first (most spheres lie in one of them), then the rest
+    for ring in range(2):
+        lim = wp.where(ring == 0, wp.min(hood, 1), hood)
+        inner = wp.where(ring == 0, 0, 1)
+        for di in range(-lim, lim + 1):
+            for dj in range(-lim, lim + 1):
+                for dk in range(-lim, lim + 1):
+                    a = i + di
+                    b = j + dj
+                    c = k + dk
+                    near = wp.max(wp.max(wp.abs(di), wp.abs(dj)), wp.abs(dk)) <= inner
+                    inside = a >= 0 and a < nz and b >= 0 and b < ny and c >= 0 and c < nx
+                    if inside and not near and (di != 0 or dj != 0 or dk != 0):
                         dq = dist[a, b, c]
                         if dq >= d:
                             oz = float(di) * spacing[0]
@@ -261,13 +266,19 @@ def paint_spheres(
                             wp.atomic_max(radius_map, a, b, k, r)
 
 
+PAINT_BLOCK = wp.constant(4)
+"""Edge (voxels) of the blocks of the sorted painter: a block's 4^3 voxels are one ``uint64``
+mask, bit ``(lz * 4 + ly) * 4 + lx`` for the voxel at ``(lz, ly, lx)`` in the block."""
+
+
 @wp.func
-def next_free(nxt: wp.array3d(dtype=wp.int32), a: int, b: int, k: int) -> int:
-    """First unpainted index ``>= k`` in row ``(a, b)`` (path-halving union-find)."""
-    r = k
-    while nxt[a, b, r] != r:
-        up = nxt[a, b, nxt[a, b, r]]
-        nxt[a, b, r] = up
+def next_block(links: wp.array3d(dtype=wp.int32), bz: int, by: int, bx: int) -> int:
+    """First block ``>= bx`` of block row ``(bz, by)`` with voxels left to paint
+    (path-halving union-find over the row's finished blocks)."""
+    r = bx
+    while links[bz, by, r] != r:
+        up = links[bz, by, links[bz, by, r]]
+        links[bz, by, r] = up
         r = up
     return r
 
@@ -277,74 +288,104 @@ def paint_spheres_sorted(
     centres: wp.array(dtype=wp.vec3i),
     radii: wp.array(dtype=float),
     spacing: wp.vec3,
-    block: int,
     z_lo: int,
     z_hi: int,
-    nxt: wp.array3d(dtype=wp.int32),
-    free: wp.array3d(dtype=wp.int32),
+    free: wp.array3d(dtype=wp.uint64),
+    links: wp.array3d(dtype=wp.int32),
     radius_map: wp.array3d(dtype=float),
 ):
     """Sequential sphere painting, largest sphere first (launch with ``dim=1``).
 
     Same result as :func:`paint_spheres`: spheres come sorted by decreasing radius, so a voxel
     takes the radius of the first sphere that reaches it and is never visited again. Two
-    structures skip finished work: ``nxt`` (``[z, y, x + 1]``; ``nxt[a, b, k] = k`` for a voxel
-    still to paint, ``k + 1`` for one painted or outside the phase) jumps over painted runs of a
-    row, and ``free`` counts the voxels still to paint in each ``block^3`` block, so a sphere's
-    fully painted blocks cost one look each. Only planes ``z_lo .. z_hi`` are painted: slabs
-    whose bounds are multiples of ``block`` touch disjoint memory and can run concurrently (one
-    CPU thread each). For the CPU, where a kernel runs one thread; on a GPU
-    :func:`paint_spheres` paints every sphere in parallel instead.
+    structures skip finished work:
+
+    * ``free[bz, by, bx]`` (``uint64``) holds one bit per voxel of the ``4^3`` block still to
+      paint (see :data:`PAINT_BLOCK`); bits of voxels outside the phase or the volume are 0. A
+      row of a block with no bit left costs a shift; a voxel is tested only while its bit is set.
+    * ``links`` (``[Z_blocks, Y_blocks, X_blocks + 1]``; ``links[bz, by, bx] = bx`` while the
+      block has bits left, ``bx + 1`` once it is empty) jumps over finished blocks of a block
+      row, so a sphere walks only the blocks it can still paint.
+
+    Only planes ``z_lo .. z_hi`` are painted: slabs whose bounds are multiples of 4 touch
+    disjoint words and can run concurrently (one CPU thread each). For the CPU, where a kernel
+    runs one thread; on a GPU :func:`paint_spheres` paints every sphere in parallel instead.
     """
     ny = radius_map.shape[1]
     nx = radius_map.shape[2]
+    one = wp.uint64(1)
+    none = wp.uint64(0)
     for t in range(centres.shape[0]):
         c = centres[t]
         r = radii[t]
         r2 = r * r * SHRINK
         mz = int(wp.floor(r / spacing[0]))
         my = int(wp.floor(r / spacing[1]))
-        mxx = int(wp.floor(r / spacing[2]))
         z0 = wp.max(c[0] - mz, z_lo)
         z1 = wp.min(c[0] + mz, z_hi)
         y0 = wp.max(c[1] - my, 0)
         y1 = wp.min(c[1] + my, ny - 1)
-        x0 = wp.max(c[2] - mxx, 0)
-        x1 = wp.min(c[2] + mxx, nx - 1)
-        for bz in range(z0 // block, z1 // block + 1):
-            # squared distance from the centre to the block's nearest voxel, per axis
-            gz = float(wp.max(wp.max(bz * block - c[0], c[0] - (bz * block + block - 1)), 0))
-            gz = gz * spacing[0]
-            for by in range(y0 // block, y1 // block + 1):
-                gy = float(wp.max(wp.max(by * block - c[1], c[1] - (by * block + block - 1)), 0))
-                gy = gy * spacing[1]
-                for bx in range(x0 // block, x1 // block + 1):
-                    gx = float(
-                        wp.max(wp.max(bx * block - c[2], c[2] - (bx * block + block - 1)), 0)
-                    )
-                    gx = gx * spacing[2]
-                    # a block the sphere does not reach, or with nothing left to paint: skip
-                    if free[bz, by, bx] > 0 and gz * gz + gy * gy + gx * gx < r2:
-                        kb0 = bx * block
-                        kb1 = wp.min(kb0 + block - 1, x1)
-                        kb0 = wp.max(kb0, x0)
-                        for a in range(
-                            wp.max(bz * block, z0), wp.min(bz * block + block - 1, z1) + 1
-                        ):
-                            rz = float(a - c[0]) * spacing[0]
-                            for b in range(
-                                wp.max(by * block, y0), wp.min(by * block + block - 1, y1) + 1
-                            ):
-                                ry = float(b - c[1]) * spacing[1]
-                                rem = r2 - rz * rz - ry * ry
-                                if rem > 0.0:
-                                    mx = int(wp.floor(wp.sqrt(rem) / spacing[2]))
-                                    if float(mx) * spacing[2] * float(mx) * spacing[2] >= rem:
-                                        mx = mx - 1
-                                    k1 = wp.min(c[2] + mx, kb1)
-                                    k = next_free(nxt, a, b, wp.max(c[2] - mx, kb0))
-                                    while k <= k1:
-                                        radius_map[a, b, k] = r
-                                        nxt[a, b, k] = k + 1
-                                        free[bz, by, bx] = free[bz, by, bx] - 1
-                                        k = next_free(nxt, a, b, k + 1)
+        for bz in range(z0 // PAINT_BLOCK, z1 // PAINT_BLOCK + 1):
+            # distance from the centre to the block row's nearest plane and row
+            gz = wp.max(wp.max(bz * PAINT_BLOCK - c[0], c[0] - (bz * PAINT_BLOCK + 3)), 0)
+            hz = float(gz) * spacing[0]
+            for by in range(y0 // PAINT_BLOCK, y1 // PAINT_BLOCK + 1):
+                gy = wp.max(wp.max(by * PAINT_BLOCK - c[1], c[1] - (by * PAINT_BLOCK + 3)), 0)
+                hy = float(gy) * spacing[1]
+                rem = r2 - hz * hz - hy * hy
+                if rem > 0.0:
+                    # the blocks of this row the sphere reaches: |k - c_x| h_x < sqrt(rem)
+                    mx = int(wp.floor(wp.sqrt(rem) / spacing[2]))
+                    if float(mx) * spacing[2] * float(mx) * spacing[2] >= rem:
+                        mx = mx - 1
+                    bx_end = wp.min(c[2] + mx, nx - 1) // PAINT_BLOCK
+                    bx = next_block(links, bz, by, wp.max(c[2] - mx, 0) // PAINT_BLOCK)
+                    while bx <= bx_end:
+                        m = free[bz, by, bx]
+                        for lz in range(PAINT_BLOCK):
+                            a = bz * PAINT_BLOCK + lz
+                            if a >= z0 and a <= z1:
+                                rz = float(a - c[0]) * spacing[0]
+                                for ly in range(PAINT_BLOCK):
+                                    shift = wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK)
+                                    row = (m >> shift) & wp.uint64(15)
+                                    if row != none:
+                                        b = by * PAINT_BLOCK + ly
+                                        ry = float(b - c[1]) * spacing[1]
+                                        rr = r2 - rz * rz - ry * ry
+                                        if rr > 0.0:
+                                            for lx in range(PAINT_BLOCK):
+                                                if (row >> wp.uint64(lx)) & one != none:
+                                                    k = bx * PAINT_BLOCK + lx
+                                                    rx = float(k - c[2]) * spacing[2]
+                                                    if rx * rx < rr:
+                                                        radius_map[a, b, k] = r
+                                                        m = m & ~(one << (shift + wp.uint64(lx)))
+                        free[bz, by, bx] = m
+                        if m == none:
+                            links[bz, by, bx] = bx + 1
+                        bx = next_block(links, bz, by, bx + 1)
+
+
+@wp.kernel
+def pack_blocks(mask: wp.array3d(dtype=wp.uint8), free: wp.array3d(dtype=wp.uint64)):
+    """One ``uint64`` per ``4^3`` block of ``mask``: bit ``(lz * 4 + ly) * 4 + lx`` set where the
+    voxel is 1 (see :data:`PAINT_BLOCK`); voxels beyond the volume's edge give 0 bits.
+
+    Launched over the blocks ``(Z_blocks, Y_blocks, X_blocks)``.
+    """
+    bz, by, bx = wp.tid()
+    nz = mask.shape[0]
+    ny = mask.shape[1]
+    nx = mask.shape[2]
+    m = wp.uint64(0)
+    for lz in range(PAINT_BLOCK):
+        a = bz * PAINT_BLOCK + lz
+        for ly in range(PAINT_BLOCK):
+            b = by * PAINT_BLOCK + ly
+            for lx in range(PAINT_BLOCK):
+                k = bx * PAINT_BLOCK + lx
+                if a < nz and b < ny and k < nx:
+                    if mask[a, b, k] != wp.uint8(0):
+                        m = m | (wp.uint64(1) << wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK + lx))
+    free[bz, by, bx] = m

@@ -78,6 +78,7 @@ def test_both_painting_kernels_agree(device):
     """The parallel (atomic) and the sorted sequential painters give the same map."""
     from kernels.imaging import paint_spheres, paint_spheres_sorted
     from scaffold.device import warp
+    from scaffold.imaging.morphometry import paint_free_blocks
 
     wp = warp()
     rng = np.random.default_rng(7)
@@ -98,28 +99,24 @@ def test_both_painting_kernels_agree(device):
         device=device,
     )
     order = np.argsort(-radii)
-    nxt = np.empty((*shape[:2], shape[2] + 1), dtype=np.int32)
-    nxt[...] = np.arange(shape[2] + 1)
-    block = 4
-    free = np.zeros([-(-n // block) for n in shape], dtype=np.int32)
-    for idx in np.ndindex(shape):
-        free[tuple(i // block for i in idx)] += 1
-    b = wp.zeros(shape, dtype=float, device=device)
+    # every voxel but a few is to paint: the painter leaves the others at 0
+    target = rng.random(shape) < 0.9
+    free, links = paint_free_blocks(target)
+    b = wp.zeros(shape, dtype=float, device="cpu")
     wp.launch(
         paint_spheres_sorted,
         dim=1,
         inputs=[
-            wp.array(centres[order], dtype=wp.vec3i, device=device),
-            wp.array(radii[order], dtype=float, device=device),
+            wp.array(centres[order], dtype=wp.vec3i, device="cpu"),
+            wp.array(radii[order], dtype=float, device="cpu"),
             spacing,
-            block,
             0,
             shape[0] - 1,
-            wp.array(nxt, dtype=wp.int32, device=device),
-            wp.array(free, dtype=wp.int32, device=device),
+            free,
+            links,
         ],
         outputs=[b],
-        device=device,
+        device="cpu",
     )
     # NumPy reference
     ref = np.zeros(shape)
@@ -128,7 +125,7 @@ def test_both_painting_kernels_agree(device):
         d2 = ((grid - c * np.array([1.0, 0.7, 1.3])) ** 2).sum(axis=1).reshape(shape)
         ref = np.where(d2 < r * r * (1 - 1e-5), np.maximum(ref, r), ref)
     np.testing.assert_allclose(a.numpy(), ref, rtol=1e-6)
-    np.testing.assert_allclose(b.numpy(), ref, rtol=1e-6)
+    np.testing.assert_array_equal(b.numpy(), np.where(target, ref, 0.0).astype(np.float32))
 
 
 def test_ball_reach_table_matches_direct_maximum():

@@ -93,8 +93,8 @@ RIDGE_HOOD = 2
 """Neighbourhood (voxels each way) searched for a containing sphere by the ridge kernel."""
 
 PAINT_BLOCK = 4
-"""Edge (voxels) of the blocks whose unpainted voxels the CPU sphere painter counts (4 measured
-2-3x faster than 8 or 16 on the shrew scan: fewer partly painted blocks to walk row by row)."""
+"""Edge (voxels) of the CPU sphere painter's blocks: 4^3 voxels, one ``uint64`` bit mask each
+(``kernels.imaging.PAINT_BLOCK``)."""
 
 PAINT_THREADS = 64
 """Most CPU threads (z-slabs) the sphere painter and the ridge kernel use (one per core, up to
@@ -196,7 +196,7 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     neighbour's sphere (as voxel sets) are dropped -- they change no maximum -- leaving the
     distance ridge. On a GPU a Warp kernel paints the ridge spheres in parallel with an atomic
     maximum; on the CPU (one thread) they are painted largest first and each voxel only once,
-    skipping painted runs of a row (``kernels.imaging.paint_spheres_sorted``). Both equal the
+    skipping finished blocks and rows (``kernels.imaging.paint_spheres_sorted``). Both equal the
     maximum over every voxel's own sphere, the brute-force definition.
     """
     from scaffold.imaging.distance import distance_transform
@@ -254,6 +254,24 @@ def paint_ridge_spheres(centres, radii, target, voxel_size_mm, radius_map) -> No
     )
 
 
+def paint_free_blocks(target: np.ndarray):
+    """The sorted painter's bookkeeping for ``target`` (host Warp arrays): one ``uint64`` bit
+    mask per 4^3 block of the voxels still to paint, and the block rows' links over empty
+    blocks (see :func:`kernels.imaging.paint_spheres_sorted`)."""
+    from kernels.imaging import pack_blocks
+
+    wp = warp()
+    b = PAINT_BLOCK
+    blocks = tuple(-(-n // b) for n in target.shape)
+    free_w = wp.empty(blocks, dtype=wp.uint64, device="cpu")
+    mask_w = wp.array(np.ascontiguousarray(target).view(np.uint8), dtype=wp.uint8, device="cpu")
+    wp.launch(pack_blocks, dim=blocks, inputs=[mask_w], outputs=[free_w], device="cpu")
+    links = np.empty((*blocks[:2], blocks[2] + 1), dtype=np.int32)
+    links[...] = np.arange(blocks[2] + 1, dtype=np.int32)
+    links[:, :, :-1][free_w.numpy() == 0] += 1  # nothing to paint: skip the block
+    return free_w, wp.array(links, dtype=wp.int32, device="cpu")
+
+
 def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     """Largest-first sphere painting on the CPU, z-slabs in parallel threads (one per core).
 
@@ -269,20 +287,9 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     wp = warp()
     order = np.argsort(-radii, kind="stable")
     centres, radii = centres[order], radii[order]
-    nz, ny, nx = target.shape
-    nxt = np.empty((nz, ny, nx + 1), dtype=np.int32)
-    nxt[...] = np.arange(nx + 1, dtype=np.int32)
-    nxt[:, :, :-1][~target] += 1  # outside the phase: nothing to paint, skip
+    nz = target.shape[0]
+    free_w, links_w = paint_free_blocks(target)
     b = PAINT_BLOCK
-    pad = [(0, -n % b) for n in target.shape]
-    free = (
-        np.pad(target, pad)
-        .reshape((nz + pad[0][1]) // b, b, (ny + pad[1][1]) // b, b, (nx + pad[2][1]) // b, b)
-        .sum(axis=(1, 3, 5), dtype=np.int32)
-    )
-    nxt_w = wp.array(nxt, dtype=wp.int32, device="cpu")
-    del nxt
-    free_w = wp.array(free, dtype=wp.int32, device="cpu")
     spacing = wp.vec3(*vox)
     slabs = max(1, min(os.cpu_count() or 1, PAINT_THREADS, -(-nz // (4 * b))))
     per_slab = -(-nz // slabs)  # ceil
@@ -304,11 +311,10 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
                     wp.array(c, dtype=wp.vec3i, device="cpu"),
                     wp.array(r, dtype=float, device="cpu"),
                     spacing,
-                    b,
                     z_lo,
                     z_hi,
-                    nxt_w,
                     free_w,
+                    links_w,
                 ],
                 outputs=[radius_map],
                 device="cpu",

@@ -128,6 +128,29 @@ def test_both_painting_kernels_agree(device):
     np.testing.assert_array_equal(b.numpy(), np.where(target, ref, 0.0).astype(np.float32))
 
 
+def test_level_painter_equals_brute_force(device):
+    """The GPU painter (one launch per distinct radius, its spheres in parallel) gives the
+    brute-force maximum on the target voxels, with many spheres sharing each radius."""
+    from scaffold.device import warp
+    from scaffold.imaging.morphometry import _paint_levels
+
+    wp = warp()
+    rng = np.random.default_rng(11)
+    shape = (18, 13, 21)
+    vox = (1.0, 0.7, 1.3)
+    centres = rng.integers(0, 13, size=(300, 3)).astype(np.int32)
+    radii = rng.choice([1.5, 2.0, 3.25, 4.0, 5.5], size=300).astype(np.float32)
+    target = rng.random(shape) < 0.8
+    got = wp.zeros(shape, dtype=float, device=device)
+    _paint_levels(centres, radii, target, vox, got)
+    ref = np.zeros(shape, dtype=np.float32)
+    grid = np.indices(shape).reshape(3, -1).T * np.array(vox)
+    for c, r in zip(centres, radii, strict=True):
+        d2 = ((grid - c * np.array(vox)) ** 2).sum(axis=1).reshape(shape)
+        ref = np.where(d2 < float(r) ** 2 * (1 - 1e-5), np.maximum(ref, r), ref)
+    np.testing.assert_array_equal(got.numpy(), np.where(target, ref, 0.0))
+
+
 def test_ball_reach_table_matches_direct_maximum():
     from scaffold.imaging.morphometry import ball_reach_table
 

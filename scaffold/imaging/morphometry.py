@@ -230,28 +230,47 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
 
 
 def paint_ridge_spheres(centres, radii, target, voxel_size_mm, radius_map) -> None:
-    """Paint spheres into ``radius_map`` (zeros, float32 Warp array) on its device: the largest
-    radius of the spheres holding each voxel. On the CPU largest first, each ``target`` voxel
-    once (:func:`_paint_sorted_cpu`); on CUDA every sphere at once with an atomic maximum."""
-    from kernels.imaging import paint_spheres
+    """Paint spheres into ``radius_map`` (zeros, float32 Warp array) on its device: on the
+    ``target`` voxels, the largest radius of the spheres holding each voxel (0 elsewhere).
 
-    wp = warp()
+    Largest sphere first, each voxel painted once: on the CPU one sequential kernel per z-slab
+    thread (:func:`_paint_sorted_cpu`), on CUDA one launch per distinct radius, its spheres in
+    parallel (:func:`_paint_levels`). Both skip the 4^3 blocks with nothing left to paint.
+    """
     vox = voxel_triple(voxel_size_mm)
     if radius_map.device.is_cpu:
         _paint_sorted_cpu(centres, radii, target, vox, radius_map)
-        return
+    else:
+        _paint_levels(centres, radii, target, vox, radius_map)
+
+
+def _paint_levels(centres, radii, target, vox, radius_map) -> None:
+    """Largest radius first on ``radius_map``'s device, one launch per distinct radius
+    (:func:`kernels.imaging.paint_spheres_level`); spheres of one radius paint in parallel."""
+    from kernels.imaging import pack_blocks, paint_spheres_level
+
+    wp = warp()
     dev = radius_map.device
-    wp.launch(
-        paint_spheres,
-        dim=len(centres),
-        inputs=[
-            wp.array(centres, dtype=wp.vec3i, device=dev),
-            wp.array(radii, dtype=float, device=dev),
-            wp.vec3(*vox),
-        ],
-        outputs=[radius_map],
-        device=dev,
-    )
+    if not len(radii):
+        return
+    order = np.argsort(-radii, kind="stable")
+    centres, radii = centres[order], radii[order]
+    starts = np.r_[0, np.nonzero(np.diff(radii))[0] + 1, len(radii)]
+    blocks = tuple(-(-n // PAINT_BLOCK) for n in target.shape)
+    free_w = wp.empty(blocks, dtype=wp.uint64, device=dev)
+    mask_w = wp.array(np.ascontiguousarray(target).view(np.uint8), dtype=wp.uint8, device=dev)
+    wp.launch(pack_blocks, dim=blocks, inputs=[mask_w], outputs=[free_w], device=dev)
+    del mask_w
+    centres_w = wp.array(centres, dtype=wp.vec3i, device=dev)
+    spacing = wp.vec3(*vox)
+    for a, b in zip(starts[:-1], starts[1:], strict=True):
+        wp.launch(
+            paint_spheres_level,
+            dim=int(b - a),
+            inputs=[centres_w[int(a) : int(b)], float(radii[a]), spacing, free_w],
+            outputs=[radius_map],
+            device=dev,
+        )
 
 
 def paint_free_blocks(target: np.ndarray):

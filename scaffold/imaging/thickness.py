@@ -35,9 +35,9 @@ THICKNESS_BYTES_PER_VOXEL = 24
 ridge, the painter's row links (int32) and the radius map."""
 
 PAINT_ON_DEVICE = True
-"""On CUDA, paint the spheres on the GPU (every sphere in parallel, an atomic maximum per voxel)
-rather than with the CPU's sorted painter (each voxel once, largest sphere first); the GPU
-visits every voxel of every ridge sphere, so a host with many cores can be faster."""
+"""On CUDA, paint the spheres on the GPU (one launch per distinct radius, largest first, the
+spheres of a radius in parallel) rather than with the CPU's sorted painter; both give the same
+map."""
 
 FIRST_HALO = 16
 """Slices of halo the first distance pass starts with (doubled where a core is not exact)."""

@@ -85,9 +85,24 @@ def _volume(mask, vox=1.0, noise=0):
 
 def _pair(volume, slices, **opts):
     options = AnalysisOptions(window_mm=opts.pop("window_mm", 3.0), **opts)
-    whole = analyze(volume, options)
+    whole = analyze(volume, options, brick_slices=volume.shape[0])  # one brick
     parts = analyze(volume, options, brick_slices=slices)
     return whole, parts
+
+
+def test_measure_threads_give_the_one_brick_report(monkeypatch):
+    """By default the measures run a brick per core in threads: the one-brick report."""
+    import scaffold.imaging.analysis as an
+
+    monkeypatch.setattr(an.os, "cpu_count", lambda: 3)
+    monkeypatch.setattr(an, "MIN_THREAD_SLICES", 8)
+    volume = _volume(rods(), noise=30)
+    options = AnalysisOptions(window_mm=3.0)
+    one = analyze(volume, options, brick_slices=volume.shape[0])
+    threaded = analyze(volume, options)
+    assert one.report["bricks"] == 1 and threaded.report["bricks"] == 3
+    _same_report(one.report, threaded.report)
+    np.testing.assert_array_equal(one.porosity_map.porosity, threaded.porosity_map.porosity)
 
 
 @pytest.mark.parametrize("name", PHANTOMS)

@@ -9,6 +9,7 @@ map file are made from.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass
 
@@ -270,6 +271,14 @@ def _versions() -> dict:
 
 
 DEFAULT_MEMORY_FRACTION = 0.25
+
+MEASURE_THREADS = 4
+"""Most measure bricks processed at once on this machine (one thread each, up to one per
+core; they share the memory budget). Their NumPy, SciPy and Warp work releases the GIL."""
+
+MIN_THREAD_SLICES = 16
+"""A volume is split into bricks for the measure threads only when each gets this many
+slices."""
 """Share of the available memory the brick plan uses when no ``max_memory`` is given."""
 
 
@@ -441,13 +450,19 @@ def analyze(
         map_stride=int(opt.map_stride),
     )
     halo = inp.smooth_reach + max(1, map_half[0] if map_half else 0)
+    threads = 1
+    if client is None and brick_slices is None:
+        threads = max(1, min(os.cpu_count() or 1, MEASURE_THREADS, nz // MIN_THREAD_SLICES))
     bricks = bk.plan_bricks(
         lazy.shape,
-        budget_bytes=budget,
+        budget_bytes=budget / threads,
         bytes_per_voxel=bk.MEASURE_BYTES_PER_VOXEL,
         halo=halo,
         core_slices=brick_slices,
     )
+    if threads > 1 and len(bricks) < threads:  # fits whole: one brick per thread
+        bricks = bk.plan_bricks(lazy.shape, budget_bytes=budget, bytes_per_voxel=1.0, halo=halo,
+                                core_slices=-(-nz // threads))  # fmt: skip
     if on_plan is not None:
         on_plan(
             {
@@ -493,7 +508,7 @@ def analyze(
     )
 
     # 2. the additive measures
-    ms = stage("measures", bk.measure_brick, bricks, inp=inp, three_d=three_d)
+    ms = stage("measures", bk.measure_brick, bricks, inp=inp, three_d=three_d, threads=threads)
     bone_per_slice = np.concatenate([m.bone for m in ms])
     n_bone = int(bone_per_slice.sum())
     side = "at or below" if opt.invert else "above"
@@ -588,9 +603,9 @@ def analyze(
                 else:
                     # the first brick finds the halo the others start from
                     found = stage(
-                        f"{name}: reach", th.max_radius_brick, bricks[:1], inp=inp, phase=phase
+                        f"{name}: reach", th.max_radius_brick, one[:1], inp=inp, phase=phase
                     )
-                    found += stage(f"{name}: reach", th.max_radius_brick, bricks[1:], inp=inp,
+                    found += stage(f"{name}: reach", th.max_radius_brick, one[1:], inp=inp,
                                    phase=phase, first_halo=found[0][1])  # fmt: skip
                     if not any(f[3] for f in found):
                         raise ValueError(

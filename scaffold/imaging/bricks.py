@@ -406,12 +406,23 @@ def join_components(
     return int(n), base, comp.astype(np.int64)
 
 
-def run_tasks(fn, items, *, client=None, **kwargs):
-    """``fn(item, **kwargs)`` for each item, in order: here, or as tasks on a Dask cluster."""
-    if client is None:
+def run_tasks(fn, items, *, client=None, threads: int = 1, **kwargs):
+    """``fn(item, **kwargs)`` for each item, in order: here (``threads`` at a time), or as
+    tasks on a Dask cluster."""
+    items = list(items)
+    if client is not None:
+        futures = client.map(fn, items, pure=False, **kwargs)
+        return (f.result() for f in futures)
+    if threads <= 1 or len(items) <= 1:
         return (fn(item, **kwargs) for item in items)
-    futures = client.map(fn, list(items), pure=False, **kwargs)
-    return (f.result() for f in futures)
+    return _threaded(fn, items, min(int(threads), len(items)), kwargs)
+
+
+def _threaded(fn, items, threads, kwargs):
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads) as pool:
+        yield from pool.map(lambda item: fn(item, **kwargs), items)
 
 
 @dataclass

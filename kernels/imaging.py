@@ -387,7 +387,8 @@ def pack_blocks(mask: wp.array3d(dtype=wp.uint8), free: wp.array3d(dtype=wp.uint
                 k = bx * PAINT_BLOCK + lx
                 if a < nz and b < ny and k < nx:
                     if mask[a, b, k] != wp.uint8(0):
-                        m = m | (wp.uint64(1) << wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK + lx))
+                        bit = (lz * PAINT_BLOCK + ly) * PAINT_BLOCK + lx
+                        m = m | (wp.uint64(1) << wp.uint64(bit))
     free[bz, by, bx] = m
 
 

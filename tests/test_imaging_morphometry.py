@@ -190,3 +190,31 @@ def test_shrew_topology_matches_measured_values(shrew):
     assert M.bone_volume_fraction(m) == pytest.approx(0.2935, abs=5e-5)
     assert M.euler_number(m) == -19
     assert M.bone_components(m) == 1
+
+
+def test_slab_measures_equal_slice_by_slice_and_scikit_image():
+    """MTPT, perimeters and TN regions of a whole slab at once: the per-slice answers, and
+    scikit-image's Crofton perimeter and region centroids."""
+    from scipy import ndimage
+    from skimage.measure import label, perimeter_crofton, regionprops
+
+    rng = np.random.default_rng(3)
+    m = ndimage.gaussian_filter(rng.random((9, 40, 37)), 1.5) > 0.5
+    m[3] = False  # a slice without bone
+    got = M.slab_perimeters(m, (0.01, 0.01))
+    want = [perimeter_crofton(np.pad(s, 1), directions=4) * 0.01 for s in m]
+    np.testing.assert_array_equal(got, want)
+    for pixel in ((0.01, 0.01), (0.01, 0.013)):
+        per = [M.slice_mtpt(s, pixel)[2] for s in m]
+        np.testing.assert_array_equal(M.slab_mtpt(m, pixel), per)
+    vox, origin = (0.02, 0.01, 0.015), (1.0, 2.0, 3.0)
+    counts, cents = M.slab_regions(m, 5, vox, origin_mm=origin)
+    for z in range(m.shape[0]):
+        regions = regionprops(label(m[z], connectivity=2))
+        assert counts[z] == len(regions)
+    want = [
+        [origin[0] + (z + 5) * vox[0], *(np.array(origin[1:]) + np.array(r.centroid) * vox[1:])]
+        for z in range(m.shape[0])
+        for r in regionprops(label(m[z], connectivity=2))
+    ]
+    np.testing.assert_allclose(cents, want, rtol=1e-12)

@@ -267,12 +267,8 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
         bone=np.count_nonzero(core_bone, axis=(1, 2)).astype(np.int64),
         roi=np.count_nonzero(roi[c0:c1], axis=(1, 2)).astype(np.int64),
     )
-    for z in range(c1 - c0):
-        _, _, r = morph.slice_mtpt(core_bone[z], vox[1:])
-        out.mtpt.append(r)
-        n, cents = morph.slice_regions(core_bone[z], z0 + z, vox, origin_mm=vol.origin_mm)
-        out.tn.append(n)
-        out.tn_centroids.extend(cents)
+    out.mtpt = morph.slab_mtpt(core_bone, vox[1:]).tolist()
+    out.tn, out.tn_centroids = morph.slab_regions(core_bone, z0, vox, origin_mm=vol.origin_mm)
     q = quantize(raw[c0:c1], inp.glcm_levels, value_range=inp.grey_range)
     out.glcm = glcm_features(
         q,

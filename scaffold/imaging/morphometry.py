@@ -651,6 +651,91 @@ def slice_perimeter(mask2d, pixel_mm) -> float:
     return total
 
 
+CROFTON_WEIGHTS = np.array(
+    [
+        0.0,
+        np.pi / 4 * (1 + 1 / np.sqrt(2)),
+        np.pi / (4 * np.sqrt(2)),
+        np.pi / (2 * np.sqrt(2)),
+        0.0,
+        np.pi / 4 * (1 + 1 / np.sqrt(2)),
+        0.0,
+        np.pi / (4 * np.sqrt(2)),
+        np.pi / 4,
+        np.pi / 2,
+        np.pi / (4 * np.sqrt(2)),
+        np.pi / (4 * np.sqrt(2)),
+        np.pi / 4,
+        np.pi / 2,
+        0.0,
+        0.0,
+    ]
+)
+"""Crofton perimeter per 2x2 configuration, 4 directions (Lehmann & Legland 2012), in pixel
+units: configuration ``p[y, x] + 2 p[y - 1, x] + 4 p[y, x - 1] + 8 p[y - 1, x - 1]`` (the
+table scikit-image's ``perimeter_crofton`` uses)."""
+
+
+def slab_perimeters(mask, pixel_mm) -> np.ndarray:
+    """:func:`slice_perimeter` of every slice of a (Z, Y, X) bool slab [mm], at once.
+
+    Square pixels: one histogram of 2x2 configurations per slice and the Crofton weights, the
+    same sum as scikit-image's ``perimeter_crofton`` slice by slice. Rectangular pixels: the
+    marching-squares contour of each slice.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    hy, hx = (float(v) for v in pixel_mm)
+    if abs(hy - hx) > 1e-9 * max(hy, hx):
+        return np.array([slice_perimeter(m, (hy, hx)) for m in mask], dtype=float)
+    nz = mask.shape[0]
+    p = np.pad(mask, ((0, 0), (1, 1), (1, 1))).view(np.uint8)
+    code = p[:, 1:, 1:].astype(np.int64)
+    code |= p[:, :-1, 1:] << 1
+    code |= p[:, 1:, :-1] << 2
+    code |= p[:, :-1, :-1] << 3
+    code += (np.arange(nz, dtype=np.int64) * 16)[:, None, None]
+    hist = np.bincount(code.ravel(), minlength=16 * nz).reshape(nz, 16)
+    return np.array([float(CROFTON_WEIGHTS @ h) for h in hist]) * hx
+
+
+def slab_mtpt(mask, pixel_mm) -> np.ndarray:
+    """:func:`slice_mtpt`'s S/C [mm] of every slice of a (Z, Y, X) bool slab (NaN without
+    bone)."""
+    mask = np.asarray(mask, dtype=bool)
+    hy, hx = (float(v) for v in pixel_mm)
+    area = np.count_nonzero(mask, axis=(1, 2)).astype(float) * hy * hx
+    out = np.full(mask.shape[0], np.nan)
+    has = area > 0
+    if has.any():
+        out[has] = area[has] / slab_perimeters(mask[has], (hy, hx))
+    return out
+
+
+def slab_regions(mask, z0: int, voxel_size_mm, *, origin_mm=(0.0, 0.0, 0.0)):
+    """:func:`slice_regions` of every slice of a (Z, Y, X) bool slab whose first slice is
+    ``z0``: (regions per slice, their centroids in mm, slice by slice in label order)."""
+    from scipy import ndimage
+
+    vox = np.asarray(voxel_triple(voxel_size_mm))
+    mask = np.asarray(mask, dtype=bool)
+    planar = np.zeros((3, 3, 3), dtype=bool)
+    planar[1] = True  # 8-connected within a slice, never across slices
+    lab, n = ndimage.label(mask, structure=planar)
+    counts = np.zeros(mask.shape[0], dtype=np.int64)
+    if not n:
+        return counts.tolist(), []
+    z, y, x = np.nonzero(lab)
+    ids = lab[z, y, x]
+    size = np.bincount(ids, minlength=n + 1)[1:].astype(float)
+    cy = np.bincount(ids, weights=y, minlength=n + 1)[1:] / size
+    cx = np.bincount(ids, weights=x, minlength=n + 1)[1:] / size
+    cz = np.empty(n, dtype=float)
+    cz[ids - 1] = z  # every voxel of a region has its slice
+    counts = np.bincount(cz.astype(np.int64), minlength=mask.shape[0])
+    zyx = np.column_stack([cz + z0, cy, cx])
+    return counts.tolist(), (np.asarray(origin_mm) + zyx * vox).tolist()
+
+
 def slice_mtpt(mask2d, pixel_mm) -> tuple[float, float, float]:
     """(S [mm^2], C [mm], S/C [mm]) of one slice's bone (NaN S/C where there is no bone)."""
     hy, hx = pixel_mm
@@ -664,7 +749,7 @@ def slice_mtpt(mask2d, pixel_mm) -> tuple[float, float, float]:
 def mtpt(mask, voxel_size_mm, *, roi=None) -> dict:
     """MTPT = S/C per slice and its mean over the slices that hold bone (Shi et al. eq. 2)."""
     mask, vox, roi = _prepare(mask, voxel_size_mm, roi)
-    return mtpt_summary([slice_mtpt(mask[z] & roi[z], vox[1:])[2] for z in range(mask.shape[0])])
+    return mtpt_summary(slab_mtpt(mask & roi, vox[1:]))
 
 
 def mtpt_summary(per_slice) -> dict:
@@ -699,12 +784,7 @@ def slice_regions(mask2d, z: int, voxel_size_mm, *, origin_mm=(0.0, 0.0, 0.0)):
 def trabecular_number(mask, voxel_size_mm, *, roi=None, origin_mm=(0.0, 0.0, 0.0)) -> dict:
     """TN: 8-connected bone regions per slice with their centroids in mm (z, y, x)."""
     mask, vox, roi = _prepare(mask, voxel_size_mm, roi)
-    counts, centroids = [], []
-    for z in range(mask.shape[0]):
-        n, cents = slice_regions(mask[z] & roi[z], z, vox, origin_mm=origin_mm)
-        counts.append(n)
-        centroids.extend(cents)
-    return tn_summary(counts, centroids)
+    return tn_summary(*slab_regions(mask & roi, 0, vox, origin_mm=origin_mm))
 
 
 def tn_summary(counts, centroids) -> dict:

@@ -1,7 +1,20 @@
 """warp-scaffold: porous bone-tissue-engineering scaffolds from CT images to STL and G-code.
 
-Importing :mod:`scaffold` is cheap: Warp, scikit-image and trimesh are imported by the modules
-that use them. Conventions, stated once and obeyed everywhere:
+The Python API (the command line is a thin layer over it)::
+
+    import scaffold
+
+    s = scaffold.generate(surface="gyroid", kind="network", porosity=0.7, cell_size=2.5,
+                          box=(10, 10, 10), grid=96, device="cpu")
+    s.save("part.stl")
+    a = scaffold.analyze(scaffold.load_volume("scan.tif"))    # a["bv_tv"], a.porosity_map(0.2)
+    p = scaffold.toolpath("scan.tif", nozzle=0.25, layers=2, scale=40)   # p.gcode, p.save()
+    k = scaffold.mechanics(s, voxel=0.3125)                   # k.youngs_modulus_mpa
+    scaffold.stream(p, "virtual")                             # or "/dev/ttyUSB0"
+
+Importing :mod:`scaffold` is cheap: the names above are imported on first use, and Warp,
+scikit-image and trimesh by the modules that use them. Conventions, stated once and obeyed
+everywhere:
 
 * lengths in millimetres, angles in degrees, feed rates in mm/min;
 * volumes (fields, CT images, porosity maps) are NumPy/Warp arrays indexed ``[z, y, x]``;
@@ -9,6 +22,78 @@ that use them. Conventions, stated once and obeyed everywhere:
 * porosity is the void fraction (0 = fully dense, 1 = empty).
 """
 
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+from typing import TYPE_CHECKING
+
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+_EXPORTS = {
+    "generate": "scaffold.api",
+    "analyze": "scaffold.api",
+    "toolpath": "scaffold.api",
+    "mechanics": "scaffold.api",
+    "stream": "scaffold.api",
+    "load_volume": "scaffold.api",
+    "Scaffold": "scaffold.results",
+    "Analysis": "scaffold.results",
+    "PrintProgram": "scaffold.results",
+    "Stiffness": "scaffold.results",
+}
+"""Public name -> the module it is imported from on first use."""
+
+__all__ = ["__version__", *_EXPORTS]
+
+if TYPE_CHECKING:
+    from scaffold.api import analyze, generate, load_volume, mechanics, stream, toolpath
+    from scaffold.results import Analysis, PrintProgram, Scaffold, Stiffness
+
+
+class _CallableModule(types.ModuleType):
+    """A module that is also the API function of its name.
+
+    ``scaffold.generate`` and ``scaffold.mechanics`` are both a function of the API and a module
+    (``scaffold/generate.py``, ``scaffold/mechanics/``): importing the module sets the package's
+    attribute to it, so the module itself must be the function. Calling it calls
+    :func:`scaffold.api.generate` / :func:`scaffold.api.mechanics`; its attributes stay the
+    module's (``scaffold.generate.generate`` is the library function of specs).
+    """
+
+    def __call__(self, *args, **kwargs):
+        return getattr(importlib.import_module("scaffold.api"), self._api_name)(*args, **kwargs)
+
+    @property
+    def __signature__(self):
+        import inspect
+
+        return inspect.signature(getattr(importlib.import_module("scaffold.api"), self._api_name))
+
+
+def _callable_module(name: str) -> None:
+    """Make the module ``scaffold.<name>`` callable as ``scaffold.api.<name>`` (see above)."""
+    module = sys.modules[f"scaffold.{name}"]
+    module._api_name = name
+    module.__class__ = _CallableModule
+
+
+_MODULES = ("generate", "mechanics")
+"""API names that are also modules of the package (see :class:`_CallableModule`)."""
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'scaffold' has no attribute {name!r}")
+    if name in _MODULES:
+        value = importlib.import_module(f"scaffold.{name}")  # callable: see _CallableModule
+    else:
+        value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -545,3 +545,8 @@ def _region_error(builder) -> float:
         return 0.0
     err = np.abs(regions.target - regions.achieved)
     return float(np.nanmax(err)) if np.isfinite(err).any() else 0.0
+
+
+from scaffold import _callable_module  # noqa: E402
+
+_callable_module("generate")  # scaffold.generate(...) is scaffold.api.generate(...)

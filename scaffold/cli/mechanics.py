@@ -13,8 +13,9 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 
+from scaffold.api import lattice_domain_from_report, parse_load
+from scaffold.api import mechanics_versions as _versions
 from scaffold.design import KIND_NAMES
 
 MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off", ".3mf")
@@ -99,107 +100,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     o.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
 
 
-def parse_load(text: str) -> tuple[str, str]:
-    """``'compression:z'`` -> ``('compression', 'z')``; an axis alone means compression."""
-    from scaffold.mechanics.elasticity import AXES, LOADS
-
-    kind, sep, axis = str(text).strip().lower().rpartition(":")
-    kind = kind if sep else "compression"
-    if kind not in LOADS or axis not in AXES:
-        raise ValueError(
-            f"--load {text!r}: expected KIND:AXIS with KIND one of {', '.join(LOADS)} "
-            f"and AXIS one of {', '.join(AXES)}"
-        )
-    return kind, axis
-
-
-def _lattice_domain_from_report(report: dict, path):
-    from scaffold.design import Domain, Lattice
-
-    try:
-        surface, kind = report["surface"], report["kind"]
-        cell = report["cell_size_mm"]
-        porosity = report["porosity_target"]
-        shape, size = report["domain"]["shape"], report["domain"]["size_mm"]
-    except (KeyError, TypeError):
-        raise ValueError(
-            f"{path} is not a generate report (needs surface, kind, cell_size_mm, domain, "
-            "porosity_target)"
-        ) from None
-    if surface == "periodic":
-        raise ValueError(
-            f"{path}: a 'periodic' surface's terms are not in the report; analyse its STL instead"
-        )
-    if shape == "mesh":
-        raise ValueError(f"{path}: a mesh-domain design cannot be rebuilt; analyse its STL")
-    if not isinstance(porosity, (int, float)) or not isinstance(cell, (list, tuple)):
-        raise ValueError(f"{path}: a graded design cannot be rebuilt uniformly; analyse its STL")
-    return Lattice(surface=surface, kind=kind, porosity=float(porosity), cell_size=tuple(cell)), (
-        Domain(shape=shape, size=tuple(size))
-    )
-
-
 def load_model(args):
-    """The voxel model named on the command line."""
-    from scaffold.mechanics.model import (
-        DEFAULT_VOXELS_PER_CELL,
-        VoxelModel,
-        coarsen,
-        voxelize_design,
-        voxelize_mesh,
-        voxelize_unit_cell,
-    )
+    """The voxel model named on the command line (:func:`scaffold.api` reads it)."""
+    from scaffold.api import _voxel_model
 
-    path = Path(args.design)
-    if not path.is_file():
-        raise ValueError(f"design file {path} does not exist")
-    suffix = path.suffix.lower()
-    if suffix == ".json":
-        try:
-            report = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} is not valid JSON ({exc})") from None
-        lattice, domain = _lattice_domain_from_report(report, path)
-        per_cell = DEFAULT_VOXELS_PER_CELL
-        voxel = args.voxel if args.voxel is not None else min(lattice.cell_size) / per_cell
-        if args.periodic:
-            per_cell = round(min(lattice.cell_size) / voxel)
-            return voxelize_unit_cell(lattice, voxels_per_cell=per_cell, device=args.device)
-        return voxelize_design(lattice, domain, voxel=voxel, device=args.device)
-    if suffix in MESH_SUFFIXES:
-        import trimesh
-
-        mesh = trimesh.load(path, force="mesh")
-        if not len(mesh.faces):
-            raise ValueError(f"{path} holds no triangles")
-        if not mesh.is_watertight:
-            raise ValueError(f"{path} is not a closed mesh (open edges); repair it first")
-        voxel = args.voxel if args.voxel is not None else float(max(mesh.extents)) / 40
-        model = voxelize_mesh(mesh.vertices, mesh.faces, voxel=voxel, device=args.device)
-        return VoxelModel(
-            solid=model.solid,
-            voxel=model.voxel,
-            origin=model.origin,
-            periodic=args.periodic,
-            name=path.name,
-        )
-    if suffix in (".npy", ".npz"):
-        if args.voxel is None:
-            raise ValueError(f"{path}: a voxel volume needs --voxel MM (its voxel edge)")
-        data = np.load(path, allow_pickle=False)
-        if suffix == ".npz":
-            keys = list(data.keys())
-            if "solid" in keys:
-                data = data["solid"]
-            elif len(keys) == 1:
-                data = data[keys[0]]
-            else:
-                raise ValueError(f"{path} holds {keys}; name the volume 'solid'")
-        model = VoxelModel(solid=data, voxel=args.voxel, periodic=args.periodic, name=path.name)
-        return coarsen(model, args.coarsen)
-    raise ValueError(
-        f"cannot read {path}: expected .json (generate report), "
-        f"{' '.join(MESH_SUFFIXES)} (mesh) or .npy/.npz (voxels)"
+    return _voxel_model(
+        args.design,
+        voxel=args.voxel,
+        periodic=args.periodic,
+        coarsen_by=args.coarsen,
+        device=args.device,
     )
 
 
@@ -214,68 +124,6 @@ def _check_outputs(args) -> None:
         if value is not None and Path(value).suffix.lower() != suffix:
             raise ValueError(f"{flag} {value}: the file must end in {suffix}")
     check_output_paths(args.vtu, args.png, args.report)
-
-
-def _versions() -> dict:
-    import scipy
-
-    import scaffold
-    from scaffold.device import warp
-
-    return {
-        "warp-scaffold": scaffold.__version__,
-        "warp": warp().__version__,
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-    }
-
-
-def compression_report(result, model, material, *, extra=None) -> dict:
-    """The JSON report of a compression check."""
-    from scaffold.mechanics.materials import CORTICAL_RANGE_MPA, TRABECULAR_RANGE_MPA
-
-    e = result.youngs_modulus_mpa
-    report = {
-        "youngs_modulus_mpa": e,
-        "relative_density": result.relative_density,
-        "porosity": 1.0 - result.relative_density,
-        "reaction_force_n": result.reaction_force_n,
-        **result.stress_statistics(),
-        "load": result.load,
-        "axis": result.axis,
-        "strain": result.strain,
-        "strain_energy_mj": result.strain_energy_mj,
-        "section_area_mm2": result.section_area_mm2,
-        "length_mm": result.length_mm,
-        "material": material.as_dict(),
-        "model": {
-            "name": model.name,
-            "voxel_mm": model.voxel,
-            "shape_zyx": list(model.shape),
-            "solid_voxels": int(model.solid.sum()),
-            "nodes": int(len(result.mesh.positions)),
-            "dofs": int(3 * len(result.mesh.positions)),
-        },
-        "bone": {
-            "trabecular_range_mpa": list(TRABECULAR_RANGE_MPA),
-            "cortical_range_mpa": list(CORTICAL_RANGE_MPA),
-            "within_trabecular": TRABECULAR_RANGE_MPA[0] <= e <= TRABECULAR_RANGE_MPA[1],
-            "within_cortical": CORTICAL_RANGE_MPA[0] <= e <= CORTICAL_RANGE_MPA[1],
-        },
-        "boundary_conditions": "frictionless platens: normal displacement on both faces, "
-        "two bottom nodes pinned laterally",
-        "solver": {
-            "name": result.solver,
-            "iterations": result.iterations,
-            "relative_residual": result.residual,
-        },
-        "device": result.device,
-        "timings_s": result.timings_s,
-        "versions": _versions(),
-    }
-    if extra:
-        report.update(extra)
-    return report
 
 
 def _bone_note(e: float) -> str:
@@ -381,7 +229,7 @@ def _run_curve(args, material, step) -> int:
 def run(args) -> int:
     from scaffold.cli.generate import stage_progress
     from scaffold.io.files import write_json
-    from scaffold.mechanics.elasticity import compress, homogenize, homogenize_lattice
+    from scaffold.mechanics.elasticity import homogenize, homogenize_lattice
     from scaffold.mechanics.materials import parse_material
 
     material = parse_material(args.material)
@@ -418,7 +266,7 @@ def run(args) -> int:
                 h = homogenize(model, material, **solve)
             else:
                 solve.pop("max_iter")
-                lattice, _ = _lattice_domain_from_report(
+                lattice, _ = lattice_domain_from_report(
                     json.loads(Path(args.design).read_text()), args.design
                 )
                 h = homogenize_lattice(
@@ -467,18 +315,22 @@ def run(args) -> int:
                 )
                 print(f"nu xy xz yz  {c['nu_xy']:.3f} {c['nu_xz']:.3f} {c['nu_yz']:.3f}")
             return 0
-        kwargs = dict(strain=args.strain, load=load, drop_islands=args.drop_islands, **solve)
-        result = compress(model, material, axis=axis, progress=step, **kwargs)
-        extra = {}
-        if args.all_axes:
-            moduli = {}
-            for other in "xyz":
-                r = result if other == axis else compress(model, material, axis=other, **kwargs)
-                moduli[f"E_{other}_mpa"] = r.youngs_modulus_mpa
-            extra["all_axes"] = {"youngs_modulus_mpa": moduli}
+        from scaffold.api import mechanics
+
+        stiffness = mechanics(
+            model,
+            load=args.load,
+            strain=args.strain,
+            material=material,
+            all_axes=args.all_axes,
+            drop_islands=args.drop_islands,
+            progress=step,
+            **solve,
+        )
+        result = stiffness.result
     finally:
         close()
-    report = compression_report(result, model, material, extra=extra)
+    report = stiffness.report
     if args.vtu:
         from scaffold.io.vtu import write_stress_vtu
 

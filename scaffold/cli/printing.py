@@ -229,37 +229,6 @@ class _Controls:
             signal.signal(sig, handler)
 
 
-def _job_profile(path: Path, text: str, printer: str | None):
-    """The profile to stream ``text`` with: ``--printer`` or the one its header names; a job
-    written for another profile (or with other valve commands) is refused."""
-    from scaffold.printer.gcode import read_header, tool_valves
-    from scaffold.printer.profiles import builtin_profiles, load_profile
-
-    header = read_header(text)
-    named = header.get("profile")
-    if printer is None:
-        if named is not None and named not in builtin_profiles():
-            raise ValueError(
-                f"{path} was written for printer profile {named!r}, which is not built in; "
-                "give its .toml file with --printer"
-            )
-        printer = named or "marlin-pneumatic"
-    profile = load_profile(printer)
-    if named is not None and named != profile.name:
-        raise ValueError(
-            f"{path} was written for printer profile {named!r} (its header says so), not "
-            f"{profile.name!r}: its valve and pressure commands are another printer's; give "
-            f"--printer {named} or leave --printer out"
-        )
-    if "valves" in header and header["valves"] != tool_valves(profile):
-        raise ValueError(
-            f"{path} was written with valve commands '{header['valves']}', but profile "
-            f"{profile.source} now has '{tool_valves(profile)}'; write the job again "
-            "(scaffold toolpath) for this profile"
-        )
-    return profile
-
-
 def run(args) -> int:
     from tqdm import tqdm
 
@@ -299,7 +268,9 @@ def run(args) -> int:
         job = job_lines(text)
         if not job:
             raise ValueError(f"{path} has no G-code commands (only comments or blank lines)")
-        profile = _job_profile(path, text, args.printer)
+        from scaffold.api import job_profile
+
+        profile = job_profile(path, text, args.printer)
         if args.start_line is not None:
             if not 1 <= args.start_line <= len(job):
                 raise ValueError(

@@ -8,3 +8,7 @@
 
 Units: millimetres, MPa, newtons (so stresses are MPa and energies mJ). Volumes ``[z, y, x]``.
 """
+
+from scaffold import _callable_module
+
+_callable_module("mechanics")  # scaffold.mechanics(...) is scaffold.api.mechanics(...)

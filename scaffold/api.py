@@ -366,6 +366,7 @@ def analyze(
     max_memory_gb: float | None = None,
     brick_slices: int | None = None,
     client=None,
+    on_plan: Callable[[dict], None] | None = None,
     device: str | None = None,
     progress: bool | Callable[[str, int, int], None] = True,
 ) -> Analysis:
@@ -408,6 +409,9 @@ def analyze(
         Bricks of this many slices whatever the budget (tuning).
     client : dask.distributed.Client, optional
         Run the bricks on this Dask cluster.
+    on_plan : callable(dict), optional
+        Called once before any brick is read, with the brick plan (``bricks``,
+        ``slices_per_brick``, ``halo_slices``, ``max_memory_gb``, ``volume_gb``).
     device : {'cpu', 'cuda', 'cuda:N', 'auto'}, optional
         Default: a Warp array's device, else the CPU.
     progress : bool or callable(stage, done, total)
@@ -460,8 +464,8 @@ def analyze(
     elif roi is not None:
         if isinstance(roi, (str, os.PathLike)):
             roi = _lazy_volume(roi, lazy.voxel_size_mm)
-        elif not hasattr(roi, "slab"):
-            roi = _lazy_volume(_host(roi), lazy.voxel_size_mm)
+        elif hasattr(roi, "numpy") and not isinstance(roi, np.ndarray):
+            roi = roi.numpy()  # a Warp array
         lazy, mask = crop_to_mask(lazy, roi)
     with CountBar(unit="brick", enabled=progress) as bar:
         result = measure(
@@ -472,6 +476,7 @@ def analyze(
             client=client,
             progress=bar,
             brick_slices=brick_slices,
+            on_plan=on_plan,
         )
     return Analysis(result=result, options=options, roi=mask, max_memory_gb=max_memory_gb)
 

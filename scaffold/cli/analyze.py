@@ -254,7 +254,7 @@ class BrickProgress:
 
 
 def run(args) -> int:
-    from scaffold.imaging.analysis import AnalysisOptions, analyze, crop_box, crop_to_mask
+    from scaffold.api import analyze
     from scaffold.imaging.volume import LazyVolume
     from scaffold.io.files import write_json
     from scaffold.io.images import load_volume
@@ -272,24 +272,6 @@ def run(args) -> int:
     check_output_paths(args.report, args.porosity_map)
     if args.figures is not None and not Path(args.figures).is_dir():
         check_output_paths(args.figures)  # its parent must exist; the folder is created
-    options = AnalysisOptions(
-        threshold=args.threshold,
-        smooth_sigma=args.smooth,
-        invert=args.invert,
-        window_mm=None
-        if args.window is None
-        else (args.window[0] if len(args.window) == 1 else tuple(args.window)),
-        glcm_levels=args.glcm_levels,
-        glcm_distances=tuple(args.glcm_distances),
-        glcm_angles=tuple(args.glcm_angles),
-        map_stride=args.map_stride,
-        quantize_levels=args.quantize_levels,
-        bezier_points=args.bezier_points,
-        bezier_mse=args.bezier_mse,
-        slice_index=args.slice,
-        thickness=not args.no_thickness,
-        device=args.device,
-    )
     voxel = None
     if args.voxel_size is not None:
         voxel = args.voxel_size[0] if len(args.voxel_size) == 1 else tuple(args.voxel_size)
@@ -299,11 +281,8 @@ def run(args) -> int:
         raise ValueError(f"--brick-slices must be at least 1 slice, got {args.brick_slices}")
     volume = open_volume(args.input, voxel_size=voxel)
     roi = None
-    if args.roi_box is not None:
-        volume = crop_box(volume, args.roi_box)
-    elif args.roi is not None:
-        mask = open_volume(args.roi, voxel_size=volume.voxel_size_mm)
-        volume, roi = crop_to_mask(volume, mask)
+    if args.roi is not None and args.roi_box is None:
+        roi = open_volume(args.roi, voxel_size=volume.voxel_size_mm)
     from scaffold.cli.tiled import _client
 
     client, cluster = _client(args.scheduler)
@@ -311,13 +290,29 @@ def run(args) -> int:
     try:
         result = analyze(
             volume,
-            options,
+            threshold=args.threshold,
+            smooth=args.smooth,
+            invert=args.invert,
             roi=roi,
-            max_memory=None if args.max_memory is None else args.max_memory * 1e9,
-            client=client,
-            progress=bars,
+            roi_box=args.roi_box,
+            window=None
+            if args.window is None
+            else (args.window[0] if len(args.window) == 1 else tuple(args.window)),
+            map_stride=args.map_stride,
+            thickness=not args.no_thickness,
+            glcm_levels=args.glcm_levels,
+            glcm_distances=tuple(args.glcm_distances),
+            glcm_angles=tuple(args.glcm_angles),
+            quantize_levels=args.quantize_levels,
+            bezier_points=args.bezier_points,
+            bezier_mse=args.bezier_mse,
+            slice_index=args.slice,
+            max_memory_gb=args.max_memory,
             brick_slices=args.brick_slices,
+            client=client,
             on_plan=_print_plan if not args.quiet and sys.stderr.isatty() else None,
+            device=args.device,
+            progress=bars,
         )
     finally:
         bars.close()
@@ -330,13 +325,13 @@ def run(args) -> int:
     if args.porosity_map is not None:
         from scaffold.io.maps import save_porosity_map
 
-        save_porosity_map(args.porosity_map, result.porosity_map, slices=result.porosity_slices)
+        save_porosity_map(
+            args.porosity_map, result.result.porosity_map, slices=result.result.porosity_slices
+        )
         report["porosity_map"]["path"] = str(args.porosity_map)
         written.append(str(args.porosity_map))
     if args.figures is not None:
-        from scaffold.io.figures import write_figures
-
-        files = write_figures(result, args.figures)
+        files = result.save_figures(args.figures)
         report["figures"] = [str(f) for f in files]
         written.append(f"{len(files)} figures in {args.figures}")
     if args.report:

@@ -211,7 +211,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--output",
         required=True,
         metavar="FILE",
-        help="mesh file: .stl (binary), .ply, .obj or .3mf",
+        help="mesh file: .stl (binary), .ply, .obj, .3mf or .glb",
     )
     o.add_argument("--ascii", action="store_true", help="write ASCII STL instead of binary")
     o.add_argument("--report", metavar="FILE.json", help="write the JSON report here")
@@ -431,20 +431,26 @@ def _run(args, threads: dict) -> int:
 
 def _untiled(args, lattice, domain, grid, region_size, outputs):
     """Generate in memory and add the mesh to ``outputs``; returns (report, mesh path)."""
-    from scaffold.generate import generate
+    from scaffold.api import generate
     from scaffold.io.mesh import export_mesh
 
     step, close = stage_progress(4, quiet=args.quiet)
     try:
         result = generate(
-            lattice,
-            domain,
-            grid,
+            surface=lattice.surface,
+            kind=lattice.kind,
+            porosity=lattice.porosity,
+            cell_size=lattice.cell_size,
+            terms=lattice.terms,
+            blend=lattice.blend,
+            fractal=lattice.fractal,
+            domain=domain,
+            grid=grid,
             device=args.device,
             keep_islands=args.keep_islands,
             mesher=args.mesher,
             region_size=region_size,
-            correct_regions=args.correct,
+            correct=args.correct,
             progress=step,
         )
     finally:

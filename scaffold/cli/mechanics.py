@@ -13,7 +13,6 @@ import json
 import sys
 from pathlib import Path
 
-
 from scaffold.api import lattice_domain_from_report, parse_load
 from scaffold.api import mechanics_versions as _versions
 from scaffold.design import KIND_NAMES

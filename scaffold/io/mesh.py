@@ -218,12 +218,83 @@ def write_3mf(mesh: Mesh, fh) -> None:
             z.writestr(info, data)
 
 
+GLB_SCALE = 0.001
+"""glTF lengths are metres: the mesh is stored in mm under a node scaled by this."""
+
+
+def glb_bytes(mesh: Mesh, *, name: str = "scaffold") -> bytes:
+    """A binary glTF 2.0 (``.glb``) holding ``mesh``: one triangle primitive, no material.
+
+    The vertices are stored as they are (float32 mm, exact) under a node that scales them by
+    :data:`GLB_SCALE`, since glTF's unit is the metre; ``asset.extras.units`` says so. Indices are
+    uint32 (uint16 for fewer than 65,536 vertices is not used: one layout for every size).
+    """
+    import json
+
+    verts = np.ascontiguousarray(mesh.vertices, dtype="<f4")
+    faces = np.ascontiguousarray(mesh.faces, dtype="<u4")
+    if len(verts) >= 2**32 - 1:
+        raise ValueError(f"{len(verts):,} vertices do not fit a glTF uint32 index")
+    index_bytes = faces.tobytes()
+    pad = (-len(index_bytes)) % 4
+    binary = index_bytes + b"\0" * pad + verts.tobytes()
+    lo = verts.min(axis=0) if len(verts) else np.zeros(3, np.float32)
+    hi = verts.max(axis=0) if len(verts) else np.zeros(3, np.float32)
+    doc = {
+        "asset": {"version": "2.0", "generator": "warp-scaffold", "extras": {"units": "mm"}},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"name": name, "mesh": 0, "scale": [GLB_SCALE] * 3}],
+        "meshes": [{"name": name, "primitives": [{"attributes": {"POSITION": 1}, "indices": 0}]}],
+        "buffers": [{"byteLength": len(binary)}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": len(index_bytes), "target": 34963},
+            {
+                "buffer": 0,
+                "byteOffset": len(index_bytes) + pad,
+                "byteLength": verts.nbytes,
+                "target": 34962,
+            },
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5125, "count": int(faces.size), "type": "SCALAR"},
+            {
+                "bufferView": 1,
+                "componentType": 5126,
+                "count": len(verts),
+                "type": "VEC3",
+                "min": [float(v) for v in lo],
+                "max": [float(v) for v in hi],
+            },
+        ],
+    }
+    text = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    text += b" " * ((-len(text)) % 4)
+    binary += b"\0" * ((-len(binary)) % 4)
+    total = 12 + 8 + len(text) + 8 + len(binary)
+    return b"".join(
+        [
+            np.array([0x46546C67, 2, total], "<u4").tobytes(),  # 'glTF', version 2, length
+            np.array([len(text), 0x4E4F534A], "<u4").tobytes(),  # JSON chunk
+            text,
+            np.array([len(binary), 0x004E4942], "<u4").tobytes(),  # BIN chunk
+            binary,
+        ]
+    )
+
+
+def write_glb(mesh: Mesh, fh) -> None:
+    """Binary glTF 2.0 (:func:`glb_bytes`)."""
+    fh.write(glb_bytes(mesh))
+
+
 EXPORTERS = {
     ".stl": write_stl,
     ".stla": write_stl_ascii,
     ".ply": write_ply,
     ".obj": write_obj,
     ".3mf": write_3mf,
+    ".glb": write_glb,
 }
 """File extension -> writer ``(mesh, binary file) -> None``. ``.stla`` is ASCII STL."""
 
@@ -254,7 +325,8 @@ def export_mesh(
     ----------
     mesh : Mesh
     path : path-like
-        ``.stl`` (binary, or ASCII with ``ascii_stl``), ``.ply``, ``.obj`` or ``.3mf``.
+        ``.stl`` (binary, or ASCII with ``ascii_stl``), ``.ply``, ``.obj``, ``.3mf`` or ``.glb``
+        (binary glTF, for viewers and the web).
     outputs : OutputSet, optional
         Write as part of this set (:func:`scaffold.io.files.output_set`): the file appears with
         the others, when the set commits.

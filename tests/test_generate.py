@@ -105,7 +105,8 @@ def test_exported_files_reload_watertight(small_mesh, tmp_path, ext):
     loaded = trimesh.load(path, force="mesh")
     assert loaded.is_watertight
     assert len(loaded.faces) == len(small_mesh.faces)
-    assert loaded.volume == pytest.approx(small_mesh.volume_mm3, rel=1e-4)
+    metres = 1e3 if ext == ".glb" else 1.0  # glTF's unit is the metre (a node scales the mm)
+    assert loaded.volume * metres**3 == pytest.approx(small_mesh.volume_mm3, rel=1e-4)
     assert not list(tmp_path.glob(".*part"))  # no temporary left
 
 

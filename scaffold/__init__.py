@@ -45,7 +45,19 @@ _EXPORTS = {
 }
 """Public name -> the module it is imported from on first use."""
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = [
+    "__version__",
+    "generate",
+    "analyze",
+    "toolpath",
+    "mechanics",
+    "stream",
+    "load_volume",
+    "Scaffold",
+    "Analysis",
+    "PrintProgram",
+    "Stiffness",
+]
 
 if TYPE_CHECKING:
     from scaffold.api import analyze, generate, load_volume, mechanics, stream, toolpath

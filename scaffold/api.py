@@ -321,7 +321,9 @@ def generate(
             raise ValueError("give voxel or grid, not both")
         nodes = Grid.covering(part, nodes=grid)
     else:
-        nodes = Grid.covering(part, voxel=voxel if voxel is not None else lattice.min_cell_size / 25)
+        nodes = Grid.covering(
+            part, voxel=voxel if voxel is not None else lattice.min_cell_size / 25
+        )
     check_cell_fits(lattice, part)
     with StageBar(4, desc="generate", enabled=progress) as bar:
         result = build(
@@ -523,7 +525,9 @@ def _toolpath_inputs(source, *, voxel_size, threshold, smooth, invert, layers, l
         vox = pmap.voxel_size_mm
         info["input_kind"] = "porosity map"
         if not np.all(np.isnan(data) | ((data >= 0) & (data < 1))):
-            raise ValueError(f"{info['input']}: porosity map values must lie in [0, 1) (NaN outside)")
+            raise ValueError(
+                f"{info['input']}: porosity map values must lie in [0, 1) (NaN outside)"
+            )
         seg_mask = np.isfinite(data)
         pore = data
         grey = None
@@ -1028,8 +1032,8 @@ def _voxel_model(design, *, voxel, periodic, coarsen_by, device):
             lattice, domain = lattice_domain_from_report(report, path)
             v = voxel if voxel is not None else min(lattice.cell_size) / DEFAULT_VOXELS_PER_CELL
             if periodic:
-                return voxelize_unit_cell(lattice, voxels_per_cell=round(min(lattice.cell_size) / v),
-                                          device=device)  # fmt: skip
+                per_cell = round(min(lattice.cell_size) / v)
+                return voxelize_unit_cell(lattice, voxels_per_cell=per_cell, device=device)
             return voxelize_design(lattice, domain, voxel=v, device=device)
         if suffix in (".stl", ".ply", ".obj", ".off", ".3mf", ".glb"):
             import trimesh

@@ -102,14 +102,18 @@ class Scaffold:
         from scaffold.io.notebook import card, svg_polygons
 
         r = self.report
-        z0, z1 = (float(v) for v in (self.mesh.vertices[:, 2].min(), self.mesh.vertices[:, 2].max()))
+        z0, z1 = (
+            float(v) for v in (self.mesh.vertices[:, 2].min(), self.mesh.vertices[:, 2].max())
+        )
         z = 0.5 * (z0 + z1)
         section = self.section(z)
         box = float(np.prod(self.domain.size[:2]))
         rows = [
             ("surface", f"{r['surface']} {r['kind']}"),
-            ("domain [mm]", f"{r['domain']['shape']} " + " x ".join(
-                f"{s:g}" for s in r["domain"]["size_mm"])),  # fmt: skip
+            (
+                "domain [mm]",
+                f"{r['domain']['shape']} " + " x ".join(f"{s:g}" for s in r["domain"]["size_mm"]),
+            ),  # fmt: skip
             ("voxel [mm]", r["voxel_mm"]),
             ("porosity target", r["porosity_target"]),
             ("porosity voxel", r["porosity_voxel"]),

@@ -126,6 +126,24 @@ def test_run_report_renders_in_chromium(phantom_run, tmp_path):
     assert salmon.mean() > 0.005
 
 
+def test_run_report_has_the_part_and_the_layers_in_3d(phantom_run, tmp_path):
+    """The page holds a WebGL view of the scaffold and one of the toolpath layers, and both
+    draw in a real headless browser (``scaffold demo`` makes its page the same way)."""
+    import re
+
+    from test_report_3d import drawn_fraction, load_in_browser
+
+    _, _, out, _ = phantom_run
+    html = (out / "report.html").read_text()
+    specs = re.findall(r'<script type="application/json" id="view3d-spec-\d">(.*?)</script>', html)
+    assert [json.loads(s)["kind"] for s in specs] == ["mesh", "lines"]
+    plan = json.loads((out / "print-plan.json").read_text())
+    assert len(json.loads(specs[1])["data"]["layer_ends"]) == len(plan["layers"]) == 2
+    states, shots, errors, fetched = load_in_browser(out / "report.html", tmp_path)
+    assert states == ["drawn", "drawn"] and errors == [] and fetched == []
+    assert drawn_fraction(shots[0]) > 0.05 and drawn_fraction(shots[1]) > 0.002
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [

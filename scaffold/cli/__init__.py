@@ -16,7 +16,10 @@ import sys
 import warnings
 
 COMMANDS = {
-    "generate": ("scaffold.cli.generate", "TPMS scaffold -> closed STL/PLY/OBJ/3MF/GLB + JSON report"),
+    "generate": (
+        "scaffold.cli.generate",
+        "TPMS scaffold -> closed STL/PLY/OBJ/3MF/GLB mesh + JSON report",
+    ),
     "demo": ("scaffold.cli.demo", "the whole run on the shipped shrew micro-CT (under a minute)"),
     "mechanics": ("scaffold.cli.mechanics", "voxel FE check: modulus, von Mises stress, E(rho)"),
     "analyze": ("scaffold.cli.analyze", "CT image -> morphometry, texture, profiles, porosity map"),

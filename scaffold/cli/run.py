@@ -457,6 +457,20 @@ def run(args) -> int:
     return 0 if ver is None or ver["ok"] else 1
 
 
+def _views(result, tp: dict | None) -> list:
+    """The report's 3-D views: the scaffold (decimated) and the toolpath layers (its plan)."""
+    from scaffold.io.viewer3d import mesh_view, toolpath_view
+
+    views = []
+    if result.scaffold is not None:
+        views.append(mesh_view(result.scaffold.mesh, title="graded scaffold"))
+    if tp is not None and tp.get("plan"):
+        from scaffold.io.toolpath import read_toolpath_json
+
+        views.append(toolpath_view(read_toolpath_json(tp["plan"]), title="toolpath layers"))
+    return views
+
+
 def html_page(run: dict, result, tp: dict | None, ver: dict | None, recipe_text: str) -> str:
     """The run's one-page report (key numbers, achieved-vs-target tables, figures)."""
     from scaffold.io.html_report import Figure, Table, render_html
@@ -584,6 +598,7 @@ def html_page(run: dict, result, tp: dict | None, ver: dict | None, recipe_text:
     ]
     files = [(k, v) for k, v in run["files"].items() if isinstance(v, str)]
     files += [("report", r) for r in run["files"]["reports"]]
+    views = _views(result, tp)
     return render_html(
         title=f"scaffold run: {Path(run['input']).name}",
         subtitle=f"{time.strftime('%Y-%m-%d %H:%M')}, {run['time_s']:.1f} s on "
@@ -593,4 +608,5 @@ def html_page(run: dict, result, tp: dict | None, ver: dict | None, recipe_text:
         figures=figures,
         files=files,
         recipe=recipe_text,
+        views=views,
     )

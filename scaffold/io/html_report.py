@@ -1,4 +1,5 @@
-"""A one-page HTML report of a run: no server, no external files, images embedded as base64 PNG.
+"""A one-page HTML report of a run: no server, no external files, images embedded as base64 PNG,
+interactive 3-D views drawn by an inlined WebGL script (:mod:`scaffold.io.viewer3d`).
 
 :func:`render_html` lays out a title, a row of key numbers, tables (achieved vs target, the
 scan's measures, the resolved recipe) and figures; :func:`write_html` writes it whole or not at
@@ -109,6 +110,7 @@ def render_html(
     figures: list[Figure] = (),
     files: list[tuple[str, str]] = (),
     recipe: str | None = None,
+    views: list = (),
 ) -> str:
     """The report as one self-contained HTML page.
 
@@ -124,6 +126,9 @@ def render_html(
         The run's output files, listed.
     recipe : str, optional
         The resolved recipe (TOML), shown verbatim.
+    views : list of View3D
+        Interactive 3-D views (:mod:`scaffold.io.viewer3d`: the mesh, the toolpath layers),
+        drawn by a small WebGL script inlined in the page.
 
     Returns
     -------
@@ -152,6 +157,8 @@ def render_html(
         out.append("</table>")
         if table.note:
             out.append(f'<p class="note">{e(table.note)}</p>')
+    if views:
+        out.append('<p class="note"><a href="#views">3-D views of the part</a> below the figures')
     if figures:
         out.append("<h2>Figures</h2>")
     for fig in figures:
@@ -160,6 +167,11 @@ def render_html(
             + (f" \u2013 {e(fig.caption)}" if fig.caption else "")
             + f'</figcaption><img alt="{e(fig.title)}" src="{png_data_uri(fig.png)}"></figure>'
         )
+    if views:
+        from scaffold.io.viewer3d import views_html
+
+        out.append('<h2 id="views">3-D views</h2>')
+        out.append(views_html(views))
     if files:
         out.append('<h2>Files</h2><table class="files">')
         out.extend(f"<tr><td>{e(what)}</td><td>{e(str(path))}</td></tr>" for what, path in files)

@@ -11,6 +11,7 @@ The Python API (the command line is a thin layer over it)::
     p = scaffold.toolpath("scan.tif", nozzle=0.25, layers=2, scale=40)   # p.gcode, p.save()
     k = scaffold.mechanics(s, voxel=0.3125)                   # k.youngs_modulus_mpa
     scaffold.stream(p, "virtual")                             # or "/dev/ttyUSB0"
+    scaffold.report(s, a, p, k).save("report.html")           # with 3-D views
 
 Importing :mod:`scaffold` is cheap: the names above are imported on first use, and Warp,
 scikit-image and trimesh by the modules that use them. Conventions, stated once and obeyed
@@ -38,10 +39,12 @@ _EXPORTS = {
     "mechanics": "scaffold.api",
     "stream": "scaffold.api",
     "load_volume": "scaffold.api",
+    "report": "scaffold.api",
     "Scaffold": "scaffold.results",
     "Analysis": "scaffold.results",
     "PrintProgram": "scaffold.results",
     "Stiffness": "scaffold.results",
+    "Report": "scaffold.results",
 }
 """Public name -> the module it is imported from on first use."""
 
@@ -53,15 +56,17 @@ __all__ = [
     "mechanics",
     "stream",
     "load_volume",
+    "report",
     "Scaffold",
     "Analysis",
     "PrintProgram",
     "Stiffness",
+    "Report",
 ]
 
 if TYPE_CHECKING:
-    from scaffold.api import analyze, generate, load_volume, mechanics, stream, toolpath
-    from scaffold.results import Analysis, PrintProgram, Scaffold, Stiffness
+    from scaffold.api import analyze, generate, load_volume, mechanics, report, stream, toolpath
+    from scaffold.results import Analysis, PrintProgram, Report, Scaffold, Stiffness
 
 
 class _CallableModule(types.ModuleType):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scaffold.results import Analysis, PrintProgram, Scaffold, Stiffness
+from scaffold.results import Analysis, PrintProgram, Report, Scaffold, Stiffness
 
 PathLike = str | os.PathLike
 
@@ -1319,3 +1319,55 @@ def stream(
     finally:
         link.close()
     return {"port": port, "baud": baud, "printer": profile.name, **report.to_dict(job)}
+
+
+# --------------------------------------------------------------------------------------------
+# report
+
+
+def report(*results, title: str = "warp-scaffold report", subtitle: str = "") -> Report:
+    """One self-contained HTML page of results: a table for each, 3-D views of the part.
+
+    Parameters
+    ----------
+    *results : Scaffold, Analysis, PrintProgram or Stiffness
+        In the order shown. A Scaffold adds an interactive WebGL view of its mesh (decimated),
+        a PrintProgram one of its toolpath layers.
+    title, subtitle : str
+
+    Returns
+    -------
+    Report
+        ``.html`` (the page), ``.save(path)``.
+
+    Examples
+    --------
+    >>> scaffold.report(s, a, p, k).save("report.html")  # doctest: +SKIP
+    """
+    from scaffold.io.html_report import Table, render_html
+    from scaffold.io.viewer3d import mesh_view, toolpath_view
+
+    kinds = (Scaffold, Analysis, PrintProgram, Stiffness)
+    tables, views, keys = [], [], []
+    for result in results:
+        if not isinstance(result, kinds):
+            raise TypeError(
+                "report takes Scaffold, Analysis, PrintProgram and Stiffness results, got "
+                f"{type(result).__name__}"
+            )
+        name = type(result).__name__
+        tables.append(
+            Table(title=name, headers=["", "value"], rows=[list(r) for r in result._rows()])
+        )
+        if isinstance(result, Scaffold):
+            views.append(mesh_view(result.mesh, title="scaffold"))
+            keys.append(("scaffold porosity (voxels)", f"{result.report['porosity_voxel']:.3f}"))
+        elif isinstance(result, Analysis):
+            keys.append(("scan BV/TV", f"{result['bv_tv']:.3f}"))
+        elif isinstance(result, PrintProgram):
+            views.append(toolpath_view(result.plan, title="toolpath layers"))
+            keys.append(("print layers", str(result.report["layers"])))
+        else:
+            keys.append(("Young's modulus", f"{result.youngs_modulus_mpa:,.0f} MPa"))
+    page = render_html(title=title, subtitle=subtitle, key_numbers=keys, tables=tables, views=views)
+    return Report(html=page)

@@ -98,22 +98,14 @@ class Scaffold:
 
         return mesh_sections(self.mesh, [float(z)])[0]
 
-    def _repr_html_(self) -> str:
-        from scaffold.io.notebook import card, svg_polygons
-
+    def _rows(self) -> list[tuple[str, object]]:
         r = self.report
-        z0, z1 = (
-            float(v) for v in (self.mesh.vertices[:, 2].min(), self.mesh.vertices[:, 2].max())
-        )
-        z = 0.5 * (z0 + z1)
-        section = self.section(z)
-        box = float(np.prod(self.domain.size[:2]))
-        rows = [
+        return [
             ("surface", f"{r['surface']} {r['kind']}"),
             (
                 "domain [mm]",
                 f"{r['domain']['shape']} " + " x ".join(f"{s:g}" for s in r["domain"]["size_mm"]),
-            ),  # fmt: skip
+            ),
             ("voxel [mm]", r["voxel_mm"]),
             ("porosity target", r["porosity_target"]),
             ("porosity voxel", r["porosity_voxel"]),
@@ -123,10 +115,20 @@ class Scaffold:
             ("watertight", r["watertight"]),
             ("device", r["device"]),
         ]
+
+    def _repr_html_(self) -> str:
+        from scaffold.io.notebook import card, svg_polygons
+
+        z0, z1 = (
+            float(v) for v in (self.mesh.vertices[:, 2].min(), self.mesh.vertices[:, 2].max())
+        )
+        z = 0.5 * (z0 + z1)
+        section = self.section(z)
+        box = float(np.prod(self.domain.size[:2]))
         fig = svg_polygons(
             section, f"section z = {z:.2f} mm: solid {section.area / box:.2f} of the box"
         )
-        return card("Scaffold", rows, fig)
+        return card("Scaffold", self._rows(), fig)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -256,9 +258,7 @@ class Analysis:
 
         return [Path(p) for p in write_figures(self.result, folder)]
 
-    def _repr_html_(self) -> str:
-        from scaffold.io.notebook import card, png_img
-
+    def _rows(self) -> list[tuple[str, object]]:
         r = self.report
         vox = " x ".join(f"{v * 1000:.4g}" for v in r["input"]["voxel_size_mm"])
         rows = [
@@ -279,6 +279,11 @@ class Analysis:
         ):
             if r.get(key) is not None:
                 rows.append((label, r[key] * scale))
+        return rows
+
+    def _repr_html_(self) -> str:
+        from scaffold.io.notebook import card, png_img
+
         res = self.result
         grey = res.slice_grey.astype(np.float64)
         lo, hi = float(grey.min()), float(grey.max())
@@ -286,7 +291,7 @@ class Analysis:
         rgb = np.stack([g, g, g], axis=-1)
         rgb[res.slice_mask] = (0.45 * rgb[res.slice_mask] + [140, 60, 0]).astype(np.uint8)
         fig = png_img(rgb[::-1], f"slice {res.slice_index}: bone in orange")
-        return card("Analysis", rows, fig)
+        return card("Analysis", self._rows(), fig)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -387,11 +392,9 @@ class PrintProgram:
             },
         )
 
-    def _repr_html_(self) -> str:
-        from scaffold.io.notebook import card, svg_polylines
-
+    def _rows(self) -> list[tuple[str, object]]:
         r = self.report
-        rows = [
+        return [
             ("printer", r["printer"]),
             ("nozzle [mm]", r["nozzle_mm"]),
             ("layers", r["layers"]),
@@ -403,13 +406,19 @@ class PrintProgram:
             ("time [min]", r["estimated_time_s"] / 60),
             ("G-code lines", f"{len(self.gcode.splitlines()):,}"),
         ]
+
+    def _repr_html_(self) -> str:
+        from scaffold.io.notebook import card, svg_polylines
+
         colours = ("#0b3d91", "#c0392b")
         lines = [
             (path.points, colours[layer.index % 2])
             for layer in self.toolpath.layers[:2]
             for path in layer.paths
         ]
-        return card("PrintProgram", rows, svg_polylines(lines, "layers 0 (blue) and 1 (red)"))
+        return card(
+            "PrintProgram", self._rows(), svg_polylines(lines, "layers 0 (blue) and 1 (red)")
+        )
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -476,11 +485,9 @@ class Stiffness:
             f"cannot write {Path(path).name!r}: a stiffness is saved as .json, .vtu or .png"
         )
 
-    def _repr_html_(self) -> str:
-        from scaffold.io.notebook import card, colour_map, png_img
-
+    def _rows(self) -> list[tuple[str, object]]:
         r = self.report
-        rows = [
+        return [
             ("E [MPa]", r["youngs_modulus_mpa"]),
             ("relative density", r["relative_density"]),
             ("reaction [N]", r["reaction_force_n"]),
@@ -491,9 +498,46 @@ class Stiffness:
             ("voxels", " x ".join(str(n) for n in r["model"]["shape_zyx"])),
             ("solver", f"{r['solver']['name']}, {r['solver']['iterations']} iterations"),
         ]
+
+    def _repr_html_(self) -> str:
+        from scaffold.io.notebook import card, colour_map, png_img
+
         vm = self.von_mises_mpa()
         axis = {"x": 2, "y": 1, "z": 0}[self.result.axis]
         # a section along the load: x-z for a z load (rows = the load axis, drawn upwards)
         mid = vm[:, vm.shape[1] // 2, :] if axis == 0 else vm[vm.shape[0] // 2]
         fig = png_img(colour_map(mid, lo=0.0), "von Mises [MPa], mid section")
-        return card("Stiffness", rows, fig)
+        return card("Stiffness", self._rows(), fig)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Report:
+    """A one-page HTML report of results (:func:`scaffold.report`).
+
+    Attributes
+    ----------
+    html : str
+        The page: a table per result and interactive 3-D views of the scaffold and the toolpath
+        layers, self-contained (no network).
+    """
+
+    html: str = field(repr=False)
+
+    def __repr__(self) -> str:
+        return f"Report({len(self.html):,} characters of HTML)"
+
+    def save(self, path: PathLike) -> Path:
+        """Write the page (``.html``)."""
+        if _suffix(path) not in (".html", ".htm"):
+            raise ValueError(f"a report is saved as .html, got {Path(path).name!r}")
+        from scaffold.io.html_report import write_html
+
+        return write_html(path, self.html)
+
+    def _repr_html_(self) -> str:
+        import html
+
+        return (
+            f'<iframe srcdoc="{html.escape(self.html)}" style="width:100%;height:600px;'
+            'border:1px solid #e1e5ee"></iframe>'
+        )

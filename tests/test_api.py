@@ -248,3 +248,21 @@ def test_progress_callbacks_see_the_stages():
     scaffold.analyze(_blobs(), voxel_size=0.1, thickness=False,
                      progress=lambda *a: counts.append(a))  # fmt: skip
     assert ("measures", 0, 1) in counts and ("measures", 1, 1) in counts
+
+
+def test_report_page_holds_each_result_and_the_views(small, tmp_path):
+    import re
+
+    k = scaffold.mechanics(np.ones((4, 4, 4), bool), voxel=0.5, material="E=1000,nu=0.3")
+    r = scaffold.report(small, k, title="two results")
+    kinds = re.findall(
+        r'<script type="application/json" id="view3d-spec-\d">\{"kind":"(\w+)"', r.html
+    )
+    assert kinds == ["mesh"]  # the scaffold's; a stiffness has no 3-D view
+    assert "<h2>Scaffold</h2>" in r.html and "<h2>Stiffness</h2>" in r.html
+    assert "1,000 MPa" in r.html  # the key number
+    assert r.save(tmp_path / "r.html").read_text() == r.html
+    with pytest.raises(ValueError, match="saved as .html"):
+        r.save(tmp_path / "r.pdf")
+    with pytest.raises(TypeError, match="got dict"):
+        scaffold.report({"a": 1})

@@ -1121,7 +1121,7 @@ def mechanics(
     tol, max_iter
         CG relative residual and iteration limit.
     device : {'cpu', 'cuda', 'cuda:N', 'auto'}, optional
-        Default: a Warp array's device, else the CPU.
+        Default: a Warp array's device, a Scaffold's own, else the CPU.
     progress : bool or callable(str)
 
     Returns
@@ -1140,6 +1140,8 @@ def mechanics(
     from scaffold.progress import StageBar
 
     dev = _device_of(design, device)
+    if device is None and isinstance(design, Scaffold):
+        dev = design.report["device"]  # where the scaffold was made
     mat = parse_material(material)
     kind, axis = parse_load(load)
     if int(coarsen) != coarsen or coarsen < 1:

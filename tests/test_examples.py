@@ -12,6 +12,8 @@ from pathlib import Path
 import scaffold
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "docs" / "examples"
+SMALL = ["--size", "5", "--voxel", "0.25", "--fe-voxel", "0.35", "--layers", "2"]
+"""Smaller than the script's defaults: a 5 mm part, a coarse grid and stiffness model."""
 
 
 def test_scan_to_print_uses_only_the_front_door():
@@ -35,8 +37,8 @@ def test_scan_to_print_runs(device, tmp_path):
     root = str(Path(scaffold.__file__).resolve().parent.parent)  # this checkout's package
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run(
-        [sys.executable, str(EXAMPLES / "scan_to_print.py"), "--device", device, "-o", str(out),
-         "--size", "5", "--voxel", "0.25", "--fe-voxel", "0.35", "--layers", "2"],  # fmt: skip
+        [sys.executable, str(EXAMPLES / "scan_to_print.py"), "--device", device, "-o", str(out)]
+        + SMALL,
         capture_output=True,
         text=True,
         timeout=600,

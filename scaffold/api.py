@@ -1039,6 +1039,8 @@ def _voxel_model(design, *, voxel, periodic, coarsen_by, device):
             import trimesh
 
             mesh = trimesh.load(path, force="mesh")
+            if suffix == ".glb":
+                mesh.apply_scale(1000.0)  # glTF's metres to mm
             if not len(mesh.faces):
                 raise ValueError(f"{path} holds no triangles")
             if not mesh.is_watertight:

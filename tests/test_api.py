@@ -37,7 +37,10 @@ def test_import_is_cheap_and_the_front_door_is_complete():
         "print(sorted(m for m in ('numpy', 'warp', 'trimesh', 'skimage', 'scaffold.api') "
         "if m in sys.modules)); print(scaffold.__all__)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    root = Path(scaffold.__file__).resolve().parent.parent  # this checkout's package
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root
+    )
     loaded, names = out.stdout.splitlines()
     assert loaded == "[]"
     for name in ("generate", "analyze", "toolpath", "mechanics", "stream", "load_volume",
@@ -195,6 +198,14 @@ def test_toolpath_refusals(scan_dir):
         scaffold.toolpath(scan_dir / "scan.tif", nozzle=-1)
     with pytest.raises(ValueError, match="unknown|not found|profile"):
         scaffold.toolpath(scan_dir / "scan.tif", nozzle=0.25, printer="no-such-printer")
+
+
+def test_mechanics_of_a_saved_mesh_reads_glb_in_mm(small, tmp_path):
+    """The same scaffold from its STL and from its GLB (metres in the file): the same model."""
+    a = scaffold.mechanics(small.save(tmp_path / "p.stl"), voxel=0.25, drop_islands=True)
+    b = scaffold.mechanics(small.save(tmp_path / "p.glb"), voxel=0.25, drop_islands=True)
+    assert a.report["model"]["shape_zyx"] == b.report["model"]["shape_zyx"] == [20, 20, 20]
+    assert b.youngs_modulus_mpa == pytest.approx(a.youngs_modulus_mpa, rel=1e-6)
 
 
 def test_mechanics_as_in_the_issue(small):

@@ -277,3 +277,36 @@ def test_report_page_holds_each_result_and_the_views(small, tmp_path):
         r.save(tmp_path / "r.pdf")
     with pytest.raises(TypeError, match="got dict"):
         scaffold.report({"a": 1})
+
+
+def test_progress_bars_are_tqdm_auto(monkeypatch):
+    """Bars come from tqdm.auto (a widget in Jupyter), shown only where the output is a
+    terminal or a notebook (``disable=None``), and not at all with ``progress=False``."""
+    import tqdm.auto
+
+    made = []
+
+    class Recorder:
+        def __init__(self, **kwargs):
+            made.append(kwargs)
+            self.n = 0
+
+        def update(self, n):
+            self.n += n
+
+        def set_description(self, text):
+            made[-1].setdefault("stages", []).append(text)
+
+        def refresh(self):
+            pass
+
+        def close(self):
+            made[-1]["closed"] = True
+
+    monkeypatch.setattr(tqdm.auto, "tqdm", Recorder)
+    scaffold.generate(box=5, grid=40)
+    assert made[-1]["disable"] is None and made[-1]["closed"]
+    assert made[-1]["stages"] == ["calibrate", "field", "mesh", "measure"]
+    count = len(made)
+    scaffold.generate(box=5, grid=40, progress=False)
+    assert len(made) == count

@@ -262,8 +262,8 @@ def summary(run: dict, folder: Path) -> str:
 
 
 def run(args) -> int:
+    from scaffold.api import BONE_HU
     from scaffold.cli.generate import stage_progress
-    from scaffold.cli.toolpath import BONE_HU
     from scaffold.imaging.analysis import crop_box
     from scaffold.io.figures import write_figures
     from scaffold.io.files import atomic_write, write_json

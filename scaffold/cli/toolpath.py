@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scaffold.api import BONE_HU, GCODE_SUFFIXES  # noqa: F401 (BONE_HU: scaffold run)
+from scaffold.api import GCODE_SUFFIXES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -104,8 +104,14 @@ def test_glb_is_binary_gltf_in_metres(tmp_path):
 @functools.cache
 def _browser_path() -> str | None:
     """The headless Chromium's path, or None where the script cannot give one (no node)."""
-    proc = subprocess.run(["bash", str(BROWSER_SCRIPT)], capture_output=True, text=True)
-    return proc.stdout.strip().splitlines()[-1] if proc.returncode == 0 else None
+    try:  # a first call may install the browser with npm: give up if that hangs (no network)
+        proc = subprocess.run(
+            ["bash", str(BROWSER_SCRIPT)], capture_output=True, text=True, timeout=180
+        )
+    except subprocess.TimeoutExpired:
+        return None
+    out = proc.stdout.strip().splitlines()
+    return out[-1] if proc.returncode == 0 and out else None
 
 
 def _browser() -> str:

@@ -400,15 +400,17 @@ def paint_spheres_level(
     free: wp.array3d(dtype=wp.uint64),
     radius_map: wp.array3d(dtype=float),
 ):
-    """Paint spheres that all have the same ``radius`` (mm), one thread each (GPU painter).
+    """Paint spheres that all have the same ``radius`` (mm) (the GPU painter).
 
-    Launched once per distinct radius, largest first: a voxel whose bit in ``free`` (the 4^3
-    block masks of :func:`paint_spheres_sorted`) is set has no radius yet, and every sphere of
-    this launch would give it the same one, so threads write ``radius`` without ordering and
-    clear the bits they painted with an atomic ``and``. Blocks with no bit left cost one look.
-    The result equals :func:`paint_spheres` on the voxels whose bits were set.
+    Launched once per distinct radius, largest first, over ``(spheres, block planes)``: thread
+    ``(t, i)`` paints the ``i``-th plane of 4^3 blocks that sphere ``t`` spans in z. A voxel
+    whose bit in ``free`` (the block masks of :func:`paint_spheres_sorted`) is set has no
+    radius yet, and every sphere of this launch would give it the same one, so threads write
+    ``radius`` without ordering and clear the bits they painted with an atomic ``and``. Blocks
+    with no bit left cost one look. The result equals :func:`paint_spheres` on the voxels whose
+    bits were set.
     """
-    t = wp.tid()
+    t, i = wp.tid()
     c = centres[t]
     r2 = radius * radius * SHRINK
     nz = radius_map.shape[0]
@@ -418,44 +420,44 @@ def paint_spheres_level(
     none = wp.uint64(0)
     mz = int(wp.floor(radius / spacing[0]))
     my = int(wp.floor(radius / spacing[1]))
-    z0 = wp.max(c[0] - mz, 0)
-    z1 = wp.min(c[0] + mz, nz - 1)
+    bz = wp.max(c[0] - mz, 0) // PAINT_BLOCK + i
+    if bz * PAINT_BLOCK > wp.min(c[0] + mz, nz - 1):
+        return
     y0 = wp.max(c[1] - my, 0)
     y1 = wp.min(c[1] + my, ny - 1)
-    for bz in range(z0 // PAINT_BLOCK, z1 // PAINT_BLOCK + 1):
-        gz = wp.max(wp.max(bz * PAINT_BLOCK - c[0], c[0] - (bz * PAINT_BLOCK + 3)), 0)
-        hz = float(gz) * spacing[0]
-        for by in range(y0 // PAINT_BLOCK, y1 // PAINT_BLOCK + 1):
-            gy = wp.max(wp.max(by * PAINT_BLOCK - c[1], c[1] - (by * PAINT_BLOCK + 3)), 0)
-            hy = float(gy) * spacing[1]
-            rem = r2 - hz * hz - hy * hy
-            if rem > 0.0:
-                mx = int(wp.floor(wp.sqrt(rem) / spacing[2]))
-                if float(mx) * spacing[2] * float(mx) * spacing[2] >= rem:
-                    mx = mx - 1
-                bx0 = wp.max(c[2] - mx, 0) // PAINT_BLOCK
-                bx1 = wp.min(c[2] + mx, nx - 1) // PAINT_BLOCK
-                for bx in range(bx0, bx1 + 1):
-                    m = free[bz, by, bx]
-                    if m != none:
-                        done = none
-                        for lz in range(PAINT_BLOCK):
-                            a = bz * PAINT_BLOCK + lz
-                            rz = float(a - c[0]) * spacing[0]
-                            for ly in range(PAINT_BLOCK):
-                                shift = wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK)
-                                row = (m >> shift) & wp.uint64(15)
-                                if row != none:
-                                    b = by * PAINT_BLOCK + ly
-                                    ry = float(b - c[1]) * spacing[1]
-                                    rr = r2 - rz * rz - ry * ry
-                                    if rr > 0.0:
-                                        for lx in range(PAINT_BLOCK):
-                                            if (row >> wp.uint64(lx)) & one != none:
-                                                k = bx * PAINT_BLOCK + lx
-                                                rx = float(k - c[2]) * spacing[2]
-                                                if rx * rx < rr:
-                                                    radius_map[a, b, k] = radius
-                                                    done = done | (one << (shift + wp.uint64(lx)))
-                        if done != none:
-                            wp.atomic_and(free, bz, by, bx, ~done)
+    gz = wp.max(wp.max(bz * PAINT_BLOCK - c[0], c[0] - (bz * PAINT_BLOCK + 3)), 0)
+    hz = float(gz) * spacing[0]
+    for by in range(y0 // PAINT_BLOCK, y1 // PAINT_BLOCK + 1):
+        gy = wp.max(wp.max(by * PAINT_BLOCK - c[1], c[1] - (by * PAINT_BLOCK + 3)), 0)
+        hy = float(gy) * spacing[1]
+        rem = r2 - hz * hz - hy * hy
+        if rem > 0.0:
+            mx = int(wp.floor(wp.sqrt(rem) / spacing[2]))
+            if float(mx) * spacing[2] * float(mx) * spacing[2] >= rem:
+                mx = mx - 1
+            bx0 = wp.max(c[2] - mx, 0) // PAINT_BLOCK
+            bx1 = wp.min(c[2] + mx, nx - 1) // PAINT_BLOCK
+            for bx in range(bx0, bx1 + 1):
+                m = free[bz, by, bx]
+                if m != none:
+                    done = none
+                    for lz in range(PAINT_BLOCK):
+                        a = bz * PAINT_BLOCK + lz
+                        rz = float(a - c[0]) * spacing[0]
+                        for ly in range(PAINT_BLOCK):
+                            shift = wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK)
+                            row = (m >> shift) & wp.uint64(15)
+                            if row != none:
+                                b = by * PAINT_BLOCK + ly
+                                ry = float(b - c[1]) * spacing[1]
+                                rr = r2 - rz * rz - ry * ry
+                                if rr > 0.0:
+                                    for lx in range(PAINT_BLOCK):
+                                        if (row >> wp.uint64(lx)) & one != none:
+                                            k = bx * PAINT_BLOCK + lx
+                                            rx = float(k - c[2]) * spacing[2]
+                                            if rx * rx < rr:
+                                                radius_map[a, b, k] = radius
+                                                done = done | (one << (shift + wp.uint64(lx)))
+                    if done != none:
+                        wp.atomic_and(free, bz, by, bx, ~done)

@@ -264,9 +264,11 @@ def _paint_levels(centres, radii, target, vox, radius_map) -> None:
     centres_w = wp.array(centres, dtype=wp.vec3i, device=dev)
     spacing = wp.vec3(*vox)
     for a, b in zip(starts[:-1], starts[1:], strict=True):
+        # block planes a sphere spans in z (one spare: the kernel rounds in float32)
+        planes = int(math.floor(float(radii[a]) / vox[0])) * 2 // PAINT_BLOCK + 3
         wp.launch(
             paint_spheres_level,
-            dim=int(b - a),
+            dim=(int(b - a), planes),
             inputs=[centres_w[int(a) : int(b)], float(radii[a]), spacing, free_w],
             outputs=[radius_map],
             device=dev,

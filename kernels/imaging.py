@@ -283,6 +283,65 @@ def next_block(links: wp.array3d(dtype=wp.int32), bz: int, by: int, bx: int) -> 
     return r
 
 
+@wp.func
+def block_row_span(c: wp.vec3i, bz: int, by: int, r2: float, spacing: wp.vec3, nx: int) -> wp.vec2i:
+    """The blocks ``(bx0, bx1)`` of block row ``(bz, by)`` that the sphere at ``c``
+    (``|x - c|^2 < r2``, mm^2) reaches; ``bx1 < bx0`` when it reaches none."""
+    gz = wp.max(wp.max(bz * PAINT_BLOCK - c[0], c[0] - (bz * PAINT_BLOCK + 3)), 0)
+    gy = wp.max(wp.max(by * PAINT_BLOCK - c[1], c[1] - (by * PAINT_BLOCK + 3)), 0)
+    hz = float(gz) * spacing[0]
+    hy = float(gy) * spacing[1]
+    rem = r2 - hz * hz - hy * hy  # from the row's nearest plane and line
+    if rem <= 0.0:
+        return wp.vec2i(0, -1)
+    mx = int(wp.floor(wp.sqrt(rem) / spacing[2]))  # |k - c_x| h_x < sqrt(rem)
+    if float(mx) * spacing[2] * float(mx) * spacing[2] >= rem:
+        mx = mx - 1
+    return wp.vec2i(wp.max(c[2] - mx, 0) // PAINT_BLOCK, wp.min(c[2] + mx, nx - 1) // PAINT_BLOCK)
+
+
+@wp.func
+def paint_block(
+    m: wp.uint64,
+    bz: int,
+    by: int,
+    bx: int,
+    c: wp.vec3i,
+    r2: float,
+    radius: float,
+    spacing: wp.vec3,
+    radius_map: wp.array3d(dtype=float),
+) -> wp.uint64:
+    """Paint ``radius`` on the voxels of block ``(bz, by, bx)`` whose bit is set in ``m`` and
+    that lie in the sphere at ``c`` (``|x - c|^2 < r2``, mm^2); returns their bits.
+
+    Rows of the block with no bit set cost a shift; a voxel is tested only while its bit is set.
+    Bits of voxels beyond the volume's edge are never set, so no index leaves the volume.
+    """
+    one = wp.uint64(1)
+    none = wp.uint64(0)
+    done = none
+    for lz in range(PAINT_BLOCK):
+        a = bz * PAINT_BLOCK + lz
+        rz = float(a - c[0]) * spacing[0]
+        for ly in range(PAINT_BLOCK):
+            shift = wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK)
+            row = (m >> shift) & wp.uint64(15)
+            if row != none:
+                b = by * PAINT_BLOCK + ly
+                ry = float(b - c[1]) * spacing[1]
+                rr = r2 - rz * rz - ry * ry
+                if rr > 0.0:
+                    for lx in range(PAINT_BLOCK):
+                        if (row >> wp.uint64(lx)) & one != none:
+                            k = bx * PAINT_BLOCK + lx
+                            rx = float(k - c[2]) * spacing[2]
+                            if rx * rx < rr:
+                                radius_map[a, b, k] = radius
+                                done = done | (one << (shift + wp.uint64(lx)))
+    return done
+
+
 @wp.kernel
 def paint_spheres_sorted(
     centres: wp.array(dtype=wp.vec3i),
@@ -313,7 +372,6 @@ def paint_spheres_sorted(
     """
     ny = radius_map.shape[1]
     nx = radius_map.shape[2]
-    one = wp.uint64(1)
     none = wp.uint64(0)
     for t in range(centres.shape[0]):
         c = centres[t]
@@ -326,41 +384,14 @@ def paint_spheres_sorted(
         y0 = wp.max(c[1] - my, 0)
         y1 = wp.min(c[1] + my, ny - 1)
         for bz in range(z0 // PAINT_BLOCK, z1 // PAINT_BLOCK + 1):
-            # distance from the centre to the block row's nearest plane and row
-            gz = wp.max(wp.max(bz * PAINT_BLOCK - c[0], c[0] - (bz * PAINT_BLOCK + 3)), 0)
-            hz = float(gz) * spacing[0]
             for by in range(y0 // PAINT_BLOCK, y1 // PAINT_BLOCK + 1):
-                gy = wp.max(wp.max(by * PAINT_BLOCK - c[1], c[1] - (by * PAINT_BLOCK + 3)), 0)
-                hy = float(gy) * spacing[1]
-                rem = r2 - hz * hz - hy * hy
-                if rem > 0.0:
-                    # the blocks of this row the sphere reaches: |k - c_x| h_x < sqrt(rem)
-                    mx = int(wp.floor(wp.sqrt(rem) / spacing[2]))
-                    if float(mx) * spacing[2] * float(mx) * spacing[2] >= rem:
-                        mx = mx - 1
-                    bx_end = wp.min(c[2] + mx, nx - 1) // PAINT_BLOCK
-                    bx = next_block(links, bz, by, wp.max(c[2] - mx, 0) // PAINT_BLOCK)
+                span = block_row_span(c, bz, by, r2, spacing, nx)
+                if span[1] >= span[0]:
+                    bx_end = span[1]
+                    bx = next_block(links, bz, by, span[0])
                     while bx <= bx_end:
                         m = free[bz, by, bx]
-                        for lz in range(PAINT_BLOCK):
-                            a = bz * PAINT_BLOCK + lz
-                            if a >= z0 and a <= z1:
-                                rz = float(a - c[0]) * spacing[0]
-                                for ly in range(PAINT_BLOCK):
-                                    shift = wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK)
-                                    row = (m >> shift) & wp.uint64(15)
-                                    if row != none:
-                                        b = by * PAINT_BLOCK + ly
-                                        ry = float(b - c[1]) * spacing[1]
-                                        rr = r2 - rz * rz - ry * ry
-                                        if rr > 0.0:
-                                            for lx in range(PAINT_BLOCK):
-                                                if (row >> wp.uint64(lx)) & one != none:
-                                                    k = bx * PAINT_BLOCK + lx
-                                                    rx = float(k - c[2]) * spacing[2]
-                                                    if rx * rx < rr:
-                                                        radius_map[a, b, k] = r
-                                                        m = m & ~(one << (shift + wp.uint64(lx)))
+                        m = m & ~paint_block(m, bz, by, bx, c, r2, r, spacing, radius_map)
                         free[bz, by, bx] = m
                         if m == none:
                             links[bz, by, bx] = bx + 1
@@ -416,7 +447,6 @@ def paint_spheres_level(
     nz = radius_map.shape[0]
     ny = radius_map.shape[1]
     nx = radius_map.shape[2]
-    one = wp.uint64(1)
     none = wp.uint64(0)
     mz = int(wp.floor(radius / spacing[0]))
     my = int(wp.floor(radius / spacing[1]))
@@ -425,39 +455,14 @@ def paint_spheres_level(
         return
     y0 = wp.max(c[1] - my, 0)
     y1 = wp.min(c[1] + my, ny - 1)
-    gz = wp.max(wp.max(bz * PAINT_BLOCK - c[0], c[0] - (bz * PAINT_BLOCK + 3)), 0)
-    hz = float(gz) * spacing[0]
     for by in range(y0 // PAINT_BLOCK, y1 // PAINT_BLOCK + 1):
-        gy = wp.max(wp.max(by * PAINT_BLOCK - c[1], c[1] - (by * PAINT_BLOCK + 3)), 0)
-        hy = float(gy) * spacing[1]
-        rem = r2 - hz * hz - hy * hy
-        if rem > 0.0:
-            mx = int(wp.floor(wp.sqrt(rem) / spacing[2]))
-            if float(mx) * spacing[2] * float(mx) * spacing[2] >= rem:
-                mx = mx - 1
-            bx0 = wp.max(c[2] - mx, 0) // PAINT_BLOCK
-            bx1 = wp.min(c[2] + mx, nx - 1) // PAINT_BLOCK
+        span = block_row_span(c, bz, by, r2, spacing, nx)
+        if span[1] >= span[0]:
+            bx0 = span[0]
+            bx1 = span[1]
             for bx in range(bx0, bx1 + 1):
                 m = free[bz, by, bx]
                 if m != none:
-                    done = none
-                    for lz in range(PAINT_BLOCK):
-                        a = bz * PAINT_BLOCK + lz
-                        rz = float(a - c[0]) * spacing[0]
-                        for ly in range(PAINT_BLOCK):
-                            shift = wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK)
-                            row = (m >> shift) & wp.uint64(15)
-                            if row != none:
-                                b = by * PAINT_BLOCK + ly
-                                ry = float(b - c[1]) * spacing[1]
-                                rr = r2 - rz * rz - ry * ry
-                                if rr > 0.0:
-                                    for lx in range(PAINT_BLOCK):
-                                        if (row >> wp.uint64(lx)) & one != none:
-                                            k = bx * PAINT_BLOCK + lx
-                                            rx = float(k - c[2]) * spacing[2]
-                                            if rx * rx < rr:
-                                                radius_map[a, b, k] = radius
-                                                done = done | (one << (shift + wp.uint64(lx)))
+                    done = paint_block(m, bz, by, bx, c, r2, radius, spacing, radius_map)
                     if done != none:
                         wp.atomic_and(free, bz, by, bx, ~done)

@@ -227,32 +227,6 @@ def _print_plan(plan: dict) -> None:
     )
 
 
-class BrickProgress:
-    """A tqdm bar per stage (bricks done, rate, ETA) on stderr, only on a terminal."""
-
-    def __init__(self, *, quiet: bool):
-        self.quiet = quiet or not sys.stderr.isatty()
-        self.bar = None
-        self.stage = None
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        if self.quiet:
-            return
-        from tqdm import tqdm
-
-        if stage != self.stage:
-            self.close()
-            self.stage = stage
-            self.bar = tqdm(total=total, desc=stage, unit="brick", file=sys.stderr, leave=False)
-        self.bar.n = done
-        self.bar.refresh()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
-
-
 def run(args) -> int:
     from scaffold.api import analyze
     from scaffold.imaging.volume import LazyVolume
@@ -286,7 +260,10 @@ def run(args) -> int:
     from scaffold.cli.tiled import _client
 
     client, cluster = _client(args.scheduler)
-    bars = BrickProgress(quiet=args.quiet)
+    from scaffold.progress import CountBar
+
+    # a bar per stage (bricks done, rate, ETA) on stderr, only on a terminal
+    bars = CountBar(unit="brick", enabled=not args.quiet and sys.stderr.isatty())
     try:
         result = analyze(
             volume,

@@ -209,3 +209,50 @@ def test_bit_packed_closing_equals_scikit_images(seed):
     np.testing.assert_array_equal(
         _closing(mask, radius, pixel), isotropic_closing(mask, radius, spacing=pixel)
     )
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_traced_contours_equal_find_contours(seed):
+    """The outline's tracer gives ``skimage.measure.find_contours`` exactly: the same rings in
+    the same order, each with the same start point, direction and coordinates (the Douglas-
+    Peucker simplification that follows depends on all of them). Smoothed padded masks (closed
+    rings, nested holes, saddles), and open contours and binary images (skimage's own path)."""
+    from scipy import ndimage
+    from skimage.measure import find_contours
+
+    from scaffold.printer.contours import _closed_rings, trace_contours
+
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(5, 120)), int(rng.integers(5, 160)))
+    mask = ndimage.binary_opening(rng.random(shape) > rng.uniform(0.3, 0.7))
+    images = [
+        ndimage.gaussian_filter(np.pad(mask.astype(np.float64), 1), sigma=rng.uniform(0.5, 2)),
+        np.pad(mask.astype(np.float64), 1),  # binary: every point mid-edge, saddles
+        ndimage.gaussian_filter(rng.random(shape), 1.0),  # contours open at the edge
+    ]
+    for k, f in enumerate(images):
+        level = 0.5 if k < 2 else float(np.median(f))
+        ref = find_contours(f, level)
+        got = trace_contours(f, level)
+        if k < 2:
+            assert _closed_rings(f, level) is not None  # the array path, not the fallback
+        assert len(got) == len(ref)
+        for a, b in zip(got, ref, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_traced_contours_fall_back_at_a_value_on_the_level():
+    """A pixel exactly at the level puts a contour point on a pixel centre, where skimage may
+    join segments its own way: its result, through its own code."""
+    from skimage.measure import find_contours
+
+    from scaffold.printer.contours import _closed_rings, trace_contours
+
+    f = np.zeros((7, 7))
+    f[2:5, 2:5] = 1.0
+    f[3, 1] = 0.5
+    assert _closed_rings(f, 0.5) is None
+    got, ref = trace_contours(f, 0.5), find_contours(f, 0.5)
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -2,10 +2,10 @@
 
 A slice mask (True = the part) is cleaned at the scale the printer can resolve (closing across
 gaps narrower than a few strands, filling holes and dropping islands below an area), traced at
-the 0.5 level with marching squares (:func:`skimage.measure.find_contours`), and the rings are
-combined by the even-odd rule into polygons with holes (shapely). Coordinates: ``x`` along the
-image columns, ``y`` along its rows, ``x = origin_x + scale * col * pixel_x`` (pixel centres),
-the volume's own axes.
+the 0.5 level with marching squares (:func:`skimage.measure.find_contours`'s contours, found in
+arrays by :func:`trace_contours`), and the rings are combined by the even-odd rule into
+polygons with holes (shapely). Coordinates: ``x`` along the image columns, ``y`` along its
+rows, ``x = origin_x + scale * col * pixel_x`` (pixel centres), the volume's own axes.
 """
 
 from __future__ import annotations
@@ -181,6 +181,126 @@ def clean_mask(mask: np.ndarray, *, pixel_mm: tuple[float, float], options: Outl
     return m
 
 
+# Marching-squares segments of each square case as skimage's find_contours draws them (the
+# default, fully_connected='low'): (from edge, to edge) with edges 0 top, 1 bottom, 2 left,
+# 3 right of the square; the saddles 6 and 9 draw a second segment, in _SADDLE.
+_SEGMENT = np.array(
+    [[0, 0], [0, 2], [3, 0], [3, 2], [2, 1], [0, 1], [3, 0], [3, 1],
+     [1, 3], [0, 2], [1, 0], [1, 2], [2, 3], [0, 3], [2, 0], [0, 0]],
+    dtype=np.intp,
+)  # fmt: skip
+_SADDLE = {6: (2, 1), 9: (1, 3)}
+
+
+def _closed_rings(f: np.ndarray, level: float) -> list[np.ndarray] | None:
+    """``skimage.measure.find_contours(f, level)`` when every contour is closed, else None.
+
+    The same marching squares: the same segments, in the same order (square by square in
+    raster order), with the same points (``r + (level - a) / (b - a)`` on the edge between
+    values ``a`` and ``b``). skimage links the segments one at a time; when the contours are
+    closed rings whose points are distinct (each point starts one segment and ends one), its
+    result is known in closed form, found here in arrays: the rings come in the order of their
+    first segment, and each starts at the end point of its last segment (the one that closed
+    it), runs along its segments and repeats its first point. None when that does not hold: a
+    contour ends at the image's edge, or a point falls on a pixel centre (a value exactly at
+    ``level``), where skimage may join segments differently.
+    """
+    f = np.ascontiguousarray(f, dtype=np.float64)
+    ny, nx = f.shape
+    above = (f > level).view(np.uint8)
+    h = above[:, :-1] | (above[:, 1:] << 1)
+    case = (h[:-1] | (h[1:] << 2)).ravel()  # bits: upper left, upper right, lower left, right
+    sq = np.flatnonzero((case - np.uint8(1)) < 14)  # cases 1..14 cross the level
+    c = case[sq]
+    saddle = (c == 6) | (c == 9)
+    n = sq.size + int(np.count_nonzero(saddle))
+    if n == 0:
+        return []
+    first = np.arange(sq.size) + np.cumsum(saddle) - saddle  # each square's first segment
+    seg_sq = np.empty(n, dtype=np.intp)
+    kinds = np.empty((n, 2), dtype=np.intp)
+    seg_sq[first] = sq
+    kinds[first] = _SEGMENT[c]
+    second = first[saddle] + 1
+    seg_sq[second] = sq[saddle]
+    kinds[second] = np.where((c[saddle] == 6)[:, None], _SADDLE[6], _SADDLE[9])
+    r0, c0 = np.divmod(seg_sq, nx - 1)
+    # edge ids: horizontal (r, c)-(r, c + 1) is r (nx - 1) + c, vertical ones follow
+    n_h = ny * (nx - 1)
+    edge = np.stack(
+        [r0 * (nx - 1) + c0, (r0 + 1) * (nx - 1) + c0, n_h + r0 * nx + c0, n_h + r0 * nx + c0 + 1]
+    )
+    e_from = np.take_along_axis(edge, kinds[:, :1].T, axis=0)[0]
+    e_to = np.take_along_axis(edge, kinds[:, 1:].T, axis=0)[0]
+    by_from = np.argsort(e_from, kind="stable")
+    sorted_from = e_from[by_from]
+    if n > 1 and not (np.diff(sorted_from) > 0).all():
+        return None
+    at = np.minimum(np.searchsorted(sorted_from, e_to), n - 1)
+    if not np.array_equal(sorted_from[at], e_to):
+        return None  # a contour ends at the image's edge
+    nxt = by_from[at]  # the segment that starts where each one ends
+    if n > 1 and not (np.diff(np.sort(nxt)) > 0).all():
+        return None
+    hor = e_from < n_h
+    rr = np.where(hor, e_from // (nx - 1), (e_from - n_h) // nx)
+    cc = np.where(hor, e_from % (nx - 1), (e_from - n_h) % nx)
+    a = f[rr, cc]
+    b = np.where(hor, f[rr, np.minimum(cc + 1, nx - 1)], f[np.minimum(rr + 1, ny - 1), cc])
+    frac = (level - a) / (b - a)
+    y = np.where(hor, rr.astype(np.float64), rr + frac)
+    x = np.where(hor, cc + frac, cc.astype(np.float64))
+    t, t0 = np.where(hor, x, y), np.where(hor, cc, rr)
+    if not ((t > t0) & (t < t0 + 1)).all():
+        return None  # a point on a pixel centre: distinct edges, possibly the same point
+    # each ring's first and last segment: minimum and maximum index over it, by doubling
+    idx = np.arange(n)
+    lo, hi, jump = idx, idx, nxt
+    while True:
+        lo, hi = np.minimum(lo, lo[jump]), np.maximum(hi, hi[jump])
+        jump = jump[jump]
+        if np.array_equal(lo, lo[nxt]) and np.array_equal(hi, hi[nxt]):
+            break
+    # steps from each segment to its ring's last one (list ranking, the ring cut after it)
+    last = idx == hi
+    link = np.where(last, idx, nxt)
+    dist = (~last).astype(np.intp)
+    while True:
+        dist = dist + dist[link]
+        nxt_link = link[link]
+        if np.array_equal(nxt_link, link):
+            break
+        link = nxt_link
+    order = np.lexsort((-dist, lo))
+    pts = np.column_stack([y[order], x[order]])
+    ring = lo[order]
+    cuts = np.flatnonzero(ring[1:] != ring[:-1]) + 1
+    return [np.concatenate([p, p[:1]]) for p in np.split(pts, cuts)]
+
+
+def trace_contours(f: np.ndarray, level: float) -> list[np.ndarray]:
+    """Iso-contours of ``f`` at ``level``: ``skimage.measure.find_contours(f, level)``.
+
+    Parameters
+    ----------
+    f : (ny, nx) float
+    level : float
+
+    Returns
+    -------
+    list of (n, 2) float64
+        ``(row, col)`` points of each contour, exactly as skimage returns them. Closed
+        contours (the usual case for a padded slice) are traced in arrays
+        (:func:`_closed_rings`); anything else by skimage itself.
+    """
+    rings = _closed_rings(f, level)
+    if rings is None:
+        from skimage.measure import find_contours
+
+        rings = find_contours(f, level)
+    return rings
+
+
 def slice_outline(
     mask: np.ndarray,
     *,
@@ -208,7 +328,6 @@ def slice_outline(
     import shapely
     from scipy import ndimage
     from shapely.geometry import MultiPolygon, Polygon
-    from skimage.measure import find_contours
 
     options = options or OutlineOptions()
     py, px = (float(v) for v in pixel_mm)
@@ -220,7 +339,7 @@ def slice_outline(
     if options.smooth_mm > 0:
         f = ndimage.gaussian_filter(f, sigma=(options.smooth_mm / py, options.smooth_mm / px))
     rings = []
-    for c in find_contours(f, 0.5):
+    for c in trace_contours(f, 0.5):
         if len(c) < 4:
             continue
         xy = np.column_stack([ox + (c[:, 1] - 1) * px, oy + (c[:, 0] - 1) * py])

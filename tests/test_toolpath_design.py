@@ -263,3 +263,38 @@ def test_stack_layers_follow_their_own_slices(tmp_path):
     assert cell_porosity(gaps[2], gaps[3], diameter=0.4) == pytest.approx(0.8, abs=0.02)
     assert r["porosity_error_fit"] < 3.0
     del shapely
+
+
+@pytest.mark.parametrize(("points", "mse"), [(4, 0.05), (2, 0.01), (5, 0.5)])
+def test_batched_bezier_fits_equal_fit_bezier(points, mse):
+    """The design's Algorithm 1, all profiles in lockstep, gives ``fit_bezier``'s fits: the
+    same segments, control points and eq.-2 errors (floats equal), on smooth, noisy, flat,
+    stepped and two-sample profiles."""
+    from scaffold.printer.toolpath import _fit_profiles
+
+    rng = np.random.default_rng(points)
+    x = np.linspace(0, 1, 200)
+    profiles = [
+        3 + 2 * np.sin(6 * x),
+        np.cumsum(rng.normal(size=300)) * 0.3,
+        rng.random(int(rng.integers(2, 60))) * 7,
+        np.full(40, 2.5),
+        np.repeat(rng.integers(0, 8, 12), 9).astype(float),
+        np.array([1.0, 4.0]),
+        np.array([2.0]),
+    ]
+    got = _fit_profiles(profiles, initial_points=points, mse_threshold=mse)
+    for p, fit in zip(profiles, got, strict=True):
+        ref = fit_bezier(p, initial_points=points, mse_threshold=mse)
+        assert (fit.length, fit.initial_points, fit.mse_threshold) == (
+            ref.length,
+            ref.initial_points,
+            ref.mse_threshold,
+        )
+        assert [(s.start, s.stop, s.mse) for s in fit.segments] == [
+            (s.start, s.stop, s.mse) for s in ref.segments
+        ]
+        for a, b in zip(fit.segments, ref.segments, strict=True):
+            np.testing.assert_array_equal(a.control_points, b.control_points)
+    with pytest.raises(ValueError, match="initial_points"):
+        _fit_profiles(profiles[:1], initial_points=1, mse_threshold=mse)

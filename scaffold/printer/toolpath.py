@@ -998,6 +998,112 @@ def _profiles(values: np.ndarray, region: np.ndarray, scope: str) -> tuple[np.nd
     return tuple(out)
 
 
+def _fit_profiles(profiles: Sequence[np.ndarray], *, initial_points: int, mse_threshold: float):
+    """:func:`scaffold.imaging.profiles.fit_bezier` of each profile, the same fits, in lockstep.
+
+    Algorithm 1 grows each profile's segments one candidate at a time; here every profile's
+    next candidate is scored in one batch per degree (eq. 2: the cached node matrix of its
+    degree times its points, the mean squared distance), then each profile decides as
+    ``fit_bezier`` does. The batch sums in another order, so an error within a millionth of
+    the threshold is computed again exactly as ``fit_bezier`` computes it (no decision can
+    differ by rounding), and so is the error kept with each segment (the same floats).
+    Profiles ``fit_bezier`` would refuse, or of one sample, are passed to it.
+
+    Returns
+    -------
+    list of BezierFit
+    """
+    from scaffold.imaging.profiles import BezierFit, BezierSegment, _bernstein_nodes, fit_bezier
+
+    s, e = int(initial_points), float(mse_threshold)
+    profs = [np.asarray(p, dtype=np.float64) for p in profiles]
+    out: list = [None] * len(profs)
+    batch = []
+    for j, p in enumerate(profs):
+        usual = s >= 2 and math.isfinite(e) and e > 0 and p.ndim == 1 and p.size >= 2
+        if usual and np.isfinite(p).all():
+            batch.append(j)
+        else:  # its errors, or its one segment
+            out[j] = fit_bezier(p, initial_points=initial_points, mse_threshold=mse_threshold)
+    if not batch:
+        return out
+    width = max(profs[j].size for j in batch)
+    values = np.zeros((len(batch), width))
+    for row, j in enumerate(batch):
+        values[row, : profs[j].size] = profs[j]
+
+    def error(n: int, rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        at = starts[:, None] + np.arange(n + 1)
+        pts = np.empty((len(rows), n + 1, 2))
+        pts[:, :, 0] = at
+        pts[:, :, 1] = values[rows[:, None], at]
+        res = pts - _bernstein_nodes(n) @ pts
+        res *= res
+        return res.sum(axis=(1, 2)) / (n + 1)
+
+    def exact(row: int, start: int, stop: int) -> float:
+        pts = np.column_stack(
+            [np.arange(start, stop + 1, dtype=np.float64), values[row, start : stop + 1]]
+        )
+        curve = _bernstein_nodes(stop - start) @ pts
+        return float(np.mean(np.sum((pts - curve) ** 2, axis=1)))
+
+    last = [profs[j].size - 1 for j in batch]
+    segments: list[list] = [[] for _ in batch]
+    # per profile: (start, accepted stop or -1, candidate stop)
+    state = {row: (0, -1, min(s - 1, last[row])) for row in range(len(batch))}
+    while state:
+        rows = np.fromiter(state, dtype=np.intp, count=len(state))
+        starts = np.array([state[r][0] for r in rows], dtype=np.intp)
+        degree = np.array([state[r][2] for r in rows], dtype=np.intp) - starts
+        mse = np.empty(len(rows))
+        for n in np.unique(degree).tolist():
+            sel = degree == n
+            mse[sel] = error(n, rows[sel], starts[sel])
+        for r, start, m in zip(rows.tolist(), starts.tolist(), mse.tolist(), strict=True):
+            _, stop, cand = state[r]
+            if abs(m - e) <= 1e-6 * e:
+                m = exact(r, start, cand)
+            if stop < 0 or m < e:  # the first candidate is taken; a grown one while below E_thr
+                stop = cand
+                if m < e and stop < last[r]:
+                    state[r] = (start, stop, min(stop + s - 1, last[r]))
+                    continue
+            pts = np.column_stack(
+                [np.arange(start, stop + 1, dtype=np.float64), values[r, start : stop + 1]]
+            )
+            segments[r].append(
+                BezierSegment(start=start, stop=stop, control_points=pts, mse=exact(r, start, stop))
+            )
+            if stop < last[r]:
+                state[r] = (stop, -1, min(stop + s - 1, last[r]))
+            else:
+                del state[r]
+    for row, j in enumerate(batch):
+        out[j] = BezierFit(
+            segments=segments[row], initial_points=s, mse_threshold=e, length=profs[j].size
+        )
+    return out
+
+
+def _profile_porosity(fit, origin: float, pitch: float, count: int, chosen: list) -> PorosityFn:
+    """``coordinate [mm] -> chosen[0](fit at its sample)``, clipped to the profile's samples.
+
+    ``fit.evaluate``; for one position (Algorithm 2's walk asks one at a time) straight from
+    its segment, which is what ``fit.evaluate`` computes there, without its checks.
+    """
+    stops = [g.stop for g in fit.segments]
+
+    def porosity(v):
+        t = np.clip((np.asarray(v, dtype=np.float64) - origin) / pitch, 0, count - 1)
+        if t.size == 1 and math.isfinite(float(t.flat[0])):
+            k = min(bisect.bisect_left(stops, float(t.flat[0])), len(stops) - 1)
+            return chosen[0](fit.segments[k].evaluate(t))
+        return chosen[0](fit.evaluate(t))
+
+    return porosity
+
+
 def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:
     """``(n, sum t, sum t^2, sum p, sum t p, sum p^2)``: all a least-squares line needs."""
     t = np.asarray(t, dtype=np.float64)
@@ -1400,7 +1506,6 @@ def design_from_slices(
     -------
     SliceDesign
     """
-    from scaffold.imaging.profiles import fit_bezier
     from scaffold.printer.contours import OutlineOptions, clean_mask, slice_outline
     from scaffold.printer.spacing import solid_factor
 
@@ -1436,7 +1541,7 @@ def design_from_slices(
     n_layers, ny, nx = values.shape
     if outlines is not None and len(outlines) != n_layers:
         raise ValueError(f"{len(outlines)} outlines for {n_layers} layers")
-    traced, porosity, fits, regions = [], [], [], []
+    traced, porosity, regions, profiles = [], [], [], []
     chosen = [to_porosity]  # the mapping the profile closures use (set below when fitted)
     for i in range(n_layers):
         if outlines is None:
@@ -1451,30 +1556,19 @@ def design_from_slices(
                 f"slice of layer {i} has no part left after cleaning the outline (empty "
                 "segmentation, or islands smaller than --min-area)"
             )
-        prof_x, prof_y = _profiles(values[i], region, profile_scope)
-        fx = fit_bezier(
-            prof_x,
-            initial_points=bezier_points,
-            mse_threshold=bezier_mse,
-        )
-        fy = fit_bezier(
-            prof_y,
-            initial_points=bezier_points,
-            mse_threshold=bezier_mse,
-        )
-
-        def pfx(x, fx=fx):
-            t = np.clip((np.asarray(x, dtype=np.float64) - ox) / px_mm, 0, nx - 1)
-            return chosen[0](fx.evaluate(t))
-
-        def pfy(y, fy=fy):
-            t = np.clip((np.asarray(y, dtype=np.float64) - oy) / py_mm, 0, ny - 1)
-            return chosen[0](fy.evaluate(t))
-
+        profiles.extend(_profiles(values[i], region, profile_scope))
         traced.append(outline)
-        porosity.append((pfx, pfy))
-        fits.append((fx, fy))
         regions.append(region)
+    # Algorithm 1 on every layer's two profiles at once (fit_bezier's fits)
+    fitted = _fit_profiles(profiles, initial_points=bezier_points, mse_threshold=bezier_mse)
+    fits = list(zip(fitted[0::2], fitted[1::2], strict=True))
+    for fx, fy in fits:
+        porosity.append(
+            (
+                _profile_porosity(fx, ox, px_mm, nx, chosen),
+                _profile_porosity(fy, oy, py_mm, ny, chosen),
+            )
+        )
     mapping, bounds_active = to_porosity, ()
     if isinstance(to_porosity, str):
         mapping, bounds_active = fit_grey_mapping(

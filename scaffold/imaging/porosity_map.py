@@ -107,13 +107,22 @@ def window_fraction(
 
     def box_sum(mask: np.ndarray):
         a = wp.array(mask.astype(np.int32), dtype=wp.int32, device=dev)
-        b = wp.empty_like(a)
+        b = None
         nz, ny, nx = a.shape
-        # x: one thread per line; z and y: row recurrences (memory walked along x)
-        wp.launch(box_count_kernel(2), dim=(nz, ny), inputs=[a, half[2]], outputs=[b], device=dev)
-        wp.launch(box_sweep_kernel(1), dim=nz, inputs=[b, half[1]], outputs=[a], device=dev)
-        wp.launch(box_sweep_kernel(0), dim=ny, inputs=[a, half[0]], outputs=[b], device=dev)
-        return b
+        # x: one thread per line; z and y: row recurrences (memory walked along x). An axis
+        # without extent (h = 0, e.g. a planar map's z) is skipped: its sums are the values.
+        passes = (
+            (box_count_kernel(2), (nz, ny), half[2]),
+            (box_sweep_kernel(1), nz, half[1]),
+            (box_sweep_kernel(0), ny, half[0]),
+        )
+        for kernel, dim, h in passes:
+            if h == 0:
+                continue
+            b = wp.empty_like(a) if b is None else b
+            wp.launch(kernel, dim=dim, inputs=[a, h], outputs=[b], device=dev)
+            a, b = b, a
+        return a
 
     out = wp.empty(phase.shape, dtype=float, device=dev)
     if roi is None:

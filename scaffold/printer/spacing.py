@@ -404,23 +404,31 @@ def fit_separable_density(
             raise ValueError(f"start densities must have shapes ({na},), ({nb},)")
     target = s / k
 
-    def objective(u, v):
-        return _weighted_l1(k * (u[ia] + v[ib]) - s, w)
+    # the samples' densities u[ia] and v[ib] are gathered once per update and reused (the same
+    # arithmetic on the same floats as gathering them afresh each time)
+    ua, vb = np.take(u, ia), np.take(v, ib)
+    total = ua + vb
 
-    best = (objective(u, v), u.copy(), v.copy())
+    def objective(total):
+        return _weighted_l1(k * total - s, w)
+
+    best = (objective(total), u.copy(), v.copy())
     eps = 1e-2 / k  # IRLS smoothing, in density units; halved each outer step down to 1e-6 / k
     for _ in range(int(iterations)):
-        c = w / np.maximum(np.abs(u[ia] + v[ib] - target), eps)
+        c = w / np.maximum(np.abs(total - target), eps)
         den_a = np.bincount(ia, c, na)
         den_b = np.bincount(ib, c, nb)
         has_a, has_b = den_a > 0, den_b > 0
         for _ in range(inner):
-            num = np.bincount(ia, c * (target - v[ib]), na)
+            num = np.bincount(ia, c * (target - vb), na)
             u[has_a] = np.clip(num[has_a] / den_a[has_a], lo, hi)
+            ua = np.take(u, ia)
             if not fixed_b:
-                num = np.bincount(ib, c * (target - u[ia]), nb)
+                num = np.bincount(ib, c * (target - ua), nb)
                 v[has_b] = np.clip(num[has_b] / den_b[has_b], lo, hi)
-        obj = objective(u, v)
+                vb = np.take(v, ib)
+        total = ua + vb
+        obj = objective(total)
         if obj < best[0]:
             best = (obj, u.copy(), v.copy())
         if eps <= 1e-6 / k and obj > best[0] * (1 - 1e-9):

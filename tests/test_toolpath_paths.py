@@ -256,3 +256,23 @@ def test_traced_contours_fall_back_at_a_value_on_the_level():
     assert len(got) == len(ref)
     for a, b in zip(got, ref, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_outline_of_a_cleaned_mask_is_traced_as_it_is():
+    """Tracing an already cleaned mask (``cleaned=True``) gives the outline of the raw slice:
+    cleaning is idempotent, so the design traces each layer's part once."""
+    from scipy import ndimage
+
+    from scaffold.printer.contours import clean_mask
+
+    rng = np.random.default_rng(3)
+    mask = ndimage.gaussian_filter(rng.random((90, 120)), 3) > 0.5
+    opts = OutlineOptions(
+        close_mm=0.3, min_hole_mm2=0.5, min_area_mm2=0.4, smooth_mm=0.1, simplify_mm=0.05
+    )
+    region = clean_mask(mask, pixel_mm=(0.1, 0.1), options=opts)
+    once = slice_outline(region, pixel_mm=(0.1, 0.1), options=opts, cleaned=True)
+    assert not once.is_empty
+    assert once.wkb == slice_outline(mask, pixel_mm=(0.1, 0.1), options=opts).wkb
+    again = clean_mask(region, pixel_mm=(0.1, 0.1), options=opts)
+    np.testing.assert_array_equal(again, region)

@@ -323,9 +323,8 @@ def run(args) -> int:
 
         from scaffold.printer.contours import slice_outline
 
-        # the masks are cleaned already: trace them once, without closing or filling again
-        trace = dataclasses.replace(options, close_mm=0.0, min_hole_mm2=0.0)
-        traced = [slice_outline(m, pixel_mm=pixel, options=trace) for m in masks]
+        # the masks are cleaned already (with these options): trace them as they are
+        traced = [slice_outline(m, pixel_mm=pixel, options=options, cleaned=True) for m in masks]
         if all(o.is_empty for o in traced):
             raise ValueError("nothing to print: no outline is left after cleaning the slices")
         bx0, by0, bx1, by1 = shapely.union_all([o for o in traced if not o.is_empty]).bounds

@@ -307,6 +307,7 @@ def slice_outline(
     pixel_mm: tuple[float, float],
     origin_mm: tuple[float, float] = (0.0, 0.0),
     options: OutlineOptions | None = None,
+    cleaned: bool = False,
 ):
     """Polygons with holes covering a slice mask.
 
@@ -319,6 +320,9 @@ def slice_outline(
     origin_mm : (2,) float [mm]
         Position ``(y, x)`` of pixel ``[0, 0]``'s centre.
     options : OutlineOptions, optional
+    cleaned : bool
+        ``mask`` is already :func:`clean_mask` of a slice with these ``options`` (cleaning is
+        idempotent: it is traced as it is, the same outline).
 
     Returns
     -------
@@ -334,7 +338,12 @@ def slice_outline(
     if not (py > 0 and px > 0):
         raise ValueError(f"pixel size must be positive, got {pixel_mm}")
     oy, ox = (float(v) for v in origin_mm)
-    m = clean_mask(mask, pixel_mm=(py, px), options=options)
+    if cleaned:
+        m = np.asarray(mask, dtype=bool)
+        if m.ndim != 2:
+            raise ValueError(f"a slice mask must be 2-D (ny, nx), got shape {m.shape}")
+    else:
+        m = clean_mask(mask, pixel_mm=(py, px), options=options)
     f = np.pad(m.astype(np.float64), 1)
     if options.smooth_mm > 0:
         f = ndimage.gaussian_filter(f, sigma=(options.smooth_mm / py, options.smooth_mm / px))

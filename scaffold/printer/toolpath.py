@@ -354,10 +354,12 @@ def join_strands(
     for order in by_ring.values():
         rank[order] = np.arange(len(order))
     strand_k = np.array([s[0] for s in strands])
-    by_k: dict[int, list[int]] = {}
-    for i, k in enumerate(strand_k):
-        by_k.setdefault(int(k), []).append(i)
     used = np.zeros(len(strands), dtype=bool)
+    # the per-end values the links read one at a time, as Python lists (the same floats)
+    ring_list, pos_list, rank_list = ring_of.tolist(), pos_of.tolist(), rank.tolist()
+    order_list = {r: order.tolist() for r, order in by_ring.items()}
+    k_list, spacing_list = strand_k.tolist(), spacings.tolist()
+    used_list = [False] * len(strands)
     import shapely
 
     tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
@@ -411,23 +413,23 @@ def join_strands(
 
     def neighbours_on_ring(e: int) -> tuple[int, int]:
         """End points just before and after end ``e`` along its ring."""
-        order = by_ring[int(ring_of[e])]
-        j = int(rank[e])
-        return int(order[(j - 1) % len(order)]), int(order[(j + 1) % len(order)])
+        order = order_list[ring_list[e]]
+        j = rank_list[e]
+        return order[(j - 1) % len(order)], order[(j + 1) % len(order)]
 
     def link(e: int):
         """The best (next end, arc points) from end ``e`` to an unused strand on k + 1."""
-        k = int(strand_k[e // 2])
+        k = k_list[e // 2]
         best = None
-        limit = link_factor * float(spacings[min(k, len(spacings) - 1)])
+        limit = link_factor * spacing_list[min(k, len(spacing_list) - 1)]
         before, after = neighbours_on_ring(e)
-        r = int(ring_of[e])
+        r = ring_list[e]
         total = rings.length[r]
         for f, forward in ((after, True), (before, False)):
             i = f // 2
-            if used[i] or strand_k[i] != k + 1 or f == e:
+            if used_list[i] or k_list[i] != k + 1 or f == e:
                 continue
-            gap = (pos_of[f] - pos_of[e]) % total
+            gap = (pos_list[f] - pos_list[e]) % total
             length = gap if forward else total - gap
             if length > limit or (best is not None and length >= best[0]):
                 continue
@@ -435,7 +437,7 @@ def join_strands(
         if best is None:
             return None
         _, f, forward = best
-        arc = rings.arc(r, float(pos_of[e]), float(pos_of[f]), forward)
+        arc = rings.arc(r, pos_list[e], pos_list[f], forward)
         return (f, arc) if clear(arc, e, f) else None
 
     paths = []
@@ -450,12 +452,12 @@ def join_strands(
         e = start
         while True:
             i = e // 2
-            used[i] = True
+            used[i] = used_list[i] = True
             other = e ^ 1
             if not pts:
                 pts.append(ends[e])
             pts.append(ends[other])
-            spc.append(float(spacings[strand_k[i]]))
+            spc.append(spacing_list[k_list[i]])
             nxt = link(other)
             if nxt is None:
                 e = other
@@ -1547,7 +1549,7 @@ def design_from_slices(
         if outlines is None:
             region = clean_mask(masks[i], pixel_mm=(py_mm, px_mm), options=options)
             outline = slice_outline(
-                masks[i], pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options
+                region, pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options, cleaned=True
             )
         else:
             region, outline = masks[i], outlines[i]

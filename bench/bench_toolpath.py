@@ -216,13 +216,16 @@ def tiled_shrew_stack(path: Path) -> Path:
     return path
 
 
-def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, dict]:
-    """Wall time of ``scaffold toolpath`` on the stack in a fresh process with ``tree`` first.
+def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, float, dict]:
+    """Wall and CPU time of ``scaffold toolpath`` on the stack in a fresh process, ``tree`` first.
 
-    Writes ``out/o-LAYERS.gcode`` and ``out/report-LAYERS.json``.
+    The CPU time (user + system of the child) is the steadier number on a shared machine: other
+    jobs stretch the wall time but not the work done. Writes ``out/o-LAYERS.gcode`` and
+    ``out/report-LAYERS.json``.
     """
     import json
     import os
+    import resource
     import subprocess
     import sys
 
@@ -239,12 +242,15 @@ def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, 
             "--nozzle", "0.25", "--scale", "20", "--layers", str(layers),
             "-o", str(out / f"o-{layers}.gcode"), "--report", str(report), "-q"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(tree)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     subprocess.run(argv, check=True, env=env, cwd=tree)
     wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     r = json.loads(report.read_text())
     r["_maxrss_mb"] = int(rss.read_text()) / 1024.0  # Linux: kilobytes
-    return wall, r
+    return wall, cpu, r
 
 
 def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str]]:
@@ -259,20 +265,23 @@ def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str]]:
 
 
 def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat: int) -> None:
+    import os
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stack = tiled_shrew_stack(tmp / "shrew512.npy")
-        print("| tree | layers | run | wall [s] (fresh process, imports included) | "
+        print(f"load average before: {os.getloadavg()[0]:.1f}")
+        print()
+        print("| tree | layers | run | wall [s] (fresh process, imports included) | CPU [s] | "
               "peak RSS [MB] | error proposed [%] | fit / paper / uniform [%] |")  # fmt: skip
-        print("|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|")
         runs = [("this tree", ROOT, layers)]
         if baseline is not None:
             runs.append(("baseline", baseline, baseline_layers))
         for rep in range(max(1, repeat)):  # alternating, so both see the same machine load
             for label, tree, n in runs:
-                wall, r = stack_case(n, tree, stack, tmp / label.replace(" ", "-"))
+                wall, cpu, r = stack_case(n, tree, stack, tmp / label.replace(" ", "-"))
                 errs = " / ".join(
                     f"{r[k]:.1f}" if k in r else "-"
                     for k in (
@@ -282,8 +291,8 @@ def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat:
                     )
                 )
                 print(
-                    f"| {label} | {n} | {rep + 1} | {wall:.1f} | {r['_maxrss_mb']:.0f} | "
-                    f"{r['porosity_error_proposed']:.1f} | {errs} |",
+                    f"| {label} | {n} | {rep + 1} | {wall:.1f} | {cpu:.1f} | "
+                    f"{r['_maxrss_mb']:.0f} | {r['porosity_error_proposed']:.1f} | {errs} |",
                     flush=True,
                 )
         if baseline is not None and baseline_layers == layers:
@@ -297,6 +306,9 @@ def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat:
 
 if __name__ == "__main__":
     import argparse
+    import sys
+
+    sys.path.insert(0, str(ROOT))  # this tree's scaffold, whatever is installed
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--stack", type=int, metavar="LAYERS", help="only the 512^2 stack case")

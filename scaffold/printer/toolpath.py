@@ -267,26 +267,22 @@ class _Rings:
         (x0, y0), (x1, y1) = xy[j], xy[j + 1]
         return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
 
-    def _span(self, r: int, a: float, b: float) -> np.ndarray:
+    def _span(self, r: int, a: float, b: float) -> list:
         """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
         cum = self._cum_list[r]
         i0, i1 = bisect.bisect_right(cum, a), bisect.bisect_left(cum, b)
-        out = np.empty((max(i1 - i0, 0) + 2, 2))
-        out[0] = self._at(r, a)
-        out[1:-1] = self.xy[r][i0:i1]
-        out[-1] = self._at(r, b)
-        return out
+        return [self._at(r, a), *self._xy_list[r][i0:i1], self._at(r, b)]
 
-    def arc(self, r: int, s0: float, s1: float, forward: bool) -> np.ndarray:
-        """Points of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
+    def arc(self, r: int, s0: float, s1: float, forward: bool) -> list:
+        """Points ``[x, y]`` of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
         total = self.length[r]
         if forward:
             if s1 >= s0:
                 return self._span(r, s0, s1)
-            return np.concatenate([self._span(r, s0, total), self._span(r, 0.0, s1)[1:]])
+            return self._span(r, s0, total) + self._span(r, 0.0, s1)[1:]
         if s1 <= s0:
             return self._span(r, s1, s0)[::-1]
-        return np.concatenate([self._span(r, 0.0, s0)[::-1], self._span(r, s1, total)[::-1][1:]])
+        return self._span(r, 0.0, s0)[::-1] + self._span(r, s1, total)[::-1][1:]
 
 
 def _edge_in_discs(px, py, qx, qy, a, b, r2) -> bool:
@@ -377,7 +373,7 @@ def join_strands(
             discs[e] = shapely.buffer(shapely.points(ends[e]), 2 * clearance)
         return discs[e]
 
-    def clear(arc: np.ndarray, e: int, f: int) -> bool:
+    def clear(arc: list, e: int, f: int) -> bool:
         if clearance <= 0 or len(arc) < 2:
             return True
         # most links lie inside their two end discs (nothing is left to clear): each edge with
@@ -385,7 +381,7 @@ def join_strands(
         (ex, ey), (fx, fy) = end_list[e], end_list[f]
         r2 = inside * inside
         was = None
-        for x, y in arc.tolist():
+        for x, y in arc:
             in_e = (x - ex) * (x - ex) + (y - ey) * (y - ey) <= r2
             in_f = (x - fx) * (x - fx) + (y - fy) * (y - fy) <= r2
             if was is not None:
@@ -470,7 +466,7 @@ def join_strands(
             e = f
         here = pts[-1]
         points = np.asarray(pts, dtype=np.float64)
-        keep = np.r_[True, np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9]
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9])
         seg_spc = np.asarray(spc, dtype=np.float64)[keep[1:]]
         paths.append(DepositionPath(points=points[keep], spacing_mm=seg_spc))
     return paths
@@ -744,6 +740,8 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
     design), ``target_continuous`` is eq. 4 on eq. 3 of the target porosity at each sample
     point (the two differ by Algorithm 2's step-wise spacing).
     """
+    import shapely
+
     out = []
     for a in range(0, len(layers) - 1, 2):
         la, lb = layers[a], layers[a + 1]
@@ -757,6 +755,7 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
         cy = np.linspace(ymin, ymax, grid + 1)
         centres = [np.asarray(layer.outline.centroid.coords[0]) for layer in (la, lb)]
         inset = outline.buffer(-diameter / 2.0)
+        shapely.prepare(inset)  # 16 point-in-region queries of it (the same answers, indexed)
         for j in range(grid):
             for i in range(grid):
                 bounds = [float(cx[i]), float(cy[j]), float(cx[i + 1]), float(cy[j + 1])]

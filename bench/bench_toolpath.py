@@ -17,7 +17,8 @@ Measured in one process, each against a baseline:
 
 Run: ``python bench/bench_toolpath.py`` (prints a Markdown table for bench/RESULTS.md);
 ``python bench/bench_toolpath.py --stack 100 [--baseline /path/to/old/tree --baseline-layers 100
---repeat 3]`` for the stack case only.
+--repeat 3]`` for the stack case only; ``--stack 100 --components`` times outline tracing and
+Algorithm 1 on the stack's layers against the code they replace (in one process).
 """
 
 from __future__ import annotations
@@ -264,6 +265,76 @@ def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str]]:
     return same_gcode, keys
 
 
+def main_components(layers: int, repeat: int) -> None:
+    """Outline tracing and Algorithm 1 on the stack's layers, each against what ran before.
+
+    The layers as ``scaffold toolpath --nozzle 0.25 --scale 20`` makes them (Otsu, the part
+    closed and filled at the print scale). Tracing: :func:`~scaffold.printer.contours.
+    trace_contours` vs ``skimage.measure.find_contours`` on each smoothed padded mask;
+    Algorithm 1: the design's lockstep fits vs ``fit_bezier`` per profile. Both outputs are
+    checked equal. Wall and CPU (process) time, best of ``repeat``.
+    """
+    import tempfile
+
+    from scipy import ndimage
+    from skimage.measure import find_contours
+
+    from scaffold.imaging.profiles import fit_bezier, quantize
+    from scaffold.imaging.segment import segment
+    from scaffold.printer.contours import OutlineOptions, clean_mask, trace_contours
+    from scaffold.printer.toolpath import _fit_profiles, _profiles
+
+    with tempfile.TemporaryDirectory() as tmp:
+        v = np.load(tiled_shrew_stack(Path(tmp) / "shrew512.npy"))
+    idx = np.minimum(len(v) - 1, ((np.arange(layers) + 0.5) * len(v) / layers).astype(int))
+    grey = v[idx]
+    bone = segment(grey).mask
+    d, px = 0.25, 0.0041 * 20
+    opts = OutlineOptions(close_mm=8 * d, min_hole_mm2=(10 * d) ** 2, min_area_mm2=(4 * d) ** 2)
+    parts = np.stack([clean_mask(m, pixel_mm=(px, px), options=opts) for m in bone])
+    smooth = [ndimage.gaussian_filter(np.pad(m.astype(np.float64), 1), 1.0) for m in parts]
+    values = quantize(grey, 8, mask=parts).astype(np.float64)
+    profiles = [p for val, m in zip(values, parts, strict=True) for p in _profiles(val, m, "part")]
+
+    def timed(fn):
+        best_wall, best_cpu, out = np.inf, np.inf, None
+        for _ in range(repeat):
+            t, c = time.perf_counter(), time.process_time()
+            out = fn()
+            best_wall = min(best_wall, time.perf_counter() - t)
+            best_cpu = min(best_cpu, time.process_time() - c)
+        return best_wall, best_cpu, out
+
+    rows = []
+    w0, c0, ref = timed(lambda: [find_contours(f, 0.5) for f in smooth])
+    w1, c1, got = timed(lambda: [trace_contours(f, 0.5) for f in smooth])
+    same = all(
+        len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+        for a, b in zip(ref, got, strict=True)
+    )
+    rings = sum(len(r) for r in got)
+    rows.append((f"tracing, {layers} masks ({rings} rings)", w0, c0, w1, c1, same))
+    fit = {"initial_points": 4, "mse_threshold": 0.05}
+    w0, c0, ref = timed(lambda: [fit_bezier(p, **fit) for p in profiles])
+    w1, c1, got = timed(lambda: _fit_profiles(profiles, **fit))
+    same = all(
+        [(s.start, s.stop, s.mse) for s in a.segments]
+        == [(s.start, s.stop, s.mse) for s in b.segments]
+        for a, b in zip(ref, got, strict=True)
+    )
+    segs = sum(len(f.segments) for f in got)
+    rows.append((f"Algorithm 1, {len(profiles)} profiles ({segs} segments)", w0, c0, w1, c1, same))
+    print(f"load average before: {__import__('os').getloadavg()[0]:.1f}")
+    print()
+    print("| stage | before: wall / CPU [s] | now: wall / CPU [s] | speed-up (CPU) | same output |")
+    print("|---|---|---|---|---|")
+    for name, w0, c0, w1, c1, same in rows:
+        print(
+            f"| {name} | {w0:.2f} / {c0:.2f} | {w1:.2f} / {c1:.2f} | {c0 / c1:.1f}x | "
+            f"{'yes' if same else 'NO'} |"
+        )
+
+
 def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat: int) -> None:
     import os
     import tempfile
@@ -315,8 +386,13 @@ if __name__ == "__main__":
     ap.add_argument("--baseline", type=Path, help="tree of the baseline (stack case)")
     ap.add_argument("--baseline-layers", type=int, default=20)
     ap.add_argument("--repeat", type=int, default=1, help="runs of each tree (stack case)")
+    ap.add_argument(
+        "--components", action="store_true", help="with --stack: tracing and Algorithm 1 only"
+    )
     a = ap.parse_args()
-    if a.stack:
+    if a.stack and a.components:
+        main_components(a.stack, max(1, a.repeat))
+    elif a.stack:
         main_stack(a.stack, a.baseline, a.baseline_layers, a.repeat)
     else:
         main()

@@ -105,8 +105,10 @@ def window_fraction(
         if roi.shape != phase.shape:
             raise ValueError(f"ROI shape {roi.shape} does not match the mask {phase.shape}")
 
+    host = dev == "cpu"  # Warp's CPU arrays can be the NumPy temporaries themselves (no copy)
+
     def box_sum(mask: np.ndarray):
-        a = wp.array(mask.astype(np.int32), dtype=wp.int32, device=dev)
+        a = wp.array(mask.astype(np.int32), dtype=wp.int32, device=dev, copy=not host)
         b = None
         nz, ny, nx = a.shape
         # x: one thread per line; z and y: row recurrences (memory walked along x). An axis
@@ -137,7 +139,7 @@ def window_fraction(
         return out.numpy()
     hits = box_sum(phase & roi)
     valid = box_sum(roi)
-    inside_w = wp.array(roi.astype(np.uint8), dtype=wp.uint8, device=dev)
+    inside_w = wp.array(roi.astype(np.uint8), dtype=wp.uint8, device=dev, copy=not host)
     wp.launch(
         fraction_kernel, dim=phase.shape, inputs=[hits, valid, inside_w], outputs=[out], device=dev
     )

@@ -208,9 +208,9 @@ def clip_strands(region, *, walk_deg: float, offsets: np.ndarray, min_length: fl
     p0 = base + u0[:, None] * d
     p1 = base + u1[:, None] * d
     k = order[j]
-    out = [(int(k[i]), p0[i], p1[i]) for i in range(len(k))]
-    out.sort(key=lambda s: (s[0], s[1] @ d))
-    return out
+    # by strand, then along it: u0 is p0's position along d (what p0 . d gives, up to
+    # rounding; the pieces of one strand are disjoint, so they come in the same order)
+    return [(int(k[i]), p0[i], p1[i]) for i in np.lexsort((u0, k))]
 
 
 class _Rings:

@@ -1261,12 +1261,6 @@ class _Unit:
     pitch_a: float  # pixel pitch along each walk [mm]
     pitch_b: float
 
-    @cached_property
-    def compared_at(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rows and columns of the compared pixels (row-major order), and their image porosity."""
-        rows, cols = np.nonzero(self.compared)
-        return rows, cols, self.image[rows, cols]
-
 
 def _density_bins(t_all: np.ndarray, pitch: float):
     lo, hi = float(t_all.min()), float(t_all.max())
@@ -1366,14 +1360,9 @@ def _fit_unit(unit, starts, spans, *, k, max_gap, diameter, max_gap_change, part
 
 def _unit_error(unit, design_a, design_b, k) -> float:
     """Sum over the unit's compared pixels of ``|p_design - p_image| / p_image``."""
-    # eq. 4 at the compared pixels only: each gap's inverse gathered there (the same floats
-    # as :func:`_porosity_map` of the whole slice, picked at those pixels)
-    rows, cols, img = unit.compared_at
-    shape = unit.image.shape
-    inv_a = np.broadcast_to(1.0 / _gaps(*design_a)[_gap_index(design_a[0], unit.ta)], shape)
-    inv_b = np.broadcast_to(1.0 / _gaps(*design_b)[_gap_index(design_b[0], unit.tb)], shape)
-    pd = 1.0 - k * (inv_a[rows, cols] + inv_b[rows, cols])
-    return float(np.sum(np.abs(pd - img) / img))
+    pd = np.broadcast_to(_porosity_map(design_a, design_b, unit.ta, unit.tb, k), unit.image.shape)
+    img = unit.image[unit.compared]
+    return float(np.sum(np.abs(pd[unit.compared] - img) / img))
 
 
 def _smooth_enough(design, max_gap, max_gap_change) -> bool:

@@ -740,8 +740,6 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
     design), ``target_continuous`` is eq. 4 on eq. 3 of the target porosity at each sample
     point (the two differ by Algorithm 2's step-wise spacing).
     """
-    import shapely
-
     out = []
     for a in range(0, len(layers) - 1, 2):
         la, lb = layers[a], layers[a + 1]
@@ -755,7 +753,6 @@ def bilayer_regions(layers, porosity, *, diameter, theta, grid: int = 4) -> tupl
         cy = np.linspace(ymin, ymax, grid + 1)
         centres = [np.asarray(layer.outline.centroid.coords[0]) for layer in (la, lb)]
         inset = outline.buffer(-diameter / 2.0)
-        shapely.prepare(inset)  # 16 point-in-region queries of it (the same answers, indexed)
         for j in range(grid):
             for i in range(grid):
                 bounds = [float(cx[i]), float(cy[j]), float(cx[i + 1]), float(cy[j + 1])]

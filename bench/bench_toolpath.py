@@ -17,7 +17,8 @@ Measured in one process, each against a baseline:
 
 Run: ``python bench/bench_toolpath.py`` (prints a Markdown table for bench/RESULTS.md);
 ``python bench/bench_toolpath.py --stack 100 [--baseline /path/to/old/tree --baseline-layers 100
---repeat 3]`` for the stack case only.
+--repeat 3]`` for the stack case only; ``--stack 100 --components`` times outline tracing and
+Algorithm 1 on the stack's layers against the code they replace (in one process).
 """
 
 from __future__ import annotations
@@ -216,13 +217,16 @@ def tiled_shrew_stack(path: Path) -> Path:
     return path
 
 
-def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, dict]:
-    """Wall time of ``scaffold toolpath`` on the stack in a fresh process with ``tree`` first.
+def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, float, dict]:
+    """Wall and CPU time of ``scaffold toolpath`` on the stack in a fresh process, ``tree`` first.
 
-    Writes ``out/o-LAYERS.gcode`` and ``out/report-LAYERS.json``.
+    The CPU time (user + system of the child) is the steadier number on a shared machine: other
+    jobs stretch the wall time but not the work done. Writes ``out/o-LAYERS.gcode`` and
+    ``out/report-LAYERS.json``.
     """
     import json
     import os
+    import resource
     import subprocess
     import sys
 
@@ -239,12 +243,15 @@ def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, 
             "--nozzle", "0.25", "--scale", "20", "--layers", str(layers),
             "-o", str(out / f"o-{layers}.gcode"), "--report", str(report), "-q"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(tree)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     subprocess.run(argv, check=True, env=env, cwd=tree)
     wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     r = json.loads(report.read_text())
     r["_maxrss_mb"] = int(rss.read_text()) / 1024.0  # Linux: kilobytes
-    return wall, r
+    return wall, cpu, r
 
 
 def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str]]:
@@ -258,21 +265,94 @@ def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str]]:
     return same_gcode, keys
 
 
+def main_components(layers: int, repeat: int) -> None:
+    """Outline tracing and Algorithm 1 on the stack's layers, each against what ran before.
+
+    The layers as ``scaffold toolpath --nozzle 0.25 --scale 20`` makes them (Otsu, the part
+    closed and filled at the print scale). Tracing: :func:`~scaffold.printer.contours.
+    trace_contours` vs ``skimage.measure.find_contours`` on each smoothed padded mask;
+    Algorithm 1: the design's lockstep fits vs ``fit_bezier`` per profile. Both outputs are
+    checked equal. Wall and CPU (process) time, best of ``repeat``.
+    """
+    import tempfile
+
+    from scipy import ndimage
+    from skimage.measure import find_contours
+
+    from scaffold.imaging.profiles import fit_bezier, quantize
+    from scaffold.imaging.segment import segment
+    from scaffold.printer.contours import OutlineOptions, clean_mask, trace_contours
+    from scaffold.printer.toolpath import _fit_profiles, _profiles
+
+    with tempfile.TemporaryDirectory() as tmp:
+        v = np.load(tiled_shrew_stack(Path(tmp) / "shrew512.npy"))
+    idx = np.minimum(len(v) - 1, ((np.arange(layers) + 0.5) * len(v) / layers).astype(int))
+    grey = v[idx]
+    bone = segment(grey).mask
+    d, px = 0.25, 0.0041 * 20
+    opts = OutlineOptions(close_mm=8 * d, min_hole_mm2=(10 * d) ** 2, min_area_mm2=(4 * d) ** 2)
+    parts = np.stack([clean_mask(m, pixel_mm=(px, px), options=opts) for m in bone])
+    smooth = [ndimage.gaussian_filter(np.pad(m.astype(np.float64), 1), 1.0) for m in parts]
+    values = quantize(grey, 8, mask=parts).astype(np.float64)
+    profiles = [p for val, m in zip(values, parts, strict=True) for p in _profiles(val, m, "part")]
+
+    def timed(fn):
+        best_wall, best_cpu, out = np.inf, np.inf, None
+        for _ in range(repeat):
+            t, c = time.perf_counter(), time.process_time()
+            out = fn()
+            best_wall = min(best_wall, time.perf_counter() - t)
+            best_cpu = min(best_cpu, time.process_time() - c)
+        return best_wall, best_cpu, out
+
+    rows = []
+    w0, c0, ref = timed(lambda: [find_contours(f, 0.5) for f in smooth])
+    w1, c1, got = timed(lambda: [trace_contours(f, 0.5) for f in smooth])
+    same = all(
+        len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+        for a, b in zip(ref, got, strict=True)
+    )
+    rings = sum(len(r) for r in got)
+    rows.append((f"tracing, {layers} masks ({rings} rings)", w0, c0, w1, c1, same))
+    fit = {"initial_points": 4, "mse_threshold": 0.05}
+    w0, c0, ref = timed(lambda: [fit_bezier(p, **fit) for p in profiles])
+    w1, c1, got = timed(lambda: _fit_profiles(profiles, **fit))
+    same = all(
+        [(s.start, s.stop, s.mse) for s in a.segments]
+        == [(s.start, s.stop, s.mse) for s in b.segments]
+        for a, b in zip(ref, got, strict=True)
+    )
+    segs = sum(len(f.segments) for f in got)
+    rows.append((f"Algorithm 1, {len(profiles)} profiles ({segs} segments)", w0, c0, w1, c1, same))
+    print(f"load average before: {__import__('os').getloadavg()[0]:.1f}")
+    print()
+    print("| stage | before: wall / CPU [s] | now: wall / CPU [s] | speed-up (CPU) | same output |")
+    print("|---|---|---|---|---|")
+    for name, w0, c0, w1, c1, same in rows:
+        print(
+            f"| {name} | {w0:.2f} / {c0:.2f} | {w1:.2f} / {c1:.2f} | {c0 / c1:.1f}x | "
+            f"{'yes' if same else 'NO'} |"
+        )
+
+
 def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat: int) -> None:
+    import os
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stack = tiled_shrew_stack(tmp / "shrew512.npy")
-        print("| tree | layers | run | wall [s] (fresh process, imports included) | "
+        print(f"load average before: {os.getloadavg()[0]:.1f}")
+        print()
+        print("| tree | layers | run | wall [s] (fresh process, imports included) | CPU [s] | "
               "peak RSS [MB] | error proposed [%] | fit / paper / uniform [%] |")  # fmt: skip
-        print("|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|")
         runs = [("this tree", ROOT, layers)]
         if baseline is not None:
             runs.append(("baseline", baseline, baseline_layers))
         for rep in range(max(1, repeat)):  # alternating, so both see the same machine load
             for label, tree, n in runs:
-                wall, r = stack_case(n, tree, stack, tmp / label.replace(" ", "-"))
+                wall, cpu, r = stack_case(n, tree, stack, tmp / label.replace(" ", "-"))
                 errs = " / ".join(
                     f"{r[k]:.1f}" if k in r else "-"
                     for k in (
@@ -282,8 +362,8 @@ def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat:
                     )
                 )
                 print(
-                    f"| {label} | {n} | {rep + 1} | {wall:.1f} | {r['_maxrss_mb']:.0f} | "
-                    f"{r['porosity_error_proposed']:.1f} | {errs} |",
+                    f"| {label} | {n} | {rep + 1} | {wall:.1f} | {cpu:.1f} | "
+                    f"{r['_maxrss_mb']:.0f} | {r['porosity_error_proposed']:.1f} | {errs} |",
                     flush=True,
                 )
         if baseline is not None and baseline_layers == layers:
@@ -297,14 +377,22 @@ def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat:
 
 if __name__ == "__main__":
     import argparse
+    import sys
+
+    sys.path.insert(0, str(ROOT))  # this tree's scaffold, whatever is installed
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--stack", type=int, metavar="LAYERS", help="only the 512^2 stack case")
     ap.add_argument("--baseline", type=Path, help="tree of the baseline (stack case)")
     ap.add_argument("--baseline-layers", type=int, default=20)
     ap.add_argument("--repeat", type=int, default=1, help="runs of each tree (stack case)")
+    ap.add_argument(
+        "--components", action="store_true", help="with --stack: tracing and Algorithm 1 only"
+    )
     a = ap.parse_args()
-    if a.stack:
+    if a.stack and a.components:
+        main_components(a.stack, max(1, a.repeat))
+    elif a.stack:
         main_stack(a.stack, a.baseline, a.baseline_layers, a.repeat)
     else:
         main()

@@ -755,9 +755,8 @@ def toolpath(
             return np.clip(np.asarray(p, dtype=np.float64), 0.0, 0.999)
 
         to_porosity = identity if porous_map_input else mapping
-        # the masks are cleaned already: trace them once, without closing or filling again
-        trace = dataclasses.replace(options, close_mm=0.0, min_hole_mm2=0.0)
-        traced = [slice_outline(m, pixel_mm=pixel, options=trace) for m in masks]
+        # the masks are cleaned already (with these options): trace them as they are
+        traced = [slice_outline(m, pixel_mm=pixel, options=options, cleaned=True) for m in masks]
         if all(o.is_empty for o in traced):
             raise ValueError("nothing to print: no outline is left after cleaning the slices")
         # place the part: centre of its outlines' bounding box (all layers) at `at` / bed centre

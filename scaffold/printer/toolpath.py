@@ -208,9 +208,9 @@ def clip_strands(region, *, walk_deg: float, offsets: np.ndarray, min_length: fl
     p0 = base + u0[:, None] * d
     p1 = base + u1[:, None] * d
     k = order[j]
-    out = [(int(k[i]), p0[i], p1[i]) for i in range(len(k))]
-    out.sort(key=lambda s: (s[0], s[1] @ d))
-    return out
+    # by strand, then along it: u0 is p0's position along d (what p0 . d gives, up to
+    # rounding; the pieces of one strand are disjoint, so they come in the same order)
+    return [(int(k[i]), p0[i], p1[i]) for i in np.lexsort((u0, k))]
 
 
 class _Rings:
@@ -267,26 +267,22 @@ class _Rings:
         (x0, y0), (x1, y1) = xy[j], xy[j + 1]
         return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
 
-    def _span(self, r: int, a: float, b: float) -> np.ndarray:
+    def _span(self, r: int, a: float, b: float) -> list:
         """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
         cum = self._cum_list[r]
         i0, i1 = bisect.bisect_right(cum, a), bisect.bisect_left(cum, b)
-        out = np.empty((max(i1 - i0, 0) + 2, 2))
-        out[0] = self._at(r, a)
-        out[1:-1] = self.xy[r][i0:i1]
-        out[-1] = self._at(r, b)
-        return out
+        return [self._at(r, a), *self._xy_list[r][i0:i1], self._at(r, b)]
 
-    def arc(self, r: int, s0: float, s1: float, forward: bool) -> np.ndarray:
-        """Points of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
+    def arc(self, r: int, s0: float, s1: float, forward: bool) -> list:
+        """Points ``[x, y]`` of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
         total = self.length[r]
         if forward:
             if s1 >= s0:
                 return self._span(r, s0, s1)
-            return np.concatenate([self._span(r, s0, total), self._span(r, 0.0, s1)[1:]])
+            return self._span(r, s0, total) + self._span(r, 0.0, s1)[1:]
         if s1 <= s0:
             return self._span(r, s1, s0)[::-1]
-        return np.concatenate([self._span(r, 0.0, s0)[::-1], self._span(r, s1, total)[::-1][1:]])
+        return self._span(r, 0.0, s0)[::-1] + self._span(r, s1, total)[::-1][1:]
 
 
 def _edge_in_discs(px, py, qx, qy, a, b, r2) -> bool:
@@ -354,10 +350,12 @@ def join_strands(
     for order in by_ring.values():
         rank[order] = np.arange(len(order))
     strand_k = np.array([s[0] for s in strands])
-    by_k: dict[int, list[int]] = {}
-    for i, k in enumerate(strand_k):
-        by_k.setdefault(int(k), []).append(i)
     used = np.zeros(len(strands), dtype=bool)
+    # the per-end values the links read one at a time, as Python lists (the same floats)
+    ring_list, pos_list, rank_list = ring_of.tolist(), pos_of.tolist(), rank.tolist()
+    order_list = {r: order.tolist() for r, order in by_ring.items()}
+    k_list, spacing_list = strand_k.tolist(), spacings.tolist()
+    used_list = [False] * len(strands)
     import shapely
 
     tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
@@ -375,7 +373,7 @@ def join_strands(
             discs[e] = shapely.buffer(shapely.points(ends[e]), 2 * clearance)
         return discs[e]
 
-    def clear(arc: np.ndarray, e: int, f: int) -> bool:
+    def clear(arc: list, e: int, f: int) -> bool:
         if clearance <= 0 or len(arc) < 2:
             return True
         # most links lie inside their two end discs (nothing is left to clear): each edge with
@@ -383,7 +381,7 @@ def join_strands(
         (ex, ey), (fx, fy) = end_list[e], end_list[f]
         r2 = inside * inside
         was = None
-        for x, y in arc.tolist():
+        for x, y in arc:
             in_e = (x - ex) * (x - ex) + (y - ey) * (y - ey) <= r2
             in_f = (x - fx) * (x - fx) + (y - fy) * (y - fy) <= r2
             if was is not None:
@@ -411,23 +409,23 @@ def join_strands(
 
     def neighbours_on_ring(e: int) -> tuple[int, int]:
         """End points just before and after end ``e`` along its ring."""
-        order = by_ring[int(ring_of[e])]
-        j = int(rank[e])
-        return int(order[(j - 1) % len(order)]), int(order[(j + 1) % len(order)])
+        order = order_list[ring_list[e]]
+        j = rank_list[e]
+        return order[(j - 1) % len(order)], order[(j + 1) % len(order)]
 
     def link(e: int):
         """The best (next end, arc points) from end ``e`` to an unused strand on k + 1."""
-        k = int(strand_k[e // 2])
+        k = k_list[e // 2]
         best = None
-        limit = link_factor * float(spacings[min(k, len(spacings) - 1)])
+        limit = link_factor * spacing_list[min(k, len(spacing_list) - 1)]
         before, after = neighbours_on_ring(e)
-        r = int(ring_of[e])
+        r = ring_list[e]
         total = rings.length[r]
         for f, forward in ((after, True), (before, False)):
             i = f // 2
-            if used[i] or strand_k[i] != k + 1 or f == e:
+            if used_list[i] or k_list[i] != k + 1 or f == e:
                 continue
-            gap = (pos_of[f] - pos_of[e]) % total
+            gap = (pos_list[f] - pos_list[e]) % total
             length = gap if forward else total - gap
             if length > limit or (best is not None and length >= best[0]):
                 continue
@@ -435,7 +433,7 @@ def join_strands(
         if best is None:
             return None
         _, f, forward = best
-        arc = rings.arc(r, float(pos_of[e]), float(pos_of[f]), forward)
+        arc = rings.arc(r, pos_list[e], pos_list[f], forward)
         return (f, arc) if clear(arc, e, f) else None
 
     paths = []
@@ -450,12 +448,12 @@ def join_strands(
         e = start
         while True:
             i = e // 2
-            used[i] = True
+            used[i] = used_list[i] = True
             other = e ^ 1
             if not pts:
                 pts.append(ends[e])
             pts.append(ends[other])
-            spc.append(float(spacings[strand_k[i]]))
+            spc.append(spacing_list[k_list[i]])
             nxt = link(other)
             if nxt is None:
                 e = other
@@ -468,7 +466,7 @@ def join_strands(
             e = f
         here = pts[-1]
         points = np.asarray(pts, dtype=np.float64)
-        keep = np.r_[True, np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9]
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9])
         seg_spc = np.asarray(spc, dtype=np.float64)[keep[1:]]
         paths.append(DepositionPath(points=points[keep], spacing_mm=seg_spc))
     return paths
@@ -998,6 +996,112 @@ def _profiles(values: np.ndarray, region: np.ndarray, scope: str) -> tuple[np.nd
     return tuple(out)
 
 
+def _fit_profiles(profiles: Sequence[np.ndarray], *, initial_points: int, mse_threshold: float):
+    """:func:`scaffold.imaging.profiles.fit_bezier` of each profile, the same fits, in lockstep.
+
+    Algorithm 1 grows each profile's segments one candidate at a time; here every profile's
+    next candidate is scored in one batch per degree (eq. 2: the cached node matrix of its
+    degree times its points, the mean squared distance), then each profile decides as
+    ``fit_bezier`` does. The batch sums in another order, so an error within a millionth of
+    the threshold is computed again exactly as ``fit_bezier`` computes it (no decision can
+    differ by rounding), and so is the error kept with each segment (the same floats).
+    Profiles ``fit_bezier`` would refuse, or of one sample, are passed to it.
+
+    Returns
+    -------
+    list of BezierFit
+    """
+    from scaffold.imaging.profiles import BezierFit, BezierSegment, _bernstein_nodes, fit_bezier
+
+    s, e = int(initial_points), float(mse_threshold)
+    profs = [np.asarray(p, dtype=np.float64) for p in profiles]
+    out: list = [None] * len(profs)
+    batch = []
+    for j, p in enumerate(profs):
+        usual = s >= 2 and math.isfinite(e) and e > 0 and p.ndim == 1 and p.size >= 2
+        if usual and np.isfinite(p).all():
+            batch.append(j)
+        else:  # its errors, or its one segment
+            out[j] = fit_bezier(p, initial_points=initial_points, mse_threshold=mse_threshold)
+    if not batch:
+        return out
+    width = max(profs[j].size for j in batch)
+    values = np.zeros((len(batch), width))
+    for row, j in enumerate(batch):
+        values[row, : profs[j].size] = profs[j]
+
+    def error(n: int, rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        at = starts[:, None] + np.arange(n + 1)
+        pts = np.empty((len(rows), n + 1, 2))
+        pts[:, :, 0] = at
+        pts[:, :, 1] = values[rows[:, None], at]
+        res = pts - _bernstein_nodes(n) @ pts
+        res *= res
+        return res.sum(axis=(1, 2)) / (n + 1)
+
+    def exact(row: int, start: int, stop: int) -> float:
+        pts = np.column_stack(
+            [np.arange(start, stop + 1, dtype=np.float64), values[row, start : stop + 1]]
+        )
+        curve = _bernstein_nodes(stop - start) @ pts
+        return float(np.mean(np.sum((pts - curve) ** 2, axis=1)))
+
+    last = [profs[j].size - 1 for j in batch]
+    segments: list[list] = [[] for _ in batch]
+    # per profile: (start, accepted stop or -1, candidate stop)
+    state = {row: (0, -1, min(s - 1, last[row])) for row in range(len(batch))}
+    while state:
+        rows = np.fromiter(state, dtype=np.intp, count=len(state))
+        starts = np.array([state[r][0] for r in rows], dtype=np.intp)
+        degree = np.array([state[r][2] for r in rows], dtype=np.intp) - starts
+        mse = np.empty(len(rows))
+        for n in np.unique(degree).tolist():
+            sel = degree == n
+            mse[sel] = error(n, rows[sel], starts[sel])
+        for r, start, m in zip(rows.tolist(), starts.tolist(), mse.tolist(), strict=True):
+            _, stop, cand = state[r]
+            if abs(m - e) <= 1e-6 * e:
+                m = exact(r, start, cand)
+            if stop < 0 or m < e:  # the first candidate is taken; a grown one while below E_thr
+                stop = cand
+                if m < e and stop < last[r]:
+                    state[r] = (start, stop, min(stop + s - 1, last[r]))
+                    continue
+            pts = np.column_stack(
+                [np.arange(start, stop + 1, dtype=np.float64), values[r, start : stop + 1]]
+            )
+            segments[r].append(
+                BezierSegment(start=start, stop=stop, control_points=pts, mse=exact(r, start, stop))
+            )
+            if stop < last[r]:
+                state[r] = (stop, -1, min(stop + s - 1, last[r]))
+            else:
+                del state[r]
+    for row, j in enumerate(batch):
+        out[j] = BezierFit(
+            segments=segments[row], initial_points=s, mse_threshold=e, length=profs[j].size
+        )
+    return out
+
+
+def _profile_porosity(fit, origin: float, pitch: float, count: int, chosen: list) -> PorosityFn:
+    """``coordinate [mm] -> chosen[0](fit at its sample)``, clipped to the profile's samples.
+
+    ``fit.evaluate``; for one position (Algorithm 2's walk asks one at a time) straight from
+    its segment, which is what ``fit.evaluate`` computes there, without its checks.
+    """
+    stops = [g.stop for g in fit.segments]
+
+    def porosity(v):
+        t = np.clip((np.asarray(v, dtype=np.float64) - origin) / pitch, 0, count - 1)
+        if t.size == 1 and math.isfinite(float(t.flat[0])):
+            k = min(bisect.bisect_left(stops, float(t.flat[0])), len(stops) - 1)
+            return chosen[0](fit.segments[k].evaluate(t))
+        return chosen[0](fit.evaluate(t))
+
+    return porosity
+
+
 def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:
     """``(n, sum t, sum t^2, sum p, sum t p, sum p^2)``: all a least-squares line needs."""
     t = np.asarray(t, dtype=np.float64)
@@ -1400,7 +1504,6 @@ def design_from_slices(
     -------
     SliceDesign
     """
-    from scaffold.imaging.profiles import fit_bezier
     from scaffold.printer.contours import OutlineOptions, clean_mask, slice_outline
     from scaffold.printer.spacing import solid_factor
 
@@ -1436,13 +1539,13 @@ def design_from_slices(
     n_layers, ny, nx = values.shape
     if outlines is not None and len(outlines) != n_layers:
         raise ValueError(f"{len(outlines)} outlines for {n_layers} layers")
-    traced, porosity, fits, regions = [], [], [], []
+    traced, porosity, regions, profiles = [], [], [], []
     chosen = [to_porosity]  # the mapping the profile closures use (set below when fitted)
     for i in range(n_layers):
         if outlines is None:
             region = clean_mask(masks[i], pixel_mm=(py_mm, px_mm), options=options)
             outline = slice_outline(
-                masks[i], pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options
+                region, pixel_mm=(py_mm, px_mm), origin_mm=(oy, ox), options=options, cleaned=True
             )
         else:
             region, outline = masks[i], outlines[i]
@@ -1451,30 +1554,19 @@ def design_from_slices(
                 f"slice of layer {i} has no part left after cleaning the outline (empty "
                 "segmentation, or islands smaller than --min-area)"
             )
-        prof_x, prof_y = _profiles(values[i], region, profile_scope)
-        fx = fit_bezier(
-            prof_x,
-            initial_points=bezier_points,
-            mse_threshold=bezier_mse,
-        )
-        fy = fit_bezier(
-            prof_y,
-            initial_points=bezier_points,
-            mse_threshold=bezier_mse,
-        )
-
-        def pfx(x, fx=fx):
-            t = np.clip((np.asarray(x, dtype=np.float64) - ox) / px_mm, 0, nx - 1)
-            return chosen[0](fx.evaluate(t))
-
-        def pfy(y, fy=fy):
-            t = np.clip((np.asarray(y, dtype=np.float64) - oy) / py_mm, 0, ny - 1)
-            return chosen[0](fy.evaluate(t))
-
+        profiles.extend(_profiles(values[i], region, profile_scope))
         traced.append(outline)
-        porosity.append((pfx, pfy))
-        fits.append((fx, fy))
         regions.append(region)
+    # Algorithm 1 on every layer's two profiles at once (fit_bezier's fits)
+    fitted = _fit_profiles(profiles, initial_points=bezier_points, mse_threshold=bezier_mse)
+    fits = list(zip(fitted[0::2], fitted[1::2], strict=True))
+    for fx, fy in fits:
+        porosity.append(
+            (
+                _profile_porosity(fx, ox, px_mm, nx, chosen),
+                _profile_porosity(fy, oy, py_mm, ny, chosen),
+            )
+        )
     mapping, bounds_active = to_porosity, ()
     if isinstance(to_porosity, str):
         mapping, bounds_active = fit_grey_mapping(

@@ -64,11 +64,13 @@ def launch_z(
     private: bool = False,
     threads: int | None = None,
     z0: int = 0,
+    row0: int = 0,
 ):
     """Launch a kernel with parameters ``(*head, z0, zw, *tail, *outputs)`` over z slabs.
 
     ``z0`` is the grid z index of the first row covered (a brick's start); the kernel writes /
-    reads rows ``zw`` of its arrays, which start at the brick. On the CPU the slabs run in
+    reads rows ``zw`` of its arrays, which start at the brick: ``zw`` is ``row0`` for the
+    first row covered (a brick's halo row sits below it). On the CPU the slabs run in
     parallel threads (a Warp CPU launch uses one core and releases the GIL); on CUDA it is one
     launch. ``private`` outputs (reductions) get one copy per thread, summed at the end, since
     CPU kernels do not synchronise between threads. Row indices are integers all the way, so
@@ -80,7 +82,7 @@ def launch_z(
     n = threads or cpu_threads()
     nz = int(dim[0])
     if not str(device).startswith("cpu") or n == 1 or nz < 2 * n:
-        wp.launch(kernel, dim=dim, inputs=[*head, z0, 0, *tail], outputs=outputs, device=device)
+        wp.launch(kernel, dim=dim, inputs=[*head, z0, row0, *tail], outputs=outputs, device=device)
         return
     wp.load_module(kernel.module, device=device)
     bounds = np.linspace(0, nz, n + 1).astype(int)
@@ -91,7 +93,7 @@ def launch_z(
         wp.launch(
             kernel,
             dim=(b - a, *dim[1:]),
-            inputs=[*head, z0 + a, a, *tail],
+            inputs=[*head, z0 + a, row0 + a, *tail],
             outputs=parts[t],
             device=device,
         )
@@ -178,16 +180,22 @@ def solid_field(
 
 
 def voxel_porosity(
-    field, domain: Domain, grid: Grid, *, z0: int = 0, rows: int | None = None
+    field, domain: Domain, grid: Grid, *, z0: int = 0, row0: int = 0, rows: int | None = None
 ) -> VoxelPorosity:
     """Domain and solid volume of ``field``, in voxels (on the field's device).
 
     Parameters
     ----------
     field : wp.array3d float32 [z, y, x]
-        Solid function on ``grid`` (or on a brick of it starting at grid row ``z0``).
+        Solid function on ``grid`` (or on a brick of it, whose row ``row0`` is grid row ``z0``).
+    z0 : int
+        Grid row of the first row counted.
+    row0 : int
+        Row of ``field`` counted first; the rows before it (a brick's halo) only give the
+        field's slope, so a brick's counts equal the whole grid's on those rows.
     rows : int, optional
-        Count only the first ``rows`` rows (a brick leaves its shared top plane to the next).
+        Count only ``rows`` rows from ``row0`` (a brick leaves its shared top plane to the
+        next); default: to the end of ``field``.
     """
     from kernels.fields import porosity_counts_kernel
 
@@ -196,13 +204,14 @@ def voxel_porosity(
     size, mesh = _domain_args(domain, field.device)
     launch_z(
         porosity_counts_kernel(domain.shape),
-        (field.shape[0] if rows is None else rows, field.shape[1]),
+        (field.shape[0] - row0 if rows is None else rows, field.shape[1]),
         [field, _vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [size, mesh],
         [counts],
         field.device,
         private=True,
         z0=z0,
+        row0=row0,
     )
     inside, solid = (float(v) for v in counts.numpy())
     return VoxelPorosity(inside=inside, solid=solid)
@@ -369,11 +378,19 @@ def region_porosity(field, domain: Domain, grid: Grid, target, region_size) -> R
 
 
 def region_sums(
-    field, domain: Domain, grid: Grid, target, region_size, *, z0: int = 0, rows: int | None = None
+    field,
+    domain: Domain,
+    grid: Grid,
+    target,
+    region_size,
+    *,
+    z0: int = 0,
+    row0: int = 0,
+    rows: int | None = None,
 ) -> tuple[np.ndarray, tuple, tuple]:
     """Per region ``[domain, solid, target x domain]`` volumes in voxels ``(R, 3)``, the region
-    size (mm) and the region counts (x, y, z), of ``field`` (a brick from grid row ``z0``, its
-    first ``rows`` rows only, when given)."""
+    size (mm) and the region counts (x, y, z), of ``field`` (for a brick: ``rows`` rows from
+    its row ``row0``, which is grid row ``z0``, as in :func:`voxel_porosity`)."""
     from kernels.grading import region_porosity_kernel
 
     wp = warp()
@@ -383,13 +400,14 @@ def region_sums(
     size, mesh = _domain_args(domain, dev)
     launch_z(
         region_porosity_kernel(domain.shape),
-        (field.shape[0] if rows is None else rows, field.shape[1]),
+        (field.shape[0] - row0 if rows is None else rows, field.shape[1]),
         [field, _vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [*map_args(target, dev), _vec3(rs), wp.vec3i(*counts), size, mesh, float(domain.shell)],
         [sums],
         dev,
         private=True,
         z0=z0,
+        row0=row0,
     )
     return sums.numpy(), rs, counts
 

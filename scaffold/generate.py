@@ -146,10 +146,21 @@ class UniformBuilder:
             self.lattice, self.domain, self.grid, level=self.level, device=device, out=out, z0=z0
         )
 
-    def measure(self, field) -> float:
+    def counts(self, field, *, z0: int = 0, row0: int = 0, rows: int | None = None):
+        """``[domain, solid]`` volumes (voxels) of ``field``, or of a brick's rows (see
+        :func:`scaffold.fields.voxel_porosity`); they add up over bricks."""
         from scaffold.fields import voxel_porosity
 
-        return voxel_porosity(field, self.domain, self.grid).porosity
+        c = voxel_porosity(field, self.domain, self.grid, z0=z0, row0=row0, rows=rows)
+        return np.array([c.inside, c.solid])
+
+    def achieved(self, sums) -> float:
+        """Voxel porosity from the (summed) :meth:`counts`."""
+        inside, solid = (float(v) for v in sums)
+        return 1.0 - solid / inside if inside else float("nan")
+
+    def measure(self, field) -> float:
+        return self.achieved(self.counts(field))
 
     def step(self, achieved: float, regions=None) -> None:
         if self.previous is not None and abs(achieved - self.previous[1]) > 1e-6:
@@ -231,14 +242,30 @@ class GradedBuilder:
             z0=z0,
         )
 
-    def measure(self, field) -> float:
-        from scaffold.fields import region_porosity
+    def counts(self, field, *, z0: int = 0, row0: int = 0, rows: int | None = None):
+        """Per region ``[domain, solid, target x domain]`` volumes (voxels) of ``field``, or
+        of a brick's rows (see :func:`scaffold.fields.region_sums`); they add up over bricks."""
+        from scaffold.fields import region_sums
 
-        reg = region_porosity(field, self.domain, self.grid, self.target, self.region_size)
+        return region_sums(
+            field, self.domain, self.grid, self.target, self.region_size, z0=z0, row0=row0,
+            rows=rows,
+        )[0]  # fmt: skip
+
+    def achieved(self, sums) -> float:
+        """Voxel porosity from the (summed) :meth:`counts`; sets ``regions`` and the
+        volume-weighted ``target_mean``."""
+        from scaffold.fields import RegionPorosity, region_grid
+
+        rs, n = region_grid(self.domain, self.region_size)
+        reg = RegionPorosity.from_sums(np.asarray(sums), rs, n)
         self.regions = reg
         v = reg.volume
         self.target_mean = float(np.nansum(reg.target * v) / v.sum())
         return float(1.0 - np.nansum((1.0 - reg.achieved) * v) / v.sum())
+
+    def measure(self, field) -> float:
+        return self.achieved(self.counts(field))
 
     def step(self, achieved: float, regions=None) -> None:
         from scaffold.grading import SampledField
@@ -287,6 +314,16 @@ class GradedBuilder:
                 "offset_max": float(np.abs(self.offset.values).max()),
             },
         }
+
+
+def make_builder(
+    lattice: Lattice, domain: Domain, grid: Grid, *, region_size, correct_regions: bool = False
+):
+    """The field builder of a design: :class:`UniformBuilder` where one level serves
+    everywhere, else :class:`GradedBuilder` (tiled and untiled runs choose alike)."""
+    if lattice.is_uniform and domain.shell == 0 and not correct_regions:
+        return UniformBuilder(lattice, domain, grid)
+    return GradedBuilder(lattice, domain, grid, region_size=region_size)
 
 
 def default_region_size(lattice: Lattice, domain: Domain) -> tuple[float, float, float]:
@@ -355,11 +392,8 @@ def generate(
     timings = {}
 
     t = stage("calibrate")
-    uniform = lattice.is_uniform and domain.shell == 0 and not correct_regions
-    builder = (
-        UniformBuilder(lattice, domain, grid)
-        if uniform
-        else GradedBuilder(lattice, domain, grid, region_size=region_size)
+    builder = make_builder(
+        lattice, domain, grid, region_size=region_size, correct_regions=correct_regions
     )
     timings["calibrate"] = time.perf_counter() - t
 

@@ -1,16 +1,23 @@
 """Tiled (out-of-core) generation: the grid cut into z-bricks that share one node plane.
 
-Memory is bounded by a brick, not the part. Every kernel indexes rows by integers, so a node on a
-shared plane gets bitwise the same value in both bricks, and the mesher turns index units into
-millimetres in one place, so a vertex on that plane gets bitwise the same coordinates: brick meshes
-weld into one watertight surface. The triangles are those of an untiled run (each cube belongs to
-one brick), up to one float32 ulp off the shared planes, where a mesher interpolates in the
-brick's local index.
+Memory is bounded by a brick, not the part, and the result is an untiled run's:
 
-Loose solid pieces and closed pores are found across bricks in a first pass: each brick is
-labelled (6-connectivity) and labels on shared planes are joined with a union-find; the second
-pass removes them and meshes. The level is settled first on a proxy grid (the full grid if it
-fits the memory budget, else a coarser one), exactly as :func:`scaffold.generate.generate` does.
+- *Same field.* Every kernel indexes rows by integers, so a node gets bitwise the same value in
+  every brick that holds it. Each brick is evaluated with one halo row below it, so the voxel
+  porosity's slope at its first row is the whole grid's, and each node is counted by one brick.
+- *Same level.* The level is corrected on the grid itself, brick by brick, by the loop of
+  :func:`scaffold.generate.settle`: each round labels the bricks, joins the labels across the
+  shared planes, cleans and measures; the measured porosities (and so the levels) are an
+  untiled run's up to the order of float64 sums.
+- *Same cleanup.* Loose solid pieces and closed pores are face-connected components joined across
+  bricks (a graph over every brick's labels); as untiled, loose pieces are made void first and
+  the pores closed off from the grid's border are found in the void that leaves, so a pore
+  opened by a removed piece stays open.
+- *Same triangles.* Each cube belongs to one brick and the mesher turns index units into mm in one
+  place, so vertices on a shared plane get bitwise the same coordinates and brick meshes weld
+  into one watertight surface; off the planes a mesher interpolates in the brick's local index
+  (one float32 ulp). :class:`MeshStitch` measures the joined surface as it streams (vertices,
+  bodies, Euler number, area, volume), so the tiled report holds what an untiled one does.
 
 Bricks can run on several devices at once (one worker thread per device), or as tasks on a Dask
 cluster; either way they are consumed in order, so the output file is the same.
@@ -18,7 +25,6 @@ cluster; either way they are consumed in order, so the output file is the same.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -37,22 +43,43 @@ BYTES_PER_NODE_TILED = 40
 
 @dataclass(frozen=True)
 class Brick:
-    """Grid rows ``z0 .. z1`` inclusive; row ``z1`` is shared with the next brick."""
+    """Grid rows ``z0 .. z1`` inclusive; row ``z1`` is shared with the next brick.
+
+    The brick's field is evaluated from row ``z0 - halo`` (one halo row below all but the first
+    brick). It counts rows ``z0 .. z1 - 1`` (the last brick ``z0 .. z1``) and meshes the cubes
+    between rows ``z0`` and ``z1``.
+    """
 
     index: int
     z0: int
     z1: int
+    last: bool = False
 
     @property
     def rows(self) -> int:
-        """Node rows held by the brick."""
+        """Node rows meshed by the brick."""
         return self.z1 - self.z0 + 1
+
+    @property
+    def halo(self) -> int:
+        """Rows evaluated below ``z0`` (1, or 0 for the first brick)."""
+        return 1 if self.z0 > 0 else 0
+
+    @property
+    def e0(self) -> int:
+        """Grid row of the brick's first evaluated row."""
+        return self.z0 - self.halo
+
+    @property
+    def owned(self) -> int:
+        """Rows counted by this brick (from ``z0``): the shared top plane is the next brick's."""
+        return self.rows if self.last else self.rows - 1
 
 
 def plan_bricks(grid: Grid, *, max_memory: float, workers: int = 1) -> list[Brick]:
     """Bricks so that ``workers`` of them in flight fit ``max_memory`` bytes.
 
-    Raises ``ValueError`` if not even two node rows fit.
+    Raises ``ValueError`` if not even three node rows (two and a halo row) fit.
     """
     nz, ny, nx = grid.shape
     if grid.nodes > MAX_GRID_NODES:
@@ -62,58 +89,18 @@ def plan_bricks(grid: Grid, *, max_memory: float, workers: int = 1) -> list[Bric
         )
     per_row = ny * nx * BYTES_PER_NODE_TILED
     rows = int(max_memory // (per_row * max(1, workers)))
-    if rows < 2:
+    if rows < 3:
         raise ValueError(
-            f"--max-memory {max_memory / 1e9:.2f} GB is too small: one brick of two "
-            f"{nx} x {ny} node rows needs {2 * per_row / 1e9:.2f} GB"
+            f"--max-memory {max_memory / 1e9:.2f} GB is too small: one brick of three "
+            f"{nx} x {ny} node rows needs {3 * per_row / 1e9:.2f} GB"
         )
-    step = rows - 1
+    step = rows - 2  # rows - 1 meshed rows and the halo row
     bricks, z0 = [], 0
     while z0 < nz - 1:
         z1 = min(z0 + step, nz - 1)
-        bricks.append(Brick(len(bricks), z0, z1))
+        bricks.append(Brick(len(bricks), z0, z1, last=z1 == nz - 1))
         z0 = z1
     return bricks
-
-
-class _UnionFind:
-    def __init__(self):
-        self.parent = np.zeros(0, np.int64)
-
-    def grow(self, n: int) -> int:
-        base = len(self.parent)
-        self.parent = np.concatenate([self.parent, np.arange(base, base + n)])
-        return base
-
-    def find(self, a):
-        p = self.parent
-        root = a
-        while p[root] != root:
-            root = p[root]
-        while p[a] != root:
-            p[a], a = root, p[a]
-        return root
-
-    def union(self, a, b):
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self.parent[max(ra, rb)] = min(ra, rb)
-
-    def roots(self) -> np.ndarray:
-        return np.array([self.find(i) for i in range(len(self.parent))], np.int64)
-
-
-@dataclass
-class _BrickLabels:
-    solid_base: int
-    void_base: int
-    solid_sizes: np.ndarray
-    void_sizes: np.ndarray
-    solid_bottom: np.ndarray
-    solid_top: np.ndarray
-    void_bottom: np.ndarray
-    void_top: np.ndarray
-    void_border: np.ndarray
 
 
 def _label(host: np.ndarray):
@@ -128,220 +115,376 @@ def _brick_field(builder, brick: Brick, device: str):
     from scaffold.device import warp
 
     wp = warp()
-    out = wp.empty((brick.rows, *builder.grid.shape[1:]), dtype=float, device=device)
-    return builder.evaluate(device, out=out, z0=brick.z0)
+    out = wp.empty((brick.rows + brick.halo, *builder.grid.shape[1:]), dtype=float, device=device)
+    return builder.evaluate(device, out=out, z0=brick.e0)
 
 
-def _pass1(builder, brick: Brick, device: str, last: bool):
-    host = _brick_field(builder, brick, device).numpy()
-    solid, ns, void, nv = _label(host)
-    border = np.concatenate(
-        [void[:, 0].ravel(), void[:, -1].ravel(), void[:, :, 0].ravel(), void[:, :, -1].ravel()]
-    )
+def _brick_counts(builder, field, brick: Brick) -> np.ndarray:
+    """The builder's additive counts of the rows the brick owns (its halo gives the slope)."""
+    return builder.counts(field, z0=brick.z0, row0=brick.halo, rows=brick.owned)
+
+
+@dataclass(frozen=True)
+class BrickLabels:
+    """First-pass summary of one brick: its counts before cleanup and its labels' ties.
+
+    Labels are SciPy's face-connected components of the brick's solid (``field <= 0``) and void,
+    over its evaluated rows (halo included); arrays over labels are indexed ``label - 1``.
+
+    Attributes
+    ----------
+    counts : ndarray
+        The builder's counts (:meth:`~scaffold.generate.UniformBuilder.counts`) of the raw field.
+    solid_sizes, void_sizes : (n,) int64
+        Nodes per label in the rows the brick owns (so each node is counted once).
+    solid_bottom, solid_top, void_bottom, void_top : (k, ny, nx) int32
+        Labels on the rows shared with the brick below (the halo row and ``z0``) and above
+        (``z1 - 1`` and ``z1``). Both rows are joined: a piece of the halo row that leaves it
+        only downwards is tied to the brick below through the halo row itself.
+    void_outside : (nv,) bool
+        Void labels on the grid's border (the outside).
+    solid_outside : (ns,) bool
+        Solid labels on the grid's border or face-adjacent to an outside void label: made void,
+        such a piece joins the outside.
+    pairs : (K, 2) int64
+        Distinct face-adjacent (solid label, void label) pairs, for the void labels not on the
+        border (the ties a removed piece makes between pores).
+    """
+
+    counts: np.ndarray
+    solid_sizes: np.ndarray | None = None
+    void_sizes: np.ndarray | None = None
+    solid_bottom: np.ndarray | None = None
+    solid_top: np.ndarray | None = None
+    void_bottom: np.ndarray | None = None
+    void_top: np.ndarray | None = None
+    void_outside: np.ndarray | None = None
+    solid_outside: np.ndarray | None = None
+    pairs: np.ndarray | None = None
+
+
+def _on_border(labels: np.ndarray, n: int, brick: Brick) -> np.ndarray:
+    """(n,) bool: labels on the grid's border (x and y faces; z faces of the end bricks)."""
+    faces = [labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
     if brick.z0 == 0:
-        border = np.concatenate([border, void[0].ravel()])
-    if last:
-        border = np.concatenate([border, void[-1].ravel()])
-    flags = np.zeros(nv + 1, bool)
-    flags[np.unique(border)] = True
-    return (
-        np.bincount(solid.ravel(), minlength=ns + 1)[1:],
-        np.bincount(void.ravel(), minlength=nv + 1)[1:],
-        solid[0].copy(),
-        solid[-1].copy(),
-        void[0].copy(),
-        void[-1].copy(),
-        flags[1:],
+        faces.append(labels[0])
+    if brick.last:
+        faces.append(labels[-1])
+    flags = np.zeros(n + 1, bool)
+    flags[np.concatenate([f.ravel() for f in faces])] = True
+    return flags[1:]
+
+
+def summarize_labels(solid, ns: int, void, nv: int, brick: Brick, counts) -> BrickLabels:
+    """:class:`BrickLabels` of a brick's solid and void labels (over its evaluated rows)."""
+    own = slice(brick.halo, brick.halo + brick.owned)
+    void_outside = _on_border(void, nv, brick)
+    outside_node = np.concatenate([[False], void_outside])[void]
+    inner_node = (void > 0) & ~outside_node
+    near = np.zeros(ns + 1, bool)
+    pairs = []
+    for axis in range(3):
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        for a, b in ((tuple(lo), tuple(hi)), (tuple(hi), tuple(lo))):
+            s = solid[a]
+            near[s[outside_node[b]]] = True
+            m = inner_node[b] & (s > 0)
+            if m.any():
+                pairs.append(np.stack([s[m], void[b][m]], 1).astype(np.int64))
+    pairs = np.unique(np.concatenate(pairs), axis=0) if pairs else np.zeros((0, 2), np.int64)
+    return BrickLabels(
+        counts=counts,
+        solid_sizes=np.bincount(solid[own].ravel(), minlength=ns + 1)[1:],
+        void_sizes=np.bincount(void[own].ravel(), minlength=nv + 1)[1:],
+        solid_bottom=solid[: brick.halo + 1].copy(),
+        solid_top=solid[-2:].copy(),
+        void_bottom=void[: brick.halo + 1].copy(),
+        void_top=void[-2:].copy(),
+        void_outside=void_outside,
+        solid_outside=_on_border(solid, ns, brick) | near[1:],
+        pairs=pairs,
     )
 
 
-def _join(
-    uf: _UnionFind,
-    upper_top: np.ndarray,
-    upper_base: int,
-    lower_bottom: np.ndarray,
-    lower_base: int,
-) -> None:
-    both = (upper_top > 0) & (lower_bottom > 0)
-    if not both.any():
-        return
-    pairs = np.unique(np.stack([upper_top[both], lower_bottom[both]], 1), axis=0)
-    for a, b in pairs:
-        uf.union(upper_base + int(a) - 1, lower_base + int(b) - 1)
+def label_brick(builder, brick: Brick, device: str, *, labels: bool = True) -> BrickLabels:
+    """First pass over one brick: field, counts before cleanup, and (``labels``) its labels."""
+    field = _brick_field(builder, brick, device)
+    counts = _brick_counts(builder, field, brick)
+    if not labels:
+        return BrickLabels(counts)
+    return summarize_labels(*_label(field.numpy()), brick, counts)
 
 
-def _pass1_task(brick: Brick, *, builder, device: str, last: int):
-    """First-pass task: label one brick (module level, so Dask can ship it)."""
-    return _pass1(builder, brick, device, brick.index == last)
+@dataclass(frozen=True)
+class Flips:
+    """Which of one brick's labels the cleanup flips (bool over labels ``1..n``)."""
 
+    remove: np.ndarray
+    """Solid labels made void (loose pieces)."""
+    refill: np.ndarray
+    """Solid labels made void and then solid again (a loose piece inside a closed pore)."""
+    fill: np.ndarray
+    """Void labels made solid (closed pores)."""
 
-def _mesh_task(brick: Brick, *, builder, device: str, last: int, cleanup, mesher, region_size):
-    """Second-pass task: clean and mesh one brick."""
-    return mesh_brick(
-        builder,
-        brick,
-        device,
-        cleanup,
-        last=brick.index == last,
-        mesher=mesher,
-        region_size=region_size,
-    )
+    @property
+    def any(self) -> bool:
+        return bool(self.remove.any() or self.refill.any() or self.fill.any())
 
 
 @dataclass(frozen=True)
 class Cleanup:
-    """Which brick labels to flip in the second pass (from the union-find over all bricks)."""
+    """The cleanup of the whole grid, decided from every brick's labels.
 
-    remove_solid: list  # per brick: bool array over labels 1..n (True = loose piece)
-    fill_void: list  # per brick: bool array over labels 1..n (True = closed pore)
-    loose: int
+    Attributes
+    ----------
+    flips : list of Flips
+        Per brick.
+    count : int
+        Loose solid pieces.
+    loose_nodes : int
+    cavities : int
+        Closed pores (after the loose pieces are made void, as untiled).
+    cavity_nodes : int
+    removed : bool
+        Whether the flips are applied (False: only counted, ``keep_islands``).
+    """
+
+    flips: list
+    count: int
+    loose_nodes: int
     cavities: int
+    cavity_nodes: int
+    removed: bool
 
 
-def find_cleanup(results: list) -> Cleanup:
-    """Join the first pass's brick labels across shared planes (union-find) and decide."""
-    solid_uf, void_uf = _UnionFind(), _UnionFind()
-    infos = []
-    for r in results:
-        s_sizes, v_sizes, s_bot, s_top, v_bot, v_top, flags = r
-        infos.append(
-            _BrickLabels(
-                solid_uf.grow(len(s_sizes)),
-                void_uf.grow(len(v_sizes)),
-                s_sizes,
-                v_sizes,
-                s_bot,
-                s_top,
-                v_bot,
-                v_top,
-                flags,
+def _components(n: int, edges: list) -> tuple[int, np.ndarray]:
+    """Connected components of ``n`` nodes joined by ``edges`` (list of (K, 2) int arrays)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
+    graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)
+
+
+def _plane_edges(upper: np.ndarray, ub: int, lower: np.ndarray, lb: int) -> np.ndarray:
+    """Label pairs meeting on shared rows (``upper``'s top, ``lower``'s bottom) as global
+    indices: label ``l`` (from 1) of a brick whose labels start at index ``base`` is
+    ``base + l - 1``."""
+    both = (upper > 0) & (lower > 0)
+    pairs = np.unique(np.stack([upper[both], lower[both]], 1).astype(np.int64), axis=0)
+    return pairs + np.array([ub - 1, lb - 1])
+
+
+class LabelJoin:
+    """The bricks' labels joined across the rows they share, fed brick by brick in order.
+
+    Only the previous brick's shared rows are held, so the labels' memory is a brick's, not
+    the part's; :meth:`cleanup` decides once every brick is in.
+    """
+
+    def __init__(self):
+        self.kept: list[BrickLabels] = []
+        self.s_edges: list[np.ndarray] = []
+        self.v_edges: list[np.ndarray] = []
+        self.ns = self.nv = 0
+        self._prev = None
+
+    def add(self, r: BrickLabels) -> None:
+        """Join one brick's labels (the next in order) to the previous brick's."""
+        ns, nv = len(r.solid_sizes), len(r.void_sizes)
+        if self._prev is not None:
+            p, ps, pv = self._prev
+            rows = min(len(p.solid_top), len(r.solid_bottom))
+            up, lo = slice(len(p.solid_top) - rows, None), slice(None, rows)
+            self.s_edges.append(_plane_edges(p.solid_top[up], ps, r.solid_bottom[lo], self.ns))
+            self.v_edges.append(_plane_edges(p.void_top[up], pv, r.void_bottom[lo], self.nv))
+        self._prev = (r, self.ns, self.nv)
+        self.kept.append(
+            BrickLabels(
+                counts=r.counts,
+                solid_sizes=r.solid_sizes,
+                void_sizes=r.void_sizes,
+                void_outside=r.void_outside,
+                solid_outside=r.solid_outside,
+                pairs=r.pairs,
             )
         )
-    for upper, lower in zip(infos, infos[1:], strict=False):
-        _join(solid_uf, upper.solid_top, upper.solid_base, lower.solid_bottom, lower.solid_base)
-        _join(void_uf, upper.void_top, upper.void_base, lower.void_bottom, lower.void_base)
-    solid_roots, void_roots = solid_uf.roots(), void_uf.roots()
-    sizes = np.zeros(len(solid_roots), np.int64)
-    for info in infos:
-        idx = solid_roots[info.solid_base : info.solid_base + len(info.solid_sizes)]
-        np.add.at(sizes, idx, info.solid_sizes)
-    main = int(np.argmax(sizes)) if len(sizes) else -1
-    outside = np.zeros(len(void_roots), bool)
-    for info in infos:
-        idx = void_roots[info.void_base : info.void_base + len(info.void_sizes)]
-        outside[idx[info.void_border]] = True
-    remove, fill = [], []
-    for info in infos:
-        s = solid_roots[info.solid_base : info.solid_base + len(info.solid_sizes)]
-        v = void_roots[info.void_base : info.void_base + len(info.void_sizes)]
-        remove.append(s != main)
-        fill.append(~outside[v])
-    loose = len(np.unique(solid_roots)) - (1 if main >= 0 else 0)
-    cavities = int(len(np.unique(void_roots[~outside[void_roots]])))
-    return Cleanup(remove, fill, loose, cavities)
+        self.ns += ns
+        self.nv += nv
+
+    def cleanup(self, *, keep: bool = False) -> Cleanup:
+        """Decide as :func:`scaffold.meshing.remove_islands` does on the whole grid: solid not
+        in the largest solid piece is loose; then, in the void with the loose pieces made void,
+        pieces not on the grid's border are closed pores (none where there is only one void
+        piece)."""
+        self._prev = None
+        return _decide(self.kept, self.s_edges, self.v_edges, keep=keep)
+
+
+def find_cleanup(results, *, keep: bool = False) -> Cleanup:
+    """:class:`Cleanup` of the bricks' :class:`BrickLabels` (an iterable, in brick order)."""
+    join = LabelJoin()
+    for r in results:
+        join.add(r)
+    return join.cleanup(keep=keep)
+
+
+def _decide(results: list[BrickLabels], s_edges, v_edges, *, keep: bool) -> Cleanup:
+    ns = [len(r.solid_sizes) for r in results]
+    nv = [len(r.void_sizes) for r in results]
+    sb = np.concatenate([[0], np.cumsum(ns)]).astype(np.int64)
+    vb = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
+    NS, NV = int(sb[-1]), int(vb[-1])
+    solid_sizes = np.concatenate([r.solid_sizes for r in results]).astype(np.int64)
+    void_sizes = np.concatenate([r.void_sizes for r in results]).astype(np.int64)
+    pieces, s_comp = _components(NS, s_edges)
+    removed = np.zeros(NS, bool)
+    count = loose = 0
+    if pieces > 1:
+        sizes = np.bincount(s_comp, weights=solid_sizes, minlength=pieces).astype(np.int64)
+        main = int(np.argmax(sizes))
+        removed = s_comp != main
+        count, loose = pieces - 1, int(sizes.sum() - sizes[main])
+    if keep:  # counted only: the pores are those of the field as it is
+        removed = np.zeros(NS, bool)
+    # the void with the loose pieces made void: void labels, then solid labels from NV on
+    edges = list(v_edges)
+    if removed.any():
+        edges += [e + NV for e in s_edges]
+        for i, r in enumerate(results):
+            p = r.pairs + np.array([sb[i] - 1, vb[i] - 1])
+            p = p[removed[p[:, 0]]]
+            edges.append(np.stack([p[:, 1], p[:, 0] + NV], 1))
+    _, comp = _components(NV + NS, edges)
+    member = np.concatenate([np.ones(NV, bool), removed])
+    outside_node = np.concatenate(
+        [np.concatenate([r.void_outside for r in results])]
+        + [np.concatenate([r.solid_outside for r in results]) & removed]
+    )
+    outside = np.zeros(NV + NS, bool)
+    outside[comp[outside_node]] = True
+    void_pieces = np.unique(comp[member])
+    enclosed = np.zeros(NV + NS, bool)
+    if len(void_pieces) > 1:
+        enclosed[void_pieces] = ~outside[void_pieces]
+    node_enclosed = enclosed[comp] & member
+    sizes = np.concatenate([void_sizes, solid_sizes])
+    cavities = int(enclosed.sum())
+    cavity_nodes = int(sizes[node_enclosed].sum())
+    flips = []
+    for i in range(len(results)):
+        s = slice(sb[i], sb[i + 1])
+        v_enc = node_enclosed[vb[i] : vb[i + 1]]
+        s_enc = node_enclosed[NV + sb[i] : NV + sb[i + 1]]
+        if keep:
+            none_s, none_v = np.zeros(ns[i], bool), np.zeros(nv[i], bool)
+            flips.append(Flips(none_s, none_s, none_v))
+        else:
+            flips.append(Flips(removed[s] & ~s_enc, removed[s] & s_enc, v_enc))
+    return Cleanup(flips, count, loose, cavities, cavity_nodes, not keep)
+
+
+def apply_flips(host: np.ndarray, solid, void, flips: Flips) -> bool:
+    """Flip a brick's field in place as untiled cleanup does; whether anything changed."""
+    if not flips.any:
+        return False
+    remove = np.concatenate([[False], flips.remove])[solid]
+    fill = (
+        np.concatenate([[False], flips.refill])[solid] | np.concatenate([[False], flips.fill])[void]
+    )
+    host[remove] = np.maximum(np.abs(host[remove]), 1e-6)
+    host[fill] = -np.maximum(np.abs(host[fill]), 1e-6)
+    return True
+
+
+def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None):
+    """A brick's field with the cleanup applied: (field on the device, host copy, labels)."""
+    from scaffold.device import warp
+
+    wp = warp()
+    field = _brick_field(builder, brick, device)
+    host = field.numpy()
+    labelled = _label(host)
+    if flips is not None and apply_flips(host, labelled[0], labelled[2], flips):
+        if not str(field.device).startswith("cpu"):
+            field = wp.array(host, dtype=float, device=field.device)
+    return field, host, labelled
+
+
+def count_brick(builder, brick: Brick, device: str, flips: Flips) -> np.ndarray:
+    """One brick's counts after the cleanup."""
+    field, _, _ = _cleaned_field(builder, brick, device, flips)
+    return _brick_counts(builder, field, brick)
+
+
+def _label_task(brick: Brick, extra, *, builder, device: str, labels: bool):
+    """First-pass task (module level, so Dask can ship it)."""
+    return label_brick(builder, brick, device, labels=labels)
+
+
+def _count_task(brick: Brick, flips, *, builder, device: str):
+    """Recount task: one brick's counts after the cleanup."""
+    return count_brick(builder, brick, device, flips)
+
+
+def _mesh_task(brick: Brick, flips, *, builder, device: str, mesher, region_size):
+    """Last-pass task: clean and mesh one brick."""
+    return mesh_brick(builder, brick, device, flips, mesher=mesher, region_size=region_size)
 
 
 @dataclass(frozen=True)
 class BrickResult:
-    """One brick's mesh and measures (rows shared with the next brick are not counted)."""
+    """One brick's mesh (grid frame, mm) and measures (rows shared with the next brick are not
+    counted)."""
 
     brick: Brick
     mesh: Mesh
-    inside: float
-    solid: float
     regions: np.ndarray | None = None
     """Per porosity region ``[domain, solid, target x domain]`` volumes (voxels), to be added
     up over the bricks (:meth:`scaffold.fields.RegionPorosity.from_sums`)."""
+    labels: BrickLabels | None = None
+    """The brick's labels, where the islands are only counted (``keep_islands``)."""
 
 
 def mesh_brick(
     builder,
     brick: Brick,
     device: str,
-    cleanup: Cleanup | None,
+    flips: Flips | None,
     *,
-    last: bool,
     mesher: str | None = None,
     region_size=None,
 ) -> BrickResult:
-    """Second pass for one brick: field, cleanup, porosity counts (and per region when
-    ``region_size`` is given, mm), marching cubes."""
-    from scaffold.device import warp
-    from scaffold.fields import region_sums, voxel_porosity
+    """Last pass for one brick: field, cleanup (``flips``; None: islands kept and their labels
+    returned), per-region counts (when ``region_size`` is given, mm), marching cubes."""
+    from scaffold.fields import region_sums
     from scaffold.meshing import Mesh, marching_cubes
 
-    wp = warp()
-    field = _brick_field(builder, brick, device)
-    host = field.numpy()
-    if cleanup is not None:
-        solid, _, void, _ = _label(host)
-        remove = np.concatenate([[False], cleanup.remove_solid[brick.index]])[solid]
-        fill = np.concatenate([[False], cleanup.fill_void[brick.index]])[void]
-        if remove.any() or fill.any():
-            host[remove] = np.maximum(np.abs(host[remove]), 1e-6)
-            host[fill] = -np.maximum(np.abs(host[fill]), 1e-6)
-            field = wp.array(host, dtype=float, device=device)
-    rows = brick.rows if last else brick.rows - 1  # the shared top plane is the next brick's
-    counts = voxel_porosity(field, builder.domain, builder.grid, z0=brick.z0, rows=rows)
+    field, host, labelled = _cleaned_field(builder, brick, device, flips)
     regions = None
     if region_size is not None:
         regions = region_sums(
             field, builder.domain, builder.grid, builder.target, region_size, z0=brick.z0,
-            rows=rows,
+            row0=brick.halo, rows=brick.owned,
         )[0]  # fmt: skip
+    labels = None
+    if flips is None:
+        labels = summarize_labels(*labelled, brick, None)
+    del labelled
+    core = host[brick.halo :]
+    on_device = mesher in ("warp", "fused")
     mesh = marching_cubes(
-        field if mesher in ("warp", "fused") else host,
+        field[brick.halo :] if on_device and brick.halo else (field if on_device else core),
         builder.grid,
         backend=mesher,
         z0=brick.z0,
-        host=host,
+        host=core,
     )
     # host arrays only: a brick's result may cross processes (Dask) and frees the GPU's copy
-    return BrickResult(brick, Mesh(mesh.vertices, mesh.faces), counts.inside, counts.solid, regions)
-
-
-def proxy_grid(domain: Domain, grid: Grid, max_nodes: int) -> Grid:
-    """The grid itself if it has at most ``max_nodes`` nodes, else a coarser one that does."""
-    if grid.nodes <= max_nodes:
-        return grid
-    voxel = grid.voxel * (grid.nodes / max_nodes) ** (1 / 3) * 1.01
-    return Grid.covering(domain, voxel=voxel)
-
-
-def settle_level(
-    lattice: Lattice,
-    domain: Domain,
-    grid: Grid,
-    *,
-    device: str,
-    max_memory: float,
-    keep_islands: bool,
-    region_size=None,
-):
-    """A builder for ``grid`` whose level was corrected on a proxy grid within the budget."""
-    from scaffold.generate import (
-        BYTES_PER_NODE,
-        GradedBuilder,
-        UniformBuilder,
-        default_region_size,
-        settle,
-    )
-
-    region_size = region_size or default_region_size(lattice, domain)
-    proxy = proxy_grid(domain, grid, int(max_memory // BYTES_PER_NODE))
-
-    def make(g):
-        if lattice.is_uniform and domain.shell == 0:
-            return UniformBuilder(lattice, domain, g)
-        return GradedBuilder(lattice, domain, g, region_size=region_size)
-
-    pb = make(proxy)
-    settle(pb, device, keep_islands=keep_islands)
-    fine = make(grid)
-    for name in ("level", "offset", "slope", "target_mean"):
-        if hasattr(pb, name):
-            setattr(fine, name, getattr(pb, name))
-    return fine, proxy
+    return BrickResult(brick, Mesh(mesh.vertices, mesh.faces), regions, labels)
 
 
 def iter_tiled(
@@ -352,14 +495,18 @@ def iter_tiled(
     device: str = "cpu",
     devices: list[str] | None = None,
     max_memory: float = 2e9,
-    proxy_memory: float | None = None,
     keep_islands: bool = False,
     mesher: str | None = None,
     region_size=None,
+    correct_regions: bool = False,
     client=None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Iterator[BrickResult | dict]:
     """Generate brick by brick; yields each :class:`BrickResult` in order, then a summary dict.
+
+    The level is corrected on the grid itself, brick by brick, exactly as
+    :func:`scaffold.generate.generate` corrects it on the whole grid, so the bricks hold an
+    untiled run's triangles.
 
     Parameters
     ----------
@@ -367,99 +514,290 @@ def iter_tiled(
         Run bricks on several devices at once (one worker each), e.g. every CUDA device.
     max_memory : float [bytes]
         Budget for one brick in flight (each device / worker holds one).
-    proxy_memory : float [bytes], optional
-        Budget of the proxy grid the level is settled on (default ``max_memory``); the proxy is
-        the grid itself when it fits, and then the result equals an untiled run's.
+    keep_islands : bool
+        Keep loose solid pieces and closed pores (they are still counted).
     region_size : float or (3,) float [mm], optional
         Regions of the summary's ``regions`` (default: ``default_region_size``).
+    correct_regions : bool
+        Correct each region's porosity (graded designs), as untiled.
     client : dask.distributed.Client, optional
         Run bricks as tasks on this Dask cluster (CPU workers) instead.
     progress : callable(done, total), optional
+        Called as each brick's mesh is done.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     from scaffold.device import resolve_device
     from scaffold.fields import RegionPorosity, region_grid
-    from scaffold.generate import check_resolution, default_region_size
-
-    check_resolution(lattice, grid)
-    region_size, region_counts = region_grid(
-        domain, region_size or default_region_size(lattice, domain)
+    from scaffold.generate import (
+        check_cell_fits,
+        check_porosity_met,
+        check_region_size,
+        check_resolution,
+        default_region_size,
+        make_builder,
     )
+
+    check_cell_fits(lattice, domain)
+    check_resolution(lattice, grid)
+    region_size = check_region_size(region_size) or default_region_size(lattice, domain)
+    region_size, region_counts = region_grid(domain, region_size)
     devs = [resolve_device(d) for d in (devices or [device])]
     # the brick plan depends on the budget alone, never on how many workers run it, so every
     # device count (or a Dask cluster) writes the same file; each worker holds one brick
     bricks = plan_bricks(grid, max_memory=max_memory)
     t0 = time.perf_counter()
-    builder, proxy = settle_level(
-        lattice,
-        domain,
-        grid,
-        device=devs[0],
-        max_memory=proxy_memory or max_memory,
-        keep_islands=keep_islands,
-        region_size=region_size,
+    builder = make_builder(
+        lattice, domain, grid, region_size=region_size, correct_regions=correct_regions
     )
-    t_settle = time.perf_counter() - t0
-    last = bricks[-1].index
+    t_calibrate = time.perf_counter() - t0
     pool = ThreadPoolExecutor(len(devs)) if client is None and len(devs) > 1 else None
-    shared = client.scatter(builder, broadcast=True) if client is not None else builder
 
-    def dev_of(b: Brick) -> str:
-        return "cpu" if client is not None else devs[b.index % len(devs)]
-
-    def pmap(fn, **kwargs):
-        """``fn(builder, brick, device, last, **kwargs)`` over the bricks, results in order."""
+    def run(fn, chosen, extras, **kwargs):
+        """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order."""
         if client is not None:
+            shared = client.scatter(builder, broadcast=True)
             futures = client.map(
-                fn, bricks, builder=shared, device="cpu", last=last, pure=False, **kwargs
+                fn, chosen, extras, builder=shared, device="cpu", pure=False, **kwargs
             )
             return (f.result() for f in futures)
-        call = lambda b: fn(b, builder=builder, device=dev_of(b), last=last, **kwargs)  # noqa: E731
-        return pool.map(call, bricks) if pool is not None else map(call, bricks)
 
-    t1 = time.perf_counter()
-    cleanup = None
-    if not keep_islands:
-        results = list(pmap(_pass1_task))
-        cleanup = find_cleanup(results)
-    t_cleanup = time.perf_counter() - t1
+        def call(pair):
+            b, extra = pair
+            return fn(b, extra, builder=builder, device=devs[b.index % len(devs)], **kwargs)
 
-    inside = solid = 0.0
-    regions = 0.0
-    t2 = time.perf_counter()
-    tasks = pmap(_mesh_task, cleanup=cleanup, mesher=mesher, region_size=region_size)
-    for done, result in enumerate(tasks, start=1):
-        inside += result.inside
-        solid += result.solid
-        regions = regions + result.regions
-        if progress is not None:
-            progress(done, len(bricks))
-        yield result
-    if pool is not None:
-        pool.shutdown()
+        pairs = list(zip(chosen, extras, strict=True))
+        return pool.map(call, pairs) if pool is not None else map(call, pairs)
+
+    try:
+        t1 = time.perf_counter()
+        achieved, iterations, cleanup = settle_tiled(
+            builder,
+            bricks,
+            run,
+            keep_islands=keep_islands,
+            correct_regions=correct_regions,
+        )
+        t_settle = time.perf_counter() - t1
+        if achieved >= 1.0:
+            raise ValueError("the design has no solid inside the domain; make the domain larger")
+        check_porosity_met(builder, achieved, iterations)
+        regions = 0.0
+        kept = LabelJoin()
+        t2 = time.perf_counter()
+        flips = [None] * len(bricks) if cleanup is None else cleanup.flips
+        tasks = run(_mesh_task, bricks, flips, mesher=mesher, region_size=region_size)
+        for done, result in enumerate(tasks, start=1):
+            regions = regions + result.regions
+            if result.labels is not None:
+                kept.add(result.labels)
+            if progress is not None:
+                progress(done, len(bricks))
+            yield BrickResult(result.brick, result.mesh, result.regions)
+        if cleanup is None:
+            cleanup = kept.cleanup(keep=True)
+        del kept
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    cell = grid.voxel**3
     yield {
         "bricks": len(bricks),
         "brick_rows": bricks[0].rows if bricks else 0,
         "devices": devs if client is None else [f"dask:{len(client.scheduler_info()['workers'])}"],
-        "proxy_grid_nodes_zyx": list(proxy.shape),
-        "level": getattr(builder, "level", None),
-        "porosity_target": builder.target_mean
-        if math.isfinite(builder.target_mean)
-        else float(np.nanmean(builder.target.values)),
-        "porosity_voxel": 1.0 - solid / inside if inside else float("nan"),
+        "describe": builder.describe(),
+        "level_corrections": iterations,
+        "porosity_target": builder.target_mean,
+        "porosity_voxel": achieved,
         "regions": RegionPorosity.from_sums(np.asarray(regions), region_size, region_counts),
         "islands": {
-            "count": cleanup.loose if cleanup else 0,
-            "cavities": cleanup.cavities if cleanup else 0,
-            "removed": cleanup is not None,
+            "count": cleanup.count,
+            "volume_mm3": cleanup.loose_nodes * cell,
+            "removed": cleanup.removed,
+            "cavities": cleanup.cavities,
+            "cavity_volume_mm3": cleanup.cavity_nodes * cell,
         },
         "timings_s": {
+            "calibrate": t_calibrate,
             "settle": t_settle,
-            "cleanup_pass": t_cleanup,
             "mesh_pass": time.perf_counter() - t2,
         },
     }
+
+
+def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, correct_regions: bool):
+    """:func:`scaffold.generate.settle` brick by brick: each round labels every brick, decides
+    the cleanup over the whole grid, recounts the bricks it changes and corrects the level.
+
+    ``run(fn, bricks, extras, **kwargs)`` maps a task over bricks in order (threads, devices or
+    Dask). Returns (achieved porosity, level corrections, the final :class:`Cleanup`, or None
+    where islands are kept: they are counted in the mesh pass).
+    """
+    from scaffold.generate import MAX_LEVEL_CORRECTIONS, POROSITY_TOLERANCE, REGION_TOLERANCE
+    from scaffold.generate import _region_error as region_error
+
+    iterations = 0
+    none = [None] * len(bricks)
+    while True:
+        join = LabelJoin()
+        counts = []
+        for r in run(_label_task, bricks, none, labels=not keep_islands):
+            counts.append(r.counts)
+            if not keep_islands:
+                join.add(r)
+        cleanup = None
+        if not keep_islands:
+            cleanup = join.cleanup()
+            del join
+            dirty = [b for b in bricks if cleanup.flips[b.index].any]
+            recounted = run(_count_task, dirty, [cleanup.flips[b.index] for b in dirty])
+            for b, c in zip(dirty, recounted, strict=True):
+                counts[b.index] = c
+        total = counts[0]
+        for c in counts[1:]:
+            total = total + c
+        achieved = builder.achieved(total)
+        converged = abs(achieved - builder.target_mean) <= POROSITY_TOLERANCE and not (
+            correct_regions and region_error(builder) > REGION_TOLERANCE
+        )
+        if converged or iterations == MAX_LEVEL_CORRECTIONS:
+            return achieved, iterations, cleanup
+        builder.step(achieved, builder.regions if correct_regions else None)
+        iterations += 1
+
+
+class MeshStitch:
+    """The brick meshes of a tiled run measured as one surface, brick by brick, in order.
+
+    Shared-plane vertices are bitwise equal in the two bricks that hold them: they are counted
+    once, and they join the bricks' connected pieces into bodies. The Euler number adds up over
+    bricks (the seams are closed curves, whose V - E is 0).
+
+    Parameters
+    ----------
+    grid : Grid
+    origin : (3,) float [mm]
+        Where the meshes are moved to (the domain's origin), as untiled.
+    """
+
+    def __init__(self, grid: Grid, origin=(0.0, 0.0, 0.0)):
+        self.grid, self.origin = grid, tuple(origin)
+        self.triangles = self.vertices = self.euler = 0
+        self.area = self.volume = 0.0
+        self.closed = True
+        self._prev_top = None
+        self._prev_keys = None
+        self._prev_comp = None
+        self._pieces = 0
+        self._joins: list[np.ndarray] = []
+
+    def _z(self, row: int) -> np.float32:
+        return np.float32(row * self.grid.voxel + self.grid.origin[2])
+
+    def add(self, result: BrickResult) -> Mesh:
+        """Measure one brick's mesh (the next in order); returns it moved to ``origin``."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        mesh, b = result.mesh, result.brick
+        seams = brick_seams(mesh, self._z(b.z0), self._z(b.z1))
+        if self._prev_top is not None and not np.array_equal(self._prev_top, seams.bottom):
+            self.closed = False
+        if seams.stray or seams.overused:
+            self.closed = False
+        self._prev_top = seams.top
+        self.euler += seams.euler
+        self.triangles += len(mesh.faces)
+        # bodies: the brick's pieces, joined to the previous brick's through the bottom plane
+        f = np.asarray(mesh.faces, np.int64)
+        nv = len(mesh.vertices)
+        used = np.zeros(nv, bool)
+        used[f.ravel()] = True
+        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+        graph = coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), (nv, nv))
+        _, comp = connected_components(graph, directed=False)
+        _, comp = np.unique(comp[used], return_inverse=True)  # pieces of used vertices only
+        full = np.full(nv, -1, np.int64)
+        full[used] = comp + self._pieces
+        self._pieces += int(comp.max()) + 1 if len(comp) else 0
+        z = mesh.vertices[:, 2]
+        keys = _vertex_keys(mesh.vertices)
+        bottom = np.flatnonzero(used & (z == self._z(b.z0))) if b.z0 > 0 else np.zeros(0, int)
+        self.vertices += int(len(mesh.vertices)) - len(bottom)
+        if len(bottom):
+            if self._prev_keys is None:
+                self.closed = False
+            else:
+                at = np.searchsorted(self._prev_keys, keys[bottom])
+                at = np.minimum(at, len(self._prev_keys) - 1)
+                hit = self._prev_keys[at] == keys[bottom]
+                if not hit.all():
+                    self.closed = False
+                self._joins.append(np.stack([self._prev_comp[at[hit]], full[bottom[hit]]], 1))
+        top = np.flatnonzero(used & (z == self._z(b.z1)))
+        order = np.argsort(keys[top], kind="stable")
+        self._prev_keys, self._prev_comp = keys[top][order], full[top][order]
+        if any(self.origin):
+            mesh = mesh.translated(self.origin)
+        self.area += mesh.area_mm2
+        self.volume += mesh.volume_mm3
+        return mesh
+
+    @property
+    def watertight(self) -> bool:
+        """Every seam closed and no open edge elsewhere (nor on the last brick's top)."""
+        return self.closed and (self._prev_top is None or len(self._prev_top) == 0)
+
+    @property
+    def bodies(self) -> int:
+        """Connected pieces of the joined surface."""
+        return _components(self._pieces, self._joins)[0] if self._pieces else 0
+
+
+def tiled_report(
+    summary: dict, stitch: MeshStitch, lattice: Lattice, domain: Domain, grid: Grid, *, mesher
+) -> dict:
+    """The report of a tiled run: an untiled report's keys (same values, up to float
+    rounding), and ``tiled`` (bricks, rows per brick, devices)."""
+    from scaffold.generate import _versions, design_report, region_report
+    from scaffold.meshing import default_mesher
+
+    devices = summary["devices"]
+    bodies = stitch.bodies
+    return {
+        **design_report(lattice, domain, grid),
+        "tiled": {
+            "bricks": summary["bricks"],
+            "brick_rows": summary["brick_rows"],
+            "devices": devices,
+        },
+        "porosity_target": summary["porosity_target"],
+        "porosity_voxel": summary["porosity_voxel"],
+        "porosity_mesh": 1.0 - stitch.volume / domain.volume_mm3,
+        **summary["describe"],
+        "level_corrections": summary["level_corrections"],
+        **region_report(summary["regions"]),
+        "watertight": stitch.watertight,
+        "triangles": stitch.triangles,
+        "vertices": stitch.vertices,
+        "surface_area_mm2": stitch.area,
+        "solid_volume_mm3": stitch.volume,
+        "domain_volume_mm3": domain.volume_mm3,
+        "euler_number": stitch.euler,
+        "genus": (2 * bodies - stitch.euler) // 2,
+        "bodies": bodies,
+        "islands": summary["islands"],
+        "device": ",".join(devices),
+        "mesher": mesher or default_mesher("cpu" if devices[0].startswith("dask") else devices[0]),
+        "timings_s": summary["timings_s"],
+        "versions": _versions(),
+    }
+
+
+def _vertex_keys(vertices: np.ndarray) -> np.ndarray:
+    """Sortable byte keys of float32 vertex coordinates (bitwise-equal vertices, equal keys)."""
+    v = np.ascontiguousarray(vertices, dtype=np.float32)
+    return v.view(np.dtype((np.void, 12))).ravel()
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,8 @@ import trimesh
 
 from scaffold.design import Domain, Grid, Lattice
 from scaffold.generate import BYTES_PER_NODE, generate
-from scaffold.tiled import brick_seams, iter_tiled, plan_bricks
+from scaffold.grading import Blend, Fractal
+from scaffold.tiled import MeshStitch, brick_seams, iter_tiled, plan_bricks, tiled_report
 
 
 def canonical(mesh):
@@ -53,53 +54,178 @@ def test_plan_bricks_share_planes_and_cover_grid():
         plan_bricks(grid, max_memory=1000)
 
 
-@pytest.mark.parametrize("mesher", ["skimage", "vtk"])
-@pytest.mark.parametrize(
-    ("lattice", "domain"),
-    [
-        (Lattice(surface="gyroid", porosity=0.7, cell_size=2.0), Domain.box(5, 5, 5)),
-        (
-            Lattice(surface="schwarz-d", porosity="linear:z:0.5:0.8", cell_size=2.0),
-            Domain.cylinder(5, 5),
+DESIGNS = {
+    "uniform": (Lattice(surface="gyroid", porosity=0.7, cell_size=2.0), Domain.box(5, 5, 5)),
+    "graded": (
+        Lattice(surface="schwarz-d", porosity="linear:z:0.5:0.8", cell_size=2.0),
+        Domain.cylinder(5, 5),
+    ),
+    "islands": (Lattice(surface="gyroid", porosity=0.8, cell_size=2.5), Domain.sphere(7.3)),
+    "blended": (
+        Lattice(
+            surface="gyroid", porosity=0.65, cell_size=2.0, blend=Blend.parse("schwarz-d:x:2.5:1")
         ),
-        (Lattice(surface="gyroid", porosity=0.8, cell_size=2.5), Domain.sphere(7.3)),  # islands
-    ],
-)
-def test_tiled_equals_untiled(lattice, domain, mesher):
-    from scaffold.meshing import vtk_available
+        Domain.box(5, 4, 4),
+    ),
+    "fractal": (
+        Lattice(
+            surface="gyroid", porosity=0.7, cell_size=2.0, fractal=Fractal(ratio=3, amplitude=0.3)
+        ),
+        Domain.box(4, 4, 5),
+    ),
+    "shelled": (
+        Lattice(surface="gyroid", porosity=0.7, cell_size=2.0),
+        Domain.cylinder(5, 4, shell=0.4),
+    ),
+    # the design of issue 21's report: graded, blended, hierarchical and shelled at once
+    "all": (
+        Lattice(
+            surface="gyroid",
+            porosity="linear:z:0.6:0.8",
+            cell_size=2.0,
+            blend=Blend.parse("schwarz-d:radial:2:1"),
+            fractal=Fractal(ratio=3, amplitude=0.3),
+        ),
+        Domain.cylinder(6, 3, shell=0.4),
+    ),
+}
 
-    if mesher == "vtk" and not vtk_available():
-        pytest.skip("VTK (the 'fast' extra) is not installed")
+
+def tiled_and_untiled(name, mesher, rows=7):
+    lattice, domain = DESIGNS[name]
     grid = Grid.covering(domain, voxel=0.1)
     whole = generate(lattice, domain, grid, mesher=mesher)
-    budget = grid.nodes * BYTES_PER_NODE * 1.5  # the proxy grid is the grid itself
+    stitch = MeshStitch(grid, domain.origin)
     bricks, summary = run_tiled(
-        lattice, domain, grid, max_memory=budget / 6, proxy_memory=budget, mesher=mesher
+        lattice, domain, grid, max_memory=grid.shape[1] * grid.shape[2] * 40 * rows, mesher=mesher
     )
+    for b in bricks:
+        stitch.add(b)
+    report = tiled_report(summary, stitch, lattice, domain, grid, mesher=mesher)
+    return whole, bricks, report
+
+
+@pytest.mark.parametrize("name", list(DESIGNS))
+def test_tiled_equals_untiled(name):
+    """Same level, same cleanup, same triangles (up to float32 rounding) and the same report."""
+    whole, bricks, report = tiled_and_untiled(name, "skimage")
     assert len(bricks) >= 5
-    # same level, so the very same cubes: the same triangles, up to order and the float32
-    # rounding of a brick's local coordinate (one ulp; shared-plane vertices are bitwise equal)
-    assert summary["level"] == pytest.approx(whole.report.get("level", summary["level"]))
+    assert report["triangles"] == whole.report["triangles"] == len(merged(bricks).faces)
     from scipy.spatial import cKDTree
 
     ours, theirs = canonical(merged(bricks)), canonical(whole.mesh)
     assert ours.shape == theirs.shape
     dist, _ = cKDTree(theirs).query(ours)
     assert dist.max() < 1e-5
-    assert summary["islands"]["count"] == whole.report["islands"]["count"]
-    # the per-region porosity adds up brick by brick to the untiled report's
-    from scaffold.generate import region_report
+    _same_report(report, whole.report)
 
-    got = region_report(summary["regions"])
-    assert got["porosity_region_size_mm"] == whole.report["porosity_region_size_mm"]
-    pairs = zip(got["porosity_regions"], whole.report["porosity_regions"], strict=True)
+
+@pytest.mark.parametrize("name", ["islands", "all"])
+def test_tiled_equals_untiled_vtk(name):
+    from scaffold.meshing import vtk_available
+
+    if not vtk_available():
+        pytest.skip("VTK (the 'fast' extra) is not installed")
+    whole, bricks, report = tiled_and_untiled(name, "vtk")
+    ours, theirs = canonical(merged(bricks)), canonical(whole.mesh)
+    assert ours.shape == theirs.shape
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(theirs).query(ours)[0].max() < 1e-5
+    _same_report(report, whole.report)
+
+
+def _same_report(tiled, whole):
+    """Every key of the untiled report, filled wherever the untiled one is, with its value."""
+    for key, value in whole.items():
+        assert key in tiled, key
+        if value is not None:
+            assert tiled[key] is not None, key
+    exact = ("triangles", "vertices", "euler_number", "genus", "bodies", "watertight",
+             "level_corrections", "porosity_reachable", "mesher", "device")  # fmt: skip
+    for key in exact:
+        assert tiled[key] == whole[key], key
+    # float64 sums in another order: equal to rounding
+    for key in ("porosity_target", "porosity_voxel", "porosity_region_max_error"):
+        assert tiled[key] == pytest.approx(whole[key], abs=1e-12), key
+    for key in ("porosity_mesh", "surface_area_mm2", "solid_volume_mm3"):
+        assert tiled[key] == pytest.approx(whole[key], rel=1e-6), key
+    if "level" in whole:
+        assert tiled["level"] == pytest.approx(whole["level"], abs=1e-12)
+    else:
+        assert tiled["grading"]["offset_max"] == pytest.approx(
+            whole["grading"]["offset_max"], abs=1e-9
+        )
+    for key in ("count", "removed", "cavities"):
+        assert tiled["islands"][key] == whole["islands"][key], key
+    for key in ("volume_mm3", "cavity_volume_mm3"):
+        assert tiled["islands"][key] == pytest.approx(whole["islands"][key], abs=1e-12), key
+    pairs = zip(tiled["porosity_regions"], whole["porosity_regions"], strict=True)
     for a, b in pairs:
         assert a["bounds_mm"] == b["bounds_mm"]
-        assert a["target"] == pytest.approx(b["target"], abs=1e-9)
-        # a node's voxel fraction uses the field's slope, one-sided on a brick's edge rows: a
-        # few 1e-6 of the domain, which a region of 0.2 % of it sees as ~1e-3
-        off = abs(a["achieved"] - b["achieved"])
-        assert off < 2e-3 and off * a["volume_fraction"] < 2e-5
+        assert a["target"] == pytest.approx(b["target"], abs=1e-12)
+        assert a["achieved"] == pytest.approx(b["achieved"], abs=1e-12)
+
+
+def _phantom():
+    """A solid field with every case the cleanup meets, on a 40 x 24 x 32 grid: a main body,
+    loose pieces (one inside a closed pore, one that is a shell round a bubble, one in a
+    single row), closed pores, and pieces that cross rows shared by bricks."""
+    nz, ny, nx = 40, 24, 32
+    z, y, x = np.mgrid[0:nz, 0:ny, 0:nx].astype(np.float32)
+    f = np.ones((nz, ny, nx), np.float32)
+    body = (x > 2) & (x < 21) & (y > 2) & (y < 21) & (z > 2) & (z < 37)
+    f[body] = -1.0
+    f[(x > 5) & (x < 9) & (y > 5) & (y < 9) & (z > 8) & (z < 20)] = 0.5  # closed pore
+    f[(x == 7) & (y == 7) & (z > 11) & (z < 15)] = -0.3  # loose piece inside it
+    f[(x > 12) & (x < 18) & (y > 12) & (y < 18) & (z > 20) & (z < 28)] = 0.7  # another pore
+    f[1, 1, 1:20] = -0.2  # a loose rod in one row, outside the body
+    r = np.sqrt((x - 11.5) ** 2 + (y - 11.5) ** 2 + (z - 5.5) ** 2)
+    shell = (r > 3.0) & (r < 4.2)
+    f[shell] = 0.6  # a void shell inside the body (a closed pore) ...
+    f[r <= 1.5] = -0.4  # ... round a solid ball: a loose piece
+    ball = np.sqrt((x - 11.5) ** 2 + (y - 11.5) ** 2 + (z - 31.5) ** 2)
+    f[(ball > 2.0) & (ball < 3.2)] = 0.8  # a void bubble ...
+    f[(ball > 3.2) & (ball < 4.0)] = -0.5  # ... round solid shell, itself in a void pocket
+    f[(ball >= 4.0) & (ball < 4.6)] = 0.9
+    f[(x > 14) & (x < 16) & (y == 3) & (z > 4) & (z < 30)] = 0.4  # a groove open to outside
+    out = np.sqrt((x - 26.5) ** 2 + (y - 11.5) ** 2 + (z - 14.5) ** 2)
+    f[(out > 1.5) & (out < 3.0)] = -0.6  # a loose shell outside the body: once it is made
+    # void, the bubble it holds is open to the outside and is not filled
+    return f + np.float32(0.01) * np.sin(x + 2 * y + 3 * z)
+
+
+@pytest.mark.parametrize("rows", [3, 4, 7, 40])
+@pytest.mark.parametrize("keep", [False, True])
+def test_brick_cleanup_equals_remove_islands(rows, keep):
+    """Bricks labelled apart and joined give remove_islands' pieces, counts and field."""
+    from scipy import ndimage
+
+    from scaffold.meshing import remove_islands
+    from scaffold.tiled import LabelJoin, _label, apply_flips, summarize_labels
+
+    f = _phantom()
+    grid = Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape)
+    whole = f.copy()
+    islands = remove_islands(whole, grid, keep=keep)
+    assert islands.count >= 4 and islands.cavities >= 2
+    before = ndimage.label(f > 0)[1] - 1  # closed pores before the loose pieces are made void
+    assert before > islands.cavities or keep  # so the order of the two steps is tested
+    bricks = plan_bricks(grid, max_memory=f.shape[1] * f.shape[2] * 40 * rows)
+    join, pieces = LabelJoin(), []
+    for b in bricks:
+        extent = f[b.e0 : b.z1 + 1].copy()
+        labelled = _label(extent)
+        join.add(summarize_labels(*labelled, b, None))
+        pieces.append((b, extent, labelled))
+    cleanup = join.cleanup(keep=keep)
+    assert (cleanup.count, cleanup.cavities) == (islands.count, islands.cavities)
+    assert cleanup.loose_nodes * 0.1**3 == pytest.approx(islands.volume_mm3)
+    assert cleanup.cavity_nodes * 0.1**3 == pytest.approx(islands.cavity_volume_mm3)
+    for b, extent, (solid, _, void, _) in pieces:
+        apply_flips(extent, solid, void, cleanup.flips[b.index])
+        np.testing.assert_array_equal(extent, whole[b.e0 : b.z1 + 1])  # halo rows too
+    assert ndimage.label(whole <= 0)[1] == (1 if not keep else 1 + islands.count)
 
 
 def test_seams_close_and_file_is_watertight(tmp_path):

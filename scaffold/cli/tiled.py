@@ -6,8 +6,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
-
 
 def _devices(spec: str | None) -> list[str] | None:
     from scaffold.device import cuda_devices
@@ -45,9 +43,8 @@ def run_tiled(args, lattice, domain, grid, region_size=None, outputs=None) -> di
     :class:`~scaffold.io.files.OutputSet`, when given); returns the report."""
     from tqdm import tqdm
 
-    from scaffold.generate import _versions, design_report, region_report
     from scaffold.io.mesh import stl_stream
-    from scaffold.tiled import brick_seams, iter_tiled
+    from scaffold.tiled import MeshStitch, iter_tiled, tiled_report
 
     if Path(args.output).suffix.lower() != ".stl" or args.ascii:
         raise ValueError("tiled generation streams binary STL: use -o FILE.stl without --ascii")
@@ -69,9 +66,7 @@ def run_tiled(args, lattice, domain, grid, region_size=None, outputs=None) -> di
         bar.total = total
         bar.update(done - bar.n)
 
-    area = volume = 0.0
-    triangles, euler, bad, prev_top = 0, 0, 0, None
-    seams_ok = True
+    stitch = MeshStitch(grid, domain.origin)
     summary = {}
     try:
         with stl_stream(args.output, outputs=outputs) as add:
@@ -85,28 +80,15 @@ def run_tiled(args, lattice, domain, grid, region_size=None, outputs=None) -> di
                 keep_islands=args.keep_islands,
                 mesher=args.mesher,
                 region_size=region_size,
+                correct_regions=args.correct,
                 client=client,
                 progress=progress,
             ):
                 if isinstance(item, dict):
                     summary = item
                     continue
-                mesh, b = item.mesh, item.brick
-                z = lambda row: np.float32(row * grid.voxel + grid.origin[2])  # noqa: E731
-                seams = brick_seams(mesh, z(b.z0), z(b.z1))
-                if prev_top is not None and not np.array_equal(prev_top, seams.bottom):
-                    seams_ok = False
-                prev_top = seams.top
-                bad += seams.stray + seams.overused
-                euler += seams.euler
-                area += mesh.area_mm2
-                volume += mesh.volume_mm3
-                triangles += len(mesh.faces)
-                add(mesh)
-            watertight = (
-                seams_ok and bad == 0 and len(prev_top if prev_top is not None else []) == 0
-            )
-            if not watertight:
+                add(stitch.add(item))
+            if not stitch.watertight:
                 raise ValueError("the tiled mesh does not close at its seams; nothing was written")
     finally:
         bar.close()
@@ -114,25 +96,4 @@ def run_tiled(args, lattice, domain, grid, region_size=None, outputs=None) -> di
             client.close()
         if cluster is not None:
             cluster.close()
-    return {
-        **design_report(lattice, domain, grid),
-        "tiled": {
-            k: summary[k] for k in ("bricks", "brick_rows", "devices", "proxy_grid_nodes_zyx")
-        },
-        "porosity_target": summary["porosity_target"],
-        "porosity_voxel": summary["porosity_voxel"],
-        "porosity_mesh": 1.0 - volume / domain.volume_mm3,
-        **region_report(summary["regions"]),
-        "level": summary["level"],
-        "watertight": watertight,
-        "triangles": triangles,
-        "surface_area_mm2": area,
-        "solid_volume_mm3": volume,
-        "domain_volume_mm3": domain.volume_mm3,
-        "euler_number": euler,
-        "bodies": 1 if summary["islands"]["removed"] else None,
-        "islands": {**summary["islands"], "volume_mm3": None, "cavity_volume_mm3": None},
-        "device": ",".join(summary["devices"]),
-        "timings_s": summary["timings_s"],
-        "versions": _versions(),
-    }
+    return tiled_report(summary, stitch, lattice, domain, grid, mesher=args.mesher)

@@ -556,11 +556,15 @@ def iter_tiled(
     def run(fn, chosen, extras, **kwargs):
         """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order."""
         if client is not None:
-            shared = client.scatter(builder, broadcast=True)
+            shared = client.scatter(builder, broadcast=True, hash=False)
             futures = client.map(
                 fn, chosen, extras, builder=shared, device="cpu", pure=False, **kwargs
             )
-            return (f.result() for f in futures)
+
+            def results(held=shared):  # the scattered builder lives until every result is in
+                yield from (f.result() for f in futures)
+
+            return results()
 
         def call(pair):
             b, extra = pair

@@ -34,6 +34,53 @@ def _leftovers(folder):
     return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
 
 
+# item 1 ---------------------------------------------------------------------------------------
+
+ISSUE_DESIGN = [
+    "generate", "--porosity", "linear:z:0.6:0.8", "--cylinder", "6", "3", "--cell-size", "2",
+    "--blend", "schwarz-d:radial:2:1", "--fractal", "3:0.3", "--shell", "0.4", "--voxel", "0.1",
+    "--mesher", "skimage", "-q",
+]  # fmt: skip
+
+
+def _null_paths(value, path=""):
+    if value is None:
+        return [path]
+    if isinstance(value, dict):
+        return [p for k, v in value.items() for p in _null_paths(v, f"{path}.{k}")]
+    return []
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_tiled_is_untiled_for_a_graded_blended_fractal_shelled_design(tmp_path, keep):
+    """The issue's design with and without --max-memory: the same triangles, porosity, islands
+    and report, with no null fields."""
+    from scipy.spatial import cKDTree
+
+    extra = ["--keep-islands"] if keep else []
+    runs = {}
+    for name, tiling in (("whole", []), ("tiled", ["--max-memory", "0.001"])):
+        out, rep = tmp_path / f"{name}.stl", tmp_path / f"{name}.json"
+        assert main([*ISSUE_DESIGN, *extra, *tiling, "-o", str(out), "--report", str(rep)]) == 0
+        runs[name] = (trimesh.load(out), json.loads(rep.read_text()))
+    (whole, u), (tiled, t) = runs["whole"], runs["tiled"]
+    assert t["tiled"]["bricks"] >= 5
+    assert set(u) - {"timings_s"} <= set(t)
+    assert _null_paths(t) == _null_paths(u) == []
+    for key in ("triangles", "vertices", "euler_number", "genus", "bodies", "islands",
+                "level_corrections", "porosity_reachable", "mesher", "watertight"):  # fmt: skip
+        assert t[key] == u[key], key
+    assert t["porosity_voxel"] == pytest.approx(u["porosity_voxel"], abs=1e-12)
+    assert t["porosity_mesh"] == pytest.approx(u["porosity_mesh"], abs=1e-7)
+    assert u["islands"]["count"] > 0  # the design has loose pieces, found alike
+    assert len(tiled.faces) == len(whole.faces) == u["triangles"]
+    a = np.sort(whole.triangles.reshape(len(whole.faces), 9), axis=0)
+    b = np.sort(tiled.triangles.reshape(len(tiled.faces), 9), axis=0)
+    assert np.abs(a - b).max() < 1e-5  # each coordinate column matches
+    dist, _ = cKDTree(whole.vertices).query(tiled.vertices)
+    assert dist.max() < 1e-5 and len(tiled.vertices) == len(whole.vertices) == u["vertices"]
+
+
 # item 2 ---------------------------------------------------------------------------------------
 
 

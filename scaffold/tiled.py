@@ -91,8 +91,8 @@ def plan_bricks(grid: Grid, *, max_memory: float, workers: int = 1) -> list[Bric
     rows = int(max_memory // (per_row * max(1, workers)))
     if rows < 3:
         raise ValueError(
-            f"--max-memory {max_memory / 1e9:.2f} GB is too small: one brick of three "
-            f"{nx} x {ny} node rows needs {3 * per_row / 1e9:.2f} GB"
+            f"--max-memory {max_memory / 1e9:.2f} GB is too small: one brick of two "
+            f"{nx} x {ny} node rows and its halo row needs {3 * per_row / 1e9:.2f} GB"
         )
     step = rows - 2  # rows - 1 meshed rows and the halo row
     bricks, z0 = [], 0

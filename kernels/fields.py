@@ -176,3 +176,125 @@ def porosity_counts_kernel(domain: str):
         wp.atomic_add(counts, 1, solid)
 
     return porosity_counts
+
+
+@functools.cache
+def lattice_terms_kernel(surface: str, kind: str, domain: str):
+    """Kernel writing the two terms of the solid function apart: ``kind(phi(q), 0)`` and the
+    domain's signed distance (mm), so the solid function at any level can be formed from them.
+
+    Parameters: as :func:`solid_field_kernel` without ``level`` and ``sdf_scale`` (``origin``,
+    ``spacing``, ``z0``, ``zw``, ``inv_cell``, ``terms``, ``size``, ``mesh``); outputs
+    ``lattice: array3d float32`` and ``distance: array3d float32 [mm]``. ``lattice - level``
+    is bitwise the solid kind's value at ``level``.
+    """
+    surf = SURFACES[surface]
+    solid = KINDS[kind]
+    sdf = DOMAINS[domain]
+
+    @wp.kernel(module="unique")
+    def lattice_terms(
+        origin: wp.vec3,
+        spacing: wp.vec3,
+        z0: int,
+        zw: int,
+        inv_cell: wp.vec3,
+        terms: wp.array2d(dtype=float),
+        size: wp.vec3,
+        mesh: wp.uint64,
+        lattice: wp.array3d(dtype=float),
+        distance: wp.array3d(dtype=float),
+    ):
+        t, j, k = wp.tid()
+        p = node_position(t + z0, j, k, origin, spacing)
+        q = wp.cw_mul(p, inv_cell) * TWO_PI
+        lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
+        distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
+
+    return lattice_terms
+
+
+@wp.func
+def field_at_level(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    i: int,
+    j: int,
+    k: int,
+    level: float,
+    sdf_scale: float,
+    h: float,
+) -> float:
+    """The solid function at ``level`` from its two terms: bitwise ``solid_field_kernel``'s."""
+    return close_against(lattice[i, j, k] - level, distance[i, j, k], sdf_scale, h)
+
+
+@wp.func
+def level_slope(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    i: int,
+    j: int,
+    k: int,
+    level: float,
+    sdf_scale: float,
+    h: float,
+) -> float:
+    """:func:`central_slope` of the solid function at ``level`` (from its two terms)."""
+    nz = lattice.shape[0]
+    ny = lattice.shape[1]
+    nx = lattice.shape[2]
+    i0 = wp.max(i - 1, 0)
+    i1 = wp.min(i + 1, nz - 1)
+    j0 = wp.max(j - 1, 0)
+    j1 = wp.min(j + 1, ny - 1)
+    k0 = wp.max(k - 1, 0)
+    k1 = wp.min(k + 1, nx - 1)
+    gz = (
+        field_at_level(lattice, distance, i1, j, k, level, sdf_scale, h)
+        - field_at_level(lattice, distance, i0, j, k, level, sdf_scale, h)
+    ) / (float(i1 - i0) * h)
+    gy = (
+        field_at_level(lattice, distance, i, j1, k, level, sdf_scale, h)
+        - field_at_level(lattice, distance, i, j0, k, level, sdf_scale, h)
+    ) / (float(j1 - j0) * h)
+    gx = (
+        field_at_level(lattice, distance, i, j, k1, level, sdf_scale, h)
+        - field_at_level(lattice, distance, i, j, k0, level, sdf_scale, h)
+    ) / (float(k1 - k0) * h)
+    return wp.sqrt(gx * gx + gy * gy + gz * gz)
+
+
+@wp.kernel
+def level_counts_kernel(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    spacing: wp.vec3,
+    z0: int,
+    zw: int,
+    levels: wp.array(dtype=float),
+    sdf_scale: float,
+    counts: wp.array(dtype=wp.float64),
+):
+    """``porosity_counts_kernel``'s volumes of the solid function at several levels at once,
+    from its two terms (:func:`lattice_terms_kernel`), one thread per (z, y) row.
+
+    Output ``counts: array float64 (1 + L,)`` accumulates ``[domain volume, solid volume at
+    levels[0], ...]`` in voxels; each is bitwise what ``porosity_counts_kernel`` adds for the
+    field evaluated at that level. ``z0`` (grid row) is unused: the distance is stored.
+    """
+    t, j = wp.tid()
+    i = t + zw
+    h = spacing[0]
+    inside = wp.float64(0.0)
+    for k in range(lattice.shape[2]):
+        inside += wp.float64(smooth_fraction(distance[i, j, k], 1.0, h))
+    wp.atomic_add(counts, 0, inside)
+    for m in range(levels.shape[0]):
+        c = levels[m]
+        solid = wp.float64(0.0)
+        for k in range(lattice.shape[2]):
+            f = field_at_level(lattice, distance, i, j, k, c, sdf_scale, h)
+            g = level_slope(lattice, distance, i, j, k, c, sdf_scale, h)
+            solid += wp.float64(smooth_fraction(f, g, h))
+        wp.atomic_add(counts, 1 + m, solid)

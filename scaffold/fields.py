@@ -179,6 +179,84 @@ def solid_field(
     return out
 
 
+def lattice_terms(
+    lattice: Lattice, domain: Domain, grid: Grid, *, device: str = "cpu", rows=None, z0: int = 0
+):
+    """The solid function's two terms on ``grid`` (or on ``rows`` rows from grid row ``z0``):
+    the solid kind of ``phi`` at level 0 and the domain's signed distance.
+
+    For a uniform lattice they give the solid function at every level
+    (:func:`level_counts`), so the level for a porosity is found from one evaluation.
+
+    Returns
+    -------
+    lattice, distance : wp.array3d float32 [z, y, x]
+        ``kind(phi, 0)`` (dimensionless) and the signed distance [mm].
+    """
+    from kernels.fields import lattice_terms_kernel
+
+    wp = warp()
+    shape = grid.shape if rows is None else (rows, *grid.shape[1:])
+    dev = resolve_device(device)
+    a = wp.empty(shape, dtype=float, device=dev)
+    d = wp.empty(shape, dtype=float, device=dev)
+    size, mesh = _domain_args(domain, dev)
+    launch_z(
+        lattice_terms_kernel(lattice.surface, lattice.kind, domain.shape),
+        shape,
+        [_vec3(grid.origin), _vec3((grid.voxel,) * 3)],
+        [
+            _vec3([1.0 / a for a in lattice.cell_size]),
+            terms_array(lattice.terms, dev),
+            size,
+            mesh,
+        ],
+        [a, d],
+        dev,
+        z0=z0,
+    )
+    return a, d
+
+
+def level_counts(
+    terms, lattice: Lattice, grid: Grid, levels, *, row0: int = 0, rows: int | None = None
+) -> np.ndarray:
+    """``[domain, solid at each level]`` volumes (voxels) from :func:`lattice_terms`: for each
+    level bitwise :func:`voxel_porosity`'s of the field evaluated at that level.
+
+    Parameters
+    ----------
+    terms : (wp.array3d, wp.array3d)
+        :func:`lattice_terms` of the grid or of a brick (with halo rows before ``row0``).
+    levels : sequence of float
+    row0, rows : int
+        As :func:`voxel_porosity`.
+
+    Returns
+    -------
+    (1 + len(levels),) float64
+    """
+    from kernels.fields import level_counts_kernel
+
+    wp = warp()
+    a, d = terms
+    counts = wp.zeros(1 + len(levels), dtype=wp.float64, device=a.device)
+    launch_z(
+        level_counts_kernel,
+        (a.shape[0] - row0 if rows is None else rows, a.shape[1]),
+        [a, d, _vec3((grid.voxel,) * 3)],
+        [
+            wp.array(np.asarray(levels, np.float32), dtype=float, device=a.device),
+            2.0 * math.pi / min(lattice.cell_size),
+        ],
+        [counts],
+        a.device,
+        private=True,
+        row0=row0,
+    )
+    return counts.numpy()
+
+
 def voxel_porosity(
     field, domain: Domain, grid: Grid, *, z0: int = 0, row0: int = 0, rows: int | None = None
 ) -> VoxelPorosity:

@@ -1,6 +1,7 @@
 """One TPMS scaffold, from specs to a closed triangle mesh and a report (no file I/O here).
 
-Stages: calibrate the level for the target porosity -> evaluate the solid function on the grid
+Stages: calibrate the level for the target porosity -> (uniform designs) solve the level on the
+grid from one evaluation of the field's two terms -> evaluate the solid function on the grid
 (Warp) -> correct the level so the *voxel* porosity meets the target (secant steps on the measured
 porosity; per region with ``correct_regions``) -> remove loose solid pieces -> marching cubes ->
 measure the mesh and the porosity per region.
@@ -27,6 +28,12 @@ POROSITY_TOLERANCE = 0.002
 """Voxel porosity is corrected until within this of the target (the promise is 0.005)."""
 
 MAX_LEVEL_CORRECTIONS = 6
+LEVEL_TOLERANCE = 1e-8
+"""A uniform design's level is solved until its voxel porosity (before cleanup) is this close to
+the target, or within one float32 step of the level that is (:func:`solve_level`)."""
+MAX_LEVEL_PASSES = 6
+LEVEL_STEP = 1e-4
+"""Level difference (units of ``phi``) of the slope in :func:`solve_level`'s Newton steps."""
 LABEL_ON_DEVICE = True
 """Clean a field that lives on a GPU there (union-find, :mod:`kernels.components`) rather than
 copying it to the host for SciPy's labels. Both give the same pieces (tested on CPU and CUDA);
@@ -137,6 +144,25 @@ class UniformBuilder:
         self.target = SampledField.constant(lattice.porosity)
         self.target_mean = lattice.porosity
         self.previous = None
+        self.level_passes = 0
+
+    def terms(self, device, *, rows: int | None = None, z0: int = 0):
+        """The field's two terms (:func:`scaffold.fields.lattice_terms`), on the grid or on
+        ``rows`` rows from grid row ``z0``."""
+        from scaffold.fields import lattice_terms
+
+        return lattice_terms(self.lattice, self.domain, self.grid, device=device, rows=rows, z0=z0)
+
+    def level_counts(self, terms, levels, *, row0: int = 0, rows: int | None = None):
+        """``[domain, solid at each level]`` volumes from :meth:`terms` (they add up over
+        bricks); bitwise :meth:`counts` of the field evaluated at each level."""
+        from scaffold.fields import level_counts
+
+        return level_counts(terms, self.lattice, self.grid, levels, row0=row0, rows=rows)
+
+    def solve_level(self, counts_at) -> None:
+        """Set the level whose voxel porosity is the target (see :func:`solve_level`)."""
+        self.level, self.level_passes = solve_level(counts_at, self.level, self.target_mean)
 
     def evaluate(self, device, out=None, z0: int = 0):
         """The solid function on the grid, or on a brick of it starting at row ``z0``."""
@@ -175,6 +201,7 @@ class UniformBuilder:
             "level": self.level,
             "level_unit_cell": float(self.cal.level_for(self.target_mean)),
             "porosity_reachable": list(self.cal.reachable),
+            "level_passes": self.level_passes,
         }
 
 
@@ -324,6 +351,46 @@ def make_builder(
     if lattice.is_uniform and domain.shell == 0 and not correct_regions:
         return UniformBuilder(lattice, domain, grid)
     return GradedBuilder(lattice, domain, grid, region_size=region_size)
+
+
+def solve_level(counts_at, level: float, target: float) -> tuple[float, int]:
+    """The level whose voxel porosity is ``target``, for a field that depends on the level only
+    by a shift (a uniform design).
+
+    The grid's voxel porosity at level ``c`` is a smoothed quantile of the field's values inside
+    the domain: a monotone, piecewise-linear function of ``c`` whose value at any level follows
+    from one evaluation of the field's two terms (:func:`scaffold.fields.lattice_terms`). Newton
+    steps on it (the slope from a second level ``LEVEL_STEP`` above, in the same pass) reach
+    :data:`LEVEL_TOLERANCE` (or the float32 step of the level) in a few count passes, none
+    re-evaluating the lattice.
+
+    Parameters
+    ----------
+    counts_at : callable(levels) -> (1 + len(levels),) float64
+        ``[domain, solid at each level]`` volumes of the grid (voxels).
+    level : float
+        Start (the unit cell's calibrated level).
+    target : float
+        Porosity.
+
+    Returns
+    -------
+    level : float
+    passes : int
+        Count passes made.
+    """
+    c = float(np.float32(level))  # the kernels take the level in float32
+    for n in range(1, MAX_LEVEL_PASSES + 1):
+        inside, s0, s1 = (float(v) for v in counts_at([c, c + LEVEL_STEP]))
+        want = (1.0 - target) * inside
+        slope = (s1 - s0) / LEVEL_STEP
+        if abs(s0 - want) <= LEVEL_TOLERANCE * inside or not slope > 0:
+            return c, n  # on target, or flat here: the secant correction takes over
+        step = float(np.float32(c + (want - s0) / slope)) - c
+        if step == 0.0:  # within one float32 step of the level: as close as the field gets
+            return c, n
+        c += step
+    return c, MAX_LEVEL_PASSES
 
 
 def default_region_size(lattice: Lattice, domain: Domain) -> tuple[float, float, float]:
@@ -511,9 +578,12 @@ def _labels_on_device(device) -> bool:
 def settle(builder, device: str, *, keep_islands: bool = False, correct_regions: bool = False):
     """Evaluate, clean and correct until the voxel porosity meets the target.
 
-    Each round evaluates the field, removes loose pieces and fills closed pores (so the
+    A uniform design's level is first solved on the grid from one evaluation of the field's two
+    terms (:func:`solve_level`: the voxel porosity of the raw field on target to 1e-8). Each
+    round then evaluates the field, removes loose pieces and fills closed pores (so the
     correction sees the final solid) and measures the porosity; secant steps (per region with
-    ``correct_regions``) follow until within tolerance or ``MAX_LEVEL_CORRECTIONS``.
+    ``correct_regions``) follow until within tolerance or ``MAX_LEVEL_CORRECTIONS`` (a uniform
+    design needs them only where the cleanup moves the porosity past the tolerance).
 
     Returns
     -------
@@ -532,6 +602,10 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     field_arr = None
     iterations = 0
     builder.islands_time = 0.0
+    if hasattr(builder, "solve_level"):  # uniform: the level from one evaluation
+        terms = builder.terms(device)
+        builder.solve_level(lambda levels: builder.level_counts(terms, levels))
+        del terms
     while True:
         field_arr = builder.evaluate(device, out=field_arr)
         t_islands = time.perf_counter()

@@ -420,6 +420,13 @@ def count_brick(builder, brick: Brick, device: str, flips: Flips) -> np.ndarray:
     return _brick_counts(builder, field, brick)
 
 
+def _level_task(brick: Brick, extra, *, builder, device: str, levels):
+    """Level-search task: one brick's owned volumes at several levels, from the field's two
+    terms (:meth:`~scaffold.generate.UniformBuilder.level_counts`)."""
+    terms = builder.terms(device, rows=brick.rows + brick.halo, z0=brick.e0)
+    return builder.level_counts(terms, levels, row0=brick.halo, rows=brick.owned)
+
+
 def _label_task(brick: Brick, extra, *, builder, device: str, labels: bool):
     """First-pass task (module level, so Dask can ship it)."""
     return label_brick(builder, brick, device, labels=labels)
@@ -630,8 +637,9 @@ def iter_tiled(
 
 
 def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, correct_regions: bool):
-    """:func:`scaffold.generate.settle` brick by brick: each round labels every brick, decides
-    the cleanup over the whole grid, recounts the bricks it changes and corrects the level.
+    """:func:`scaffold.generate.settle` brick by brick: a uniform design's level is solved from
+    passes over the bricks' field terms; then each round labels every brick, decides the
+    cleanup over the whole grid, recounts the bricks it changes and corrects the level.
 
     ``run(fn, bricks, extras, **kwargs)`` maps a task over bricks in order (threads, devices or
     Dask). Returns (achieved porosity, level corrections, the final :class:`Cleanup`, or None
@@ -642,6 +650,15 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
 
     iterations = 0
     none = [None] * len(bricks)
+    if hasattr(builder, "solve_level"):  # uniform: the level from one evaluation, as untiled
+
+        def counts_at(levels):
+            total = 0.0
+            for c in run(_level_task, bricks, none, levels=levels):
+                total = total + c
+            return total
+
+        builder.solve_level(counts_at)
     while True:
         join = LabelJoin()
         counts = []

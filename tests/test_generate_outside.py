@@ -81,6 +81,66 @@ def test_tiled_is_untiled_for_a_graded_blended_fractal_shelled_design(tmp_path, 
     assert dist.max() < 1e-5 and len(tiled.vertices) == len(whole.vertices) == u["vertices"]
 
 
+# the level from one evaluation (issue 21, Why) -------------------------------------------------
+
+
+def _secant_level(builder, device, tolerance=1e-8, steps=40):
+    """The secant correction on the evaluated field, run to the float32 resolution of the
+    level: (level, porosity) closest to the target."""
+    best = None
+    for _ in range(steps):
+        achieved = builder.measure(builder.evaluate(device))
+        if best is None or abs(achieved - builder.target_mean) < abs(best[1] - builder.target_mean):
+            best = (builder.level, achieved)
+        if abs(achieved - builder.target_mean) <= tolerance:
+            break
+        builder.step(achieved)
+    return best
+
+
+@pytest.mark.parametrize(
+    ("kind", "domain", "porosity"),
+    [("network", ("box", 6, 6, 6), 0.7), ("sheet", ("cylinder", 6, 5), 0.6),
+     ("network", ("sphere", 6), 0.8)],
+)  # fmt: skip
+def test_quantile_level_is_the_secant_level(device, kind, domain, porosity):
+    """The level solved from one evaluation of the field's terms gives the porosity the secant
+    correction converges to, to 1e-6 of the grid, without evaluating the lattice again."""
+    from scaffold.design import Domain, Grid, Lattice
+    from scaffold.generate import UniformBuilder
+
+    lattice = Lattice(surface="gyroid", kind=kind, porosity=porosity, cell_size=2.0)
+    dom = getattr(Domain, domain[0])(*domain[1:])
+    grid = Grid.covering(dom, nodes=64)
+    secant_level, secant_porosity = _secant_level(UniformBuilder(lattice, dom, grid), device)
+
+    q = UniformBuilder(lattice, dom, grid)
+    start = q.level
+    terms = q.terms(device)
+    q.solve_level(lambda levels: q.level_counts(terms, levels))
+    assert 1 <= q.level_passes <= 4 and q.level != start
+    field = q.evaluate(device)
+    # the terms' counts at a level are the evaluated field's, bit for bit
+    np.testing.assert_array_equal(q.level_counts(terms, [q.level]), q.counts(field))
+    quantile_porosity = q.measure(field)
+    assert abs(quantile_porosity - secant_porosity) <= 1e-6
+    assert abs(quantile_porosity - porosity) <= 1e-6
+    assert q.level == pytest.approx(secant_level, abs=1e-5)
+
+
+def test_uniform_generate_needs_no_level_correction():
+    """A uniform design is on target from the solved level: no secant round, and the report
+    says how many count passes it took."""
+    from scaffold.design import Domain, Grid, Lattice
+    from scaffold.generate import generate
+
+    lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.0)
+    domain = Domain.box(4, 4, 4)
+    report = generate(lattice, domain, Grid.covering(domain, nodes=48), keep_islands=True).report
+    assert report["level_corrections"] == 0 and 1 <= report["level_passes"] <= 4
+    assert abs(report["porosity_voxel"] - 0.7) <= 1e-6
+
+
 # item 2 ---------------------------------------------------------------------------------------
 
 

@@ -229,18 +229,38 @@ def field_at_level(
     return close_against(lattice[i, j, k] - level, distance[i, j, k], sdf_scale, h)
 
 
+@wp.kernel
+def field_from_terms_kernel(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    z0: int,
+    zw: int,
+    level: float,
+    sdf_scale: float,
+    h: float,
+    field: wp.array3d(dtype=float),
+):
+    """The solid function at ``level`` from its two terms, bitwise ``solid_field_kernel``'s
+    (``field`` may be ``lattice`` itself: each node reads and writes only its own values).
+    ``z0, zw`` as the other launches over z slabs (``z0`` unused)."""
+    t, j, k = wp.tid()
+    i = t + zw
+    field[i, j, k] = field_at_level(lattice, distance, i, j, k, level, sdf_scale, h)
+
+
 @wp.func
-def level_slope(
+def _fraction3(
     lattice: wp.array3d(dtype=float),
     distance: wp.array3d(dtype=float),
     i: int,
     j: int,
     k: int,
-    level: float,
+    levels: wp.vec3,
     sdf_scale: float,
     h: float,
-) -> float:
-    """:func:`central_slope` of the solid function at ``level`` (from its two terms)."""
+) -> wp.vec3:
+    """:func:`smooth_fraction` of node ``[i, j, k]`` at three levels, with
+    :func:`central_slope`'s stencil (each term read once for the three levels)."""
     nz = lattice.shape[0]
     ny = lattice.shape[1]
     nx = lattice.shape[2]
@@ -250,19 +270,38 @@ def level_slope(
     j1 = wp.min(j + 1, ny - 1)
     k0 = wp.max(k - 1, 0)
     k1 = wp.min(k + 1, nx - 1)
-    gz = (
-        field_at_level(lattice, distance, i1, j, k, level, sdf_scale, h)
-        - field_at_level(lattice, distance, i0, j, k, level, sdf_scale, h)
-    ) / (float(i1 - i0) * h)
-    gy = (
-        field_at_level(lattice, distance, i, j1, k, level, sdf_scale, h)
-        - field_at_level(lattice, distance, i, j0, k, level, sdf_scale, h)
-    ) / (float(j1 - j0) * h)
-    gx = (
-        field_at_level(lattice, distance, i, j, k1, level, sdf_scale, h)
-        - field_at_level(lattice, distance, i, j, k0, level, sdf_scale, h)
-    ) / (float(k1 - k0) * h)
-    return wp.sqrt(gx * gx + gy * gy + gz * gz)
+    a = lattice[i, j, k]
+    d = distance[i, j, k]
+    az0 = lattice[i0, j, k]
+    dz0 = distance[i0, j, k]
+    az1 = lattice[i1, j, k]
+    dz1 = distance[i1, j, k]
+    ay0 = lattice[i, j0, k]
+    dy0 = distance[i, j0, k]
+    ay1 = lattice[i, j1, k]
+    dy1 = distance[i, j1, k]
+    ax0 = lattice[i, j, k0]
+    dx0 = distance[i, j, k0]
+    ax1 = lattice[i, j, k1]
+    dx1 = distance[i, j, k1]
+    hz = float(i1 - i0) * h
+    hy = float(j1 - j0) * h
+    hx = float(k1 - k0) * h
+    out = wp.vec3(0.0, 0.0, 0.0)
+    for m in range(3):
+        c = levels[m]
+        gz = (
+            close_against(az1 - c, dz1, sdf_scale, h) - close_against(az0 - c, dz0, sdf_scale, h)
+        ) / hz
+        gy = (
+            close_against(ay1 - c, dy1, sdf_scale, h) - close_against(ay0 - c, dy0, sdf_scale, h)
+        ) / hy
+        gx = (
+            close_against(ax1 - c, dx1, sdf_scale, h) - close_against(ax0 - c, dx0, sdf_scale, h)
+        ) / hx
+        g = wp.sqrt(gx * gx + gy * gy + gz * gz)
+        out[m] = smooth_fraction(close_against(a - c, d, sdf_scale, h), g, h)
+    return out
 
 
 @wp.kernel
@@ -272,29 +311,31 @@ def level_counts_kernel(
     spacing: wp.vec3,
     z0: int,
     zw: int,
-    levels: wp.array(dtype=float),
+    levels: wp.vec3,
     sdf_scale: float,
     counts: wp.array(dtype=wp.float64),
 ):
-    """``porosity_counts_kernel``'s volumes of the solid function at several levels at once,
-    from its two terms (:func:`lattice_terms_kernel`), one thread per (z, y) row.
+    """``porosity_counts_kernel``'s volumes of the solid function at three levels at once, from
+    its two terms (:func:`lattice_terms_kernel`), one thread per (z, y) row.
 
-    Output ``counts: array float64 (1 + L,)`` accumulates ``[domain volume, solid volume at
-    levels[0], ...]`` in voxels; each is bitwise what ``porosity_counts_kernel`` adds for the
-    field evaluated at that level. ``z0`` (grid row) is unused: the distance is stored.
+    Output ``counts: array float64 (4,)`` accumulates ``[domain volume, solid volume at
+    levels[0], [1], [2]]`` in voxels; each is bitwise what ``porosity_counts_kernel`` adds for
+    the field evaluated at that level. ``z0`` (grid row) is unused: the distance is stored.
     """
     t, j = wp.tid()
     i = t + zw
     h = spacing[0]
     inside = wp.float64(0.0)
+    s0 = wp.float64(0.0)
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
     for k in range(lattice.shape[2]):
         inside += wp.float64(smooth_fraction(distance[i, j, k], 1.0, h))
+        fr = _fraction3(lattice, distance, i, j, k, levels, sdf_scale, h)
+        s0 += wp.float64(fr[0])
+        s1 += wp.float64(fr[1])
+        s2 += wp.float64(fr[2])
     wp.atomic_add(counts, 0, inside)
-    for m in range(levels.shape[0]):
-        c = levels[m]
-        solid = wp.float64(0.0)
-        for k in range(lattice.shape[2]):
-            f = field_at_level(lattice, distance, i, j, k, c, sdf_scale, h)
-            g = level_slope(lattice, distance, i, j, k, c, sdf_scale, h)
-            solid += wp.float64(smooth_fraction(f, g, h))
-        wp.atomic_add(counts, 1 + m, solid)
+    wp.atomic_add(counts, 1, s0)
+    wp.atomic_add(counts, 2, s1)
+    wp.atomic_add(counts, 3, s2)

@@ -221,40 +221,56 @@ def lattice_terms(
 def level_counts(
     terms, lattice: Lattice, grid: Grid, levels, *, row0: int = 0, rows: int | None = None
 ) -> np.ndarray:
-    """``[domain, solid at each level]`` volumes (voxels) from :func:`lattice_terms`: for each
-    level bitwise :func:`voxel_porosity`'s of the field evaluated at that level.
+    """``[domain, solid at each of three levels]`` volumes (voxels) from :func:`lattice_terms`:
+    for each level bitwise :func:`voxel_porosity`'s of the field evaluated at that level.
 
     Parameters
     ----------
     terms : (wp.array3d, wp.array3d)
         :func:`lattice_terms` of the grid or of a brick (with halo rows before ``row0``).
-    levels : sequence of float
+    levels : (3,) float
     row0, rows : int
         As :func:`voxel_porosity`.
 
     Returns
     -------
-    (1 + len(levels),) float64
+    (4,) float64
     """
     from kernels.fields import level_counts_kernel
 
     wp = warp()
     a, d = terms
-    counts = wp.zeros(1 + len(levels), dtype=wp.float64, device=a.device)
+    if len(levels) != 3:
+        raise ValueError(f"level_counts takes three levels, got {len(levels)}")
+    counts = wp.zeros(4, dtype=wp.float64, device=a.device)
     launch_z(
         level_counts_kernel,
         (a.shape[0] - row0 if rows is None else rows, a.shape[1]),
         [a, d, _vec3((grid.voxel,) * 3)],
-        [
-            wp.array(np.asarray(levels, np.float32), dtype=float, device=a.device),
-            2.0 * math.pi / min(lattice.cell_size),
-        ],
+        [_vec3(levels), 2.0 * math.pi / min(lattice.cell_size)],
         [counts],
         a.device,
         private=True,
         row0=row0,
     )
     return counts.numpy()
+
+
+def field_from_terms(terms, lattice: Lattice, grid: Grid, *, level: float):
+    """The solid function at ``level`` from :func:`lattice_terms`, written over the lattice
+    term (bitwise :func:`solid_field`'s; no surface is evaluated again)."""
+    from kernels.fields import field_from_terms_kernel
+
+    a, d = terms
+    launch_z(
+        field_from_terms_kernel,
+        a.shape,
+        [a, d],
+        [float(level), 2.0 * math.pi / min(lattice.cell_size), grid.voxel],
+        [a],
+        a.device,
+    )
+    return a
 
 
 def voxel_porosity(

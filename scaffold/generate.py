@@ -32,8 +32,6 @@ LEVEL_TOLERANCE = 1e-8
 """A uniform design's level is solved until its voxel porosity (before cleanup) is this close to
 the target, or within one float32 step of the level that is (:func:`solve_level`)."""
 MAX_LEVEL_PASSES = 6
-LEVEL_STEP = 1e-4
-"""Level difference (units of ``phi``) of the slope in :func:`solve_level`'s Newton steps."""
 LABEL_ON_DEVICE = True
 """Clean a field that lives on a GPU there (union-find, :mod:`kernels.components`) rather than
 copying it to the host for SciPy's labels. Both give the same pieces (tested on CPU and CUDA);
@@ -161,8 +159,18 @@ class UniformBuilder:
         return level_counts(terms, self.lattice, self.grid, levels, row0=row0, rows=rows)
 
     def solve_level(self, counts_at) -> None:
-        """Set the level whose voxel porosity is the target (see :func:`solve_level`)."""
-        self.level, self.level_passes = solve_level(counts_at, self.level, self.target_mean)
+        """Set the level whose voxel porosity is the target (see :func:`solve_level`); the
+        first pass spans +-0.005 of porosity about the calibrated level."""
+        self.level, self.level_passes = solve_level(
+            counts_at, self.level, self.target_mean, spread=0.005 * abs(self.slope)
+        )
+
+    def field_from_terms(self, terms):
+        """The field at the solved level from :meth:`terms` (written over them; bitwise
+        :meth:`evaluate`'s)."""
+        from scaffold.fields import field_from_terms
+
+        return field_from_terms(terms, self.lattice, self.grid, level=self.level)
 
     def evaluate(self, device, out=None, z0: int = 0):
         """The solid function on the grid, or on a brick of it starting at row ``z0``."""
@@ -353,25 +361,28 @@ def make_builder(
     return GradedBuilder(lattice, domain, grid, region_size=region_size)
 
 
-def solve_level(counts_at, level: float, target: float) -> tuple[float, int]:
+def solve_level(counts_at, level: float, target: float, spread: float) -> tuple[float, int]:
     """The level whose voxel porosity is ``target``, for a field that depends on the level only
     by a shift (a uniform design).
 
     The grid's voxel porosity at level ``c`` is a smoothed quantile of the field's values inside
     the domain: a monotone, piecewise-linear function of ``c`` whose value at any level follows
-    from one evaluation of the field's two terms (:func:`scaffold.fields.lattice_terms`). Newton
-    steps on it (the slope from a second level ``LEVEL_STEP`` above, in the same pass) reach
-    :data:`LEVEL_TOLERANCE` (or the float32 step of the level) in a few count passes, none
-    re-evaluating the lattice.
+    from one evaluation of the field's two terms (:func:`scaffold.fields.lattice_terms`). Each
+    pass counts three levels ``c - spread, c, c + spread`` at once; the root of the parabola
+    through them is the next level. A pass ends the search when the middle level is on target to
+    :data:`LEVEL_TOLERANCE`, or when the parabola's root and the chord's agree to it (the
+    counts are near-linear there), which is one pass from a calibrated level.
 
     Parameters
     ----------
-    counts_at : callable(levels) -> (1 + len(levels),) float64
+    counts_at : callable((3,) levels) -> (4,) float64
         ``[domain, solid at each level]`` volumes of the grid (voxels).
     level : float
         Start (the unit cell's calibrated level).
     target : float
         Porosity.
+    spread : float
+        Level step of the first pass (units of ``phi``; a few thousandths of porosity).
 
     Returns
     -------
@@ -379,18 +390,37 @@ def solve_level(counts_at, level: float, target: float) -> tuple[float, int]:
     passes : int
         Count passes made.
     """
-    c = float(np.float32(level))  # the kernels take the level in float32
+    f32 = lambda v: float(np.float32(v))  # noqa: E731 - the kernels take levels in float32
+    c, d = f32(level), abs(spread)
     for n in range(1, MAX_LEVEL_PASSES + 1):
-        inside, s0, s1 = (float(v) for v in counts_at([c, c + LEVEL_STEP]))
-        want = (1.0 - target) * inside
-        slope = (s1 - s0) / LEVEL_STEP
-        if abs(s0 - want) <= LEVEL_TOLERANCE * inside or not slope > 0:
+        x = np.array([f32(c - d), c, f32(c + d)])
+        inside, *solid = (float(v) for v in counts_at(x))
+        y = np.asarray(solid) / inside - (1.0 - target)  # solid fraction minus the wanted one
+        if abs(y[1]) <= LEVEL_TOLERANCE or not y[2] > y[0]:
             return c, n  # on target, or flat here: the secant correction takes over
-        step = float(np.float32(c + (want - s0) / slope)) - c
-        if step == 0.0:  # within one float32 step of the level: as close as the field gets
-            return c, n
-        c += step
+        slope = (y[2] - y[0]) / (x[2] - x[0])
+        chord = x[1] - y[1] / slope
+        root = _parabola_root(x, y, near=chord)
+        bracketed = y[0] <= 0.0 <= y[2]
+        if bracketed and abs(root - chord) * slope <= LEVEL_TOLERANCE:
+            return f32(root), n
+        # the next pass centred on the estimate, spanning its uncertainty
+        ulp = float(np.spacing(np.float32(root)))
+        d = max(4 * abs(root - chord), 4 * ulp) if bracketed else max(2 * abs(root - c), d)
+        c = f32(root)
     return c, MAX_LEVEL_PASSES
+
+
+def _parabola_root(x: np.ndarray, y: np.ndarray, *, near: float) -> float:
+    """The root nearest ``near`` of the parabola through three points (the chord's if none)."""
+    a, b, c = np.polyfit(x - x[1], y, 2)
+    if abs(a) < 1e-300:
+        return near
+    disc = b * b - 4 * a * c
+    if disc < 0:
+        return near
+    roots = x[1] + (-b + np.array([-1.0, 1.0]) * np.sqrt(disc)) / (2 * a)
+    return float(roots[np.argmin(np.abs(roots - near))])
 
 
 def default_region_size(lattice: Lattice, domain: Domain) -> tuple[float, float, float]:
@@ -602,12 +632,16 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     field_arr = None
     iterations = 0
     builder.islands_time = 0.0
-    if hasattr(builder, "solve_level"):  # uniform: the level from one evaluation
+    solved = hasattr(builder, "solve_level")
+    if solved:  # uniform: the level, and the field at it, from one evaluation
         terms = builder.terms(device)
         builder.solve_level(lambda levels: builder.level_counts(terms, levels))
+        field_arr = builder.field_from_terms(terms)
         del terms
     while True:
-        field_arr = builder.evaluate(device, out=field_arr)
+        if not solved:
+            field_arr = builder.evaluate(device, out=field_arr)
+        solved = False
         t_islands = time.perf_counter()
         if _labels_on_device(field_arr.device):
             # union-find where the field is (equal to SciPy's labels, tested on CUDA too)

@@ -118,10 +118,14 @@ def test_quantile_level_is_the_secant_level(device, kind, domain, porosity):
     start = q.level
     terms = q.terms(device)
     q.solve_level(lambda levels: q.level_counts(terms, levels))
-    assert 1 <= q.level_passes <= 4 and q.level != start
+    # the parabola through three counted levels, two or three times
+    assert 1 <= q.level_passes <= 3 and q.level != start
     field = q.evaluate(device)
-    # the terms' counts at a level are the evaluated field's, bit for bit
-    np.testing.assert_array_equal(q.level_counts(terms, [q.level]), q.counts(field))
+    # the terms' counts at a level are the evaluated field's, bit for bit, and so is the field
+    # formed from them
+    counts = q.level_counts(terms, [q.level - 0.01, q.level, q.level + 0.01])
+    np.testing.assert_array_equal(counts[[0, 2]], q.counts(field))
+    np.testing.assert_array_equal(q.field_from_terms(terms).numpy(), field.numpy())
     quantile_porosity = q.measure(field)
     assert abs(quantile_porosity - secant_porosity) <= 1e-6
     assert abs(quantile_porosity - porosity) <= 1e-6
@@ -137,7 +141,7 @@ def test_uniform_generate_needs_no_level_correction():
     lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.0)
     domain = Domain.box(4, 4, 4)
     report = generate(lattice, domain, Grid.covering(domain, nodes=48), keep_islands=True).report
-    assert report["level_corrections"] == 0 and 1 <= report["level_passes"] <= 4
+    assert report["level_corrections"] == 0 and 1 <= report["level_passes"] <= 3
     assert abs(report["porosity_voxel"] - 0.7) <= 1e-6
 
 

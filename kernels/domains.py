@@ -55,11 +55,129 @@ def mesh(p: wp.vec3, size: wp.vec3, mesh: wp.uint64) -> float:
     return q.sign * wp.length(p - closest)
 
 
+@wp.func
+def mesh_grid(p: wp.vec3, size: wp.vec3, mesh: wp.uint64) -> float:
+    """A mesh domain's signed distance at a grid node, read from its distance volume (``mesh`` is
+    a Warp volume id, see :func:`mesh_distance_kernel`): exact within the volume's band, the
+    band's value with the node's side beyond it."""
+    u = wp.volume_world_to_index(mesh, p)
+    return wp.volume_lookup_f(mesh, int(wp.round(u[0])), int(wp.round(u[1])), int(wp.round(u[2])))
+
+
 DOMAINS = {
     "unbounded": unbounded,
     "box": box,
     "cylinder": cylinder,
     "sphere": sphere,
     "mesh": mesh,
+    "mesh_grid": mesh_grid,
 }
-"""Domain name -> Warp signed-distance function."""
+"""Domain name -> Warp signed-distance function (``mesh_grid``: a mesh domain on the grid its
+distance volume was made for)."""
+
+
+@wp.func
+def node_position_mm(i: int, j: int, k: int, origin: wp.vec3, spacing: wp.vec3) -> wp.vec3:
+    """Position in mm of grid node ``[i, j, k]`` (z, y, x indices)."""
+    return wp.vec3(
+        origin[0] + float(k) * spacing[0],
+        origin[1] + float(j) * spacing[1],
+        origin[2] + float(i) * spacing[2],
+    )
+
+
+@wp.func
+def _row_start(origin: wp.vec3, spacing: wp.vec3, i: int, j: int, jitter: wp.vec2) -> wp.vec3:
+    """Where the ray of grid row ``(i, j)`` starts: a voxel before the grid's first node, off
+    the row by ``jitter`` (a small fraction of a voxel), so it meets no edge or vertex of the
+    mesh."""
+    return wp.vec3(
+        origin[0] - spacing[0],
+        origin[1] + float(j) * spacing[1] + jitter[0],
+        origin[2] + float(i) * spacing[2] + jitter[1],
+    )
+
+
+@wp.kernel
+def row_crossings_kernel(
+    mesh: wp.uint64,
+    origin: wp.vec3,
+    spacing: wp.vec3,
+    z0: int,
+    zw: int,
+    length: float,
+    jitter: wp.vec2,
+    offsets: wp.array2d(dtype=int),
+    fill: int,
+    counts: wp.array2d(dtype=int),
+    crossings: wp.array(dtype=float),
+):
+    """Where each grid row's ray along +x crosses the mesh, one thread per (z, y) row.
+
+    Parameters: ``mesh`` (Warp mesh id), ``origin, spacing: vec3 [mm]``, ``z0`` (grid row of the
+    launch's first row), ``zw`` (its row in ``offsets`` / ``counts``), ``length`` (ray length,
+    mm), ``jitter: vec2 [mm]`` (y, z offset of the rays), ``offsets: array2d int`` (first
+    crossing of each row in ``crossings``, read when ``fill``), ``fill: int``; outputs
+    ``counts: array2d int`` (crossings per row) and, with ``fill``, ``crossings: array float``
+    (x in mm, increasing along each row). Run once to count, once to fill.
+    """
+    t, j = wp.tid()
+    r = t + zw
+    start = _row_start(origin, spacing, t + z0, j, jitter)
+    direction = wp.vec3(1.0, 0.0, 0.0)
+    travelled = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
+    n = int(0)  # noqa: UP018 - a dynamic variable for Warp
+    step = 1.0e-5 * spacing[0]
+    while travelled < length:
+        q = wp.mesh_query_ray(mesh, start + direction * travelled, direction, length - travelled)
+        if not q.result:
+            break
+        travelled = travelled + q.t
+        if fill != 0:
+            crossings[offsets[r, j] + n] = start[0] + travelled
+        n += 1
+        travelled = travelled + step  # past this crossing (a shared edge is crossed once)
+    counts[r, j] = n
+
+
+@wp.kernel
+def mesh_distance_kernel(
+    mesh: wp.uint64,
+    origin: wp.vec3,
+    spacing: wp.vec3,
+    z0: int,
+    zw: int,
+    band: float,
+    offsets: wp.array2d(dtype=int),
+    counts: wp.array2d(dtype=int),
+    crossings: wp.array(dtype=float),
+    volume: wp.uint64,
+):
+    """A mesh domain's signed distance at every node of some grid rows, into a Warp volume.
+
+    Within ``band`` mm of the mesh the distance is exact (closest point, signed by the
+    angle-weighted pseudo-normal, as :func:`mesh`); beyond it the node's side comes from the
+    parity of its row's crossings before it (:func:`row_crossings_kernel`) and the value is
+    ``-band`` inside, ``band`` outside. One point query bounded by ``band`` per node and a few
+    rays per row, where :func:`mesh` makes an unbounded query per node and per evaluation.
+    Parameters as :func:`row_crossings_kernel`, ``band: float [mm]``, ``volume`` (id of a volume
+    allocated over the rows, index ``(k, j, i)`` for node ``[i, j, k]``).
+    """
+    t, j, k = wp.tid()
+    i = t + z0
+    r = t + zw
+    p = node_position_mm(i, j, k, origin, spacing)
+    d = band
+    q = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
+    if q.result:
+        closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        d = q.sign * wp.length(p - closest)
+    else:
+        before = int(0)  # noqa: UP018 - a dynamic variable for Warp
+        first = offsets[r, j]
+        for c in range(counts[r, j]):
+            if crossings[first + c] < p[0]:
+                before += 1
+        if before % 2 == 1:
+            d = -band
+    wp.volume_store_f(volume, k, j, i, d)

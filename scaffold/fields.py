@@ -7,6 +7,7 @@ signed distance (mm) is scaled by ``2 pi / a_min`` so both terms have about the 
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -105,8 +106,63 @@ def launch_z(
             o.assign(sum(p[k].numpy() for p in parts))
 
 
-def _domain_args(domain: Domain, device="cpu"):
-    """(size vec3, mesh id) for a domain's kernels; a mesh domain's Warp mesh is cached."""
+MESH_BAND_VOXELS = 6
+"""A mesh domain's distance is exact within at least this many voxels of its surface (beyond
+the skin); wider for steep surfaces (:func:`mesh_band`)."""
+
+_MESH_CACHE_SIZE = 4
+
+
+@functools.cache
+def _surface_gradient(surface: str, terms: tuple) -> float:
+    """Largest |grad phi| over one unit cell (per unit of ``q = 2 pi r / a``), sampled."""
+    from kernels.fields import surface_values_kernel
+
+    wp = warp()
+    n = 48
+    values = wp.empty((n, n, n), dtype=float, device="cpu")
+    h = 1.0 / n
+    wp.launch(
+        surface_values_kernel(surface),
+        dim=values.shape,
+        inputs=[_vec3((0.0, 0.0, 0.0)), _vec3((h, h, h)), _vec3((1.0, 1.0, 1.0)),
+                terms_array(terms, "cpu")],
+        outputs=[values],
+        device="cpu",
+    )  # fmt: skip
+    v = values.numpy()
+    g = np.gradient(np.pad(v, 1, mode="wrap"), 2 * math.pi * h)
+    return float(np.sqrt(sum(c * c for c in g))[1:-1, 1:-1, 1:-1].max())
+
+
+def mesh_band(lattice: Lattice | None, grid: Grid) -> float:
+    """Voxels of a mesh domain's exact distance band for ``lattice``.
+
+    Beyond the band the distance is clamped; that changes the solid function only where its
+    magnitude exceeds ``band * sdf_scale``, which no node next to the surface reaches when the
+    band is wider than the field's largest change over a voxel and a half (twice, for margin):
+    ``2 * 1.5 * max|grad phi|`` voxels, hierarchical pores and a blend's second surface included.
+    """
+    if lattice is None:
+        return float(MESH_BAND_VOXELS)
+    surfaces = [lattice.surface] + ([lattice.blend.surface] if lattice.blend else [])
+    g = max(_surface_gradient(s, lattice.terms if s == lattice.surface else ()) for s in surfaces)
+    if lattice.fractal is not None:
+        g *= 1.0 + abs(lattice.fractal.amplitude) * lattice.fractal.ratio
+    a = lattice.min_cell_size
+    cells = lattice.cell_size if isinstance(lattice.cell_size, tuple) else (a, a, a)
+    g *= a / min(cells)  # the steepest axis, against the domain term's 2 pi / a_min
+    return float(max(MESH_BAND_VOXELS, math.ceil(3.0 * max(g, 1.0))))
+
+
+def _domain_args(domain: Domain, device="cpu", grid: Grid | None = None, rows=None, lattice=None):
+    """(size vec3, id) for a domain's kernels (:func:`_domain_name`).
+
+    A mesh domain on a grid gets its distance volume over grid rows ``rows = (first, last)``
+    (default: all), made once and cached (:func:`mesh_distance_volume`, its band for
+    ``lattice``: :func:`mesh_band`; a count reuses the field's); without a grid, its Warp mesh
+    (queried per node).
+    """
     wp = warp()
     if domain.shape != "mesh":
         return _vec3(domain.size), wp.uint64(0)
@@ -114,9 +170,81 @@ def _domain_args(domain: Domain, device="cpu"):
     if key not in _MESHES:
         points = wp.array(domain.vertices, dtype=wp.vec3, device=device)
         indices = wp.array(domain.faces.astype(np.int32).ravel(), dtype=int, device=device)
-        _MESHES.clear()  # keep only the domain in use alive
+        for old in [k for k in _MESHES if k[0] != id(domain)]:
+            del _MESHES[old]  # keep only the domain in use alive
         _MESHES[key] = (domain, wp.Mesh(points=points, indices=indices))
-    return _vec3(domain.size), wp.uint64(_MESHES[key][1].id)
+    mesh = _MESHES[key][1]
+    if grid is None:
+        return _vec3(domain.size), wp.uint64(mesh.id)
+    rows = (0, grid.shape[0] - 1) if rows is None else (int(rows[0]), int(rows[1]))
+    band = mesh_band(lattice, grid)
+    base = (id(domain), str(device), grid, rows)
+    found = [k for k in _MESHES if k[:4] == base and (lattice is None or k[4] >= band)]
+    if found:
+        return _vec3(domain.size), wp.uint64(_MESHES[found[0]][1].id)
+    volumes = [k for k in _MESHES if len(k) == 5]
+    for old in volumes[: max(0, len(volumes) - _MESH_CACHE_SIZE + 1)]:
+        del _MESHES[old]
+    volume = mesh_distance_volume(mesh, domain, grid, rows, band_voxels=band)
+    _MESHES[(*base, band)] = (domain, volume)
+    return _vec3(domain.size), wp.uint64(volume.id)
+
+
+def _domain_name(domain: Domain) -> str:
+    """The domain function kernels are built with (:data:`kernels.domains.DOMAINS`): a mesh
+    domain reads its distance volume on the grid."""
+    return "mesh_grid" if domain.shape == "mesh" else domain.shape
+
+
+def mesh_distance_volume(
+    mesh, domain: Domain, grid: Grid, rows: tuple[int, int], *, band_voxels=MESH_BAND_VOXELS
+):
+    """A mesh domain's signed distance at the nodes of grid rows ``rows`` (inclusive), as a Warp
+    volume indexed like the grid (x, y, z).
+
+    Exact within ``band_voxels`` voxels (plus the skin) of the surface; beyond, ``-band``
+    inside and ``band`` outside, the side from the parity of the crossings of each row's ray
+    (:func:`kernels.domains.row_crossings_kernel`). Costs a few rays per row and one bounded
+    point query per node, once per design, where the unbounded query per node and evaluation
+    was the slow case of a mesh domain.
+    """
+    from kernels.domains import mesh_distance_kernel, row_crossings_kernel
+
+    wp = warp()
+    dev = mesh.points.device
+    nz, ny, nx = grid.shape
+    first, last = rows
+    n = last - first + 1
+    h = grid.voxel
+    band = float(domain.shell + band_voxels * h)
+    head = [wp.uint64(mesh.id), _vec3(grid.origin), _vec3((h,) * 3)]
+    length = float((nx + 1) * h)
+    jitter = wp.vec2(1.234567e-4 * h, 2.345678e-4 * h)  # rows off every edge and vertex
+    counts = wp.zeros((n, ny), dtype=int, device=dev)
+    offsets = wp.zeros((n, ny), dtype=int, device=dev)
+    crossings = wp.zeros(1, dtype=float, device=dev)
+    tail = [length, jitter, offsets, 0]
+    launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
+    c = counts.numpy().ravel()
+    starts = np.concatenate([[0], np.cumsum(c)[:-1]]).astype(np.int32).reshape(n, ny)
+    offsets = wp.array(starts, dtype=int, device=dev)
+    crossings = wp.zeros(max(1, int(c.sum())), dtype=float, device=dev)
+    tail = [length, jitter, offsets, 1]
+    launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
+    volume = wp.Volume.allocate(
+        min=[0, 0, first], max=[nx - 1, ny - 1, last], voxel_size=h, bg_value=band,
+        translation=tuple(grid.origin), device=dev,
+    )  # fmt: skip
+    launch_z(
+        mesh_distance_kernel,
+        (n, ny, nx),
+        head,
+        [band, offsets, counts, crossings, wp.uint64(volume.id)],
+        [],
+        dev,
+        z0=first,
+    )
+    return volume
 
 
 def solid_field(
@@ -158,10 +286,10 @@ def solid_field(
         out = wp.empty(grid.shape, dtype=float, device=resolve_device(device))
     elif tuple(out.shape[1:]) != tuple(grid.shape[1:]) or z0 + out.shape[0] > grid.shape[0]:
         raise ValueError(f"out has shape {tuple(out.shape)}, the grid is {grid.shape}")
-    size, mesh = _domain_args(domain, out.device)
+    size, mesh = _domain_args(domain, out.device, grid, (z0, z0 + out.shape[0] - 1), lattice)
     inv_cell = _vec3([1.0 / a for a in lattice.cell_size])
     launch_z(
-        solid_field_kernel(lattice.surface, lattice.kind, domain.shape),
+        solid_field_kernel(lattice.surface, lattice.kind, _domain_name(domain)),
         out.shape,
         [_vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [
@@ -200,9 +328,9 @@ def lattice_terms(
     dev = resolve_device(device)
     a = wp.empty(shape, dtype=float, device=dev)
     d = wp.empty(shape, dtype=float, device=dev)
-    size, mesh = _domain_args(domain, dev)
+    size, mesh = _domain_args(domain, dev, grid, (z0, z0 + shape[0] - 1), lattice)
     launch_z(
-        lattice_terms_kernel(lattice.surface, lattice.kind, domain.shape),
+        lattice_terms_kernel(lattice.surface, lattice.kind, _domain_name(domain)),
         shape,
         [_vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [
@@ -295,9 +423,10 @@ def voxel_porosity(
 
     wp = warp()
     counts = wp.zeros(2, dtype=wp.float64, device=field.device)
-    size, mesh = _domain_args(domain, field.device)
+    extent = (z0 - row0, z0 - row0 + field.shape[0] - 1)
+    size, mesh = _domain_args(domain, field.device, grid, extent)
     launch_z(
-        porosity_counts_kernel(domain.shape),
+        porosity_counts_kernel(_domain_name(domain)),
         (field.shape[0] - row0 if rows is None else rows, field.shape[1]),
         [field, _vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [size, mesh],
@@ -384,10 +513,10 @@ def graded_field(
     if out is None:
         out = wp.empty(grid.shape, dtype=float, device=resolve_device(device))
     dev = out.device
-    size, mesh = _domain_args(domain, dev)
+    size, mesh = _domain_args(domain, dev, grid, (z0, z0 + out.shape[0] - 1), lattice)
     blend = (lattice.blend.surface, lattice.blend.direction) if lattice.blend else None
     kernel = graded_field_kernel(
-        lattice.surface, lattice.kind, domain.shape, blend, lattice.fractal is not None
+        lattice.surface, lattice.kind, _domain_name(domain), blend, lattice.fractal is not None
     )
     inv_phase = _vec3([1.0 / h for h in inputs.phase_spacing])
     b = lattice.blend
@@ -491,9 +620,9 @@ def region_sums(
     dev = field.device
     rs, counts = region_grid(domain, region_size)
     sums = wp.zeros((counts[0] * counts[1] * counts[2], 3), dtype=wp.float64, device=dev)
-    size, mesh = _domain_args(domain, dev)
+    size, mesh = _domain_args(domain, dev, grid, (z0 - row0, z0 - row0 + field.shape[0] - 1))
     launch_z(
-        region_porosity_kernel(domain.shape),
+        region_porosity_kernel(_domain_name(domain)),
         (field.shape[0] - row0 if rows is None else rows, field.shape[1]),
         [field, _vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [*map_args(target, dev), _vec3(rs), wp.vec3i(*counts), size, mesh, float(domain.shell)],

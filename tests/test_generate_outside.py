@@ -145,6 +145,96 @@ def test_uniform_generate_needs_no_level_correction():
     assert abs(report["porosity_voxel"] - 0.7) <= 1e-6
 
 
+# a mesh domain as cheap as an analytic one (issue 21, Why) -----------------------------------
+
+
+def _winding(points, tri):
+    """Generalised winding numbers of ``points`` (N, 3) for triangles (F, 3, 3) (van Oosterom
+    and Strackee's solid angles): 1 inside a closed mesh, 0 outside."""
+    total = np.zeros(len(points))
+    for p0 in range(0, len(points), 2048):
+        a, b, c = (tri[None, :, m] - points[p0 : p0 + 2048, None] for m in range(3))
+        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (a, b, c))
+        det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+        den = la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
+        den += np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb
+        total[p0 : p0 + 2048] = 2 * np.arctan2(det, den).sum(1) / (4 * np.pi)
+    return total
+
+
+def _closest_distance(points, tri):
+    """Unsigned distance of ``points`` to triangles (F, 3, 3), by brute force (Ericson's
+    closest point on a triangle, vectorised over the triangles); yields one per point."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    for p in points[:, None, :]:
+        ap, bp, cp = p - a, p - b, p - c
+        d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+        d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+        d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+        va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            denom = 1.0 / (va + vb + vc)
+            q = a + ab * (vb * denom)[:, None] + ac * (vc * denom)[:, None]  # interior
+            cands = [q, a, b, c]
+            for e0, e1 in ((a, b), (b, c), (c, a)):  # edges
+                e = e1 - e0
+                t = np.clip(((p - e0) * e).sum(1) / (e * e).sum(1), 0, 1)
+                cands.append(e0 + e * t[:, None])
+        inside = (va >= 0) & (vb >= 0) & (vc >= 0)
+        dist = [np.where(inside, np.linalg.norm(p - cands[0], axis=1), np.inf)]
+        dist += [np.linalg.norm(p - x, axis=1) for x in cands[1:]]
+        yield float(np.min(np.stack(dist)))
+
+
+@pytest.mark.parametrize("shape", ["cylinder", "torus"])
+def test_mesh_domain_distance_volume_is_exact(tmp_path, shape):
+    """A mesh domain's distance volume (ray parity per row, exact distance in a band): every
+    node on the side a winding number puts it, in-band distances equal to a brute-force
+    closest point, and the band's value beyond (a torus's rows cross it four times; the
+    cylinder's mid-plane is where a pseudo-normal sign could go wrong)."""
+    from scaffold.design import Grid, Lattice
+    from scaffold.device import warp
+    from scaffold.fields import _domain_args, mesh_band
+    from scaffold.io.mesh import load_domain
+
+    path = tmp_path / "domain.stl"
+    if shape == "cylinder":
+        trimesh.creation.cylinder(radius=3, height=5, sections=48).export(path)
+    else:
+        trimesh.creation.torus(major_radius=2.6, minor_radius=1.2, major_sections=24,
+                               minor_sections=12).export(path)  # fmt: skip
+    domain = load_domain(path)
+    lattice = Lattice(surface="gyroid", porosity=0.6, cell_size=1.5)
+    grid = Grid.covering(domain, voxel=0.25)
+    _, vid = _domain_args(domain, "cpu", grid, None, lattice)
+    wp = warp()
+    from kernels.domains import mesh_grid
+
+    @wp.kernel
+    def read(vol: wp.uint64, origin: wp.vec3, h: float, out: wp.array3d(dtype=float)):
+        i, j, k = wp.tid()
+        p = wp.vec3(origin[0] + float(k) * h, origin[1] + float(j) * h, origin[2] + float(i) * h)
+        out[i, j, k] = mesh_grid(p, wp.vec3(0.0, 0.0, 0.0), vol)
+
+    out = wp.zeros(grid.shape, dtype=float, device="cpu")
+    wp.launch(read, dim=grid.shape, inputs=[vid, wp.vec3(*grid.origin), grid.voxel, out])
+    d = out.numpy().astype(np.float64)
+    z, y, x = np.indices(grid.shape)
+    points = np.stack([x, y, z], -1).reshape(-1, 3) * grid.voxel + np.asarray(grid.origin)
+    tri = domain.vertices[domain.faces].astype(np.float64)
+    band = mesh_band(lattice, grid) * grid.voxel
+    w = _winding(points, tri)
+    clear = np.abs(d.ravel()) > 1e-3
+    np.testing.assert_array_equal((d.ravel() < 0)[clear], (w > 0.5)[clear])
+    far = np.abs(d.ravel()) >= band * (1 - 1e-6)
+    np.testing.assert_allclose(np.abs(d.ravel()[far]), band, rtol=1e-6)
+    rng = np.random.default_rng(0)
+    near = rng.choice(np.flatnonzero(~far), 200, replace=False)
+    exact = np.fromiter(_closest_distance(points[near], tri), float)
+    np.testing.assert_allclose(np.abs(d.ravel()[near]), exact, atol=1e-5)
+
+
 # item 2 ---------------------------------------------------------------------------------------
 
 

@@ -9,6 +9,7 @@ area / volume checks. Warp's module cache is warmed first; each timing is the be
 ``--repeat`` runs (the checked baseline: one run).
 
     python bench/bench_generate.py --nodes 128 200 --repeat 2
+    python bench/bench_generate.py --domain-cost --nodes 256 --repeat 1   # issue 21: STL domain
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ def baseline(
     cell: float = 2.5,
     porosity: float = 0.7,
     checked: bool = False,
+    shape: str = "box",
 ):
     import trimesh
     from skimage.measure import marching_cubes
@@ -40,12 +42,14 @@ def baseline(
     # phi[z, y, x] = sin x cos y + sin y cos z + sin z cos x
     phi = s[None, None, :] * c[None, :, None] + s[None, :, None] * c[:, None, None]
     phi = phi + s[:, None, None] * c[None, None, :]
-    inside = (x >= 0) & (x <= size)
-    box = inside[:, None, None] & inside[None, :, None] & inside[None, None, :]
-    level = np.quantile(phi[box], 1 - porosity)
     half = size / 2
     d = np.abs(x - half) - half
-    sdf = np.maximum(np.maximum(d[:, None, None], d[None, :, None]), d[None, None, :])
+    if shape == "cylinder":  # axis along z, diameter and height ``size``
+        r = np.hypot((x - half)[None, :, None], (x - half)[None, None, :]) - half
+        sdf = np.maximum(r, d[:, None, None])
+    else:
+        sdf = np.maximum(np.maximum(d[:, None, None], d[None, :, None]), d[None, None, :])
+    level = np.quantile(phi[sdf <= 0], 1 - porosity)
     field = np.maximum(phi - level, sdf * (2 * np.pi / cell))
     if checked:  # the same job as ours: loose pieces removed, closed pores filled
         from scipy import ndimage
@@ -90,10 +94,92 @@ def best(fn, repeat):
     return min(times), value
 
 
+_CHILD = """
+import json, sys, time
+t = time.perf_counter()
+{body}
+wall = time.perf_counter() - t
+peak = next(int(l.split()[1]) * 1024 for l in open('/proc/self/status') if l.startswith('VmHWM'))
+print(json.dumps({{"wall_s": wall, "peak_rss_bytes": peak, "extra": extra}}))
+"""
+
+
+def _child(body: str) -> dict:
+    """Run ``body`` in a fresh interpreter; its wall time (imports included), peak RSS and
+    ``extra`` (a dict it sets)."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD.format(body=body)], capture_output=True, text=True
+    )
+    if proc.returncode:
+        raise RuntimeError(proc.stderr[-2000:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def domain_cost(nodes: list[int], repeat: int) -> None:
+    """An STL domain (a 10 mm cylinder of 1,024 triangles) against the same analytic cylinder
+    and the naive script, each in a fresh process, best of ``repeat``."""
+    import trimesh
+
+    tmp = Path(tempfile.mkdtemp())
+    stl = tmp / "cylinder.stl"
+    m = trimesh.creation.cylinder(radius=5.0, height=10.0, sections=256)
+    m.apply_translation((5.0, 5.0, 5.0))
+    m.export(stl)
+    assert len(m.faces) == 1024
+    src = str(Path(__file__).resolve().parent)
+
+    def ours(domain_args: list[str], n: int) -> str:
+        args = ["generate", *domain_args, "--grid", str(n), "-o", str(tmp / "o.stl"),
+                "--report", str(tmp / "o.json"), "-q"]  # fmt: skip
+        return (
+            "from scaffold.cli import main\n"
+            f"assert main({args!r}) == 0\n"
+            f"extra = json.load(open({str(tmp / 'o.json')!r}))\n"
+            "extra = {k: extra[k] for k in ('timings_s', 'triangles', 'porosity_voxel')}"
+        )
+
+    def naive(n: int) -> str:
+        out = str(tmp / "b.stl")
+        return (
+            f"sys.path.insert(0, {src!r})\n"
+            "from pathlib import Path\n"
+            "from bench_generate import baseline\n"
+            f"extra = {{'triangles': baseline({n}, Path({out!r}), shape='cylinder')}}"
+        )
+
+    cases = {
+        "analytic cylinder": lambda n: ours(["--cylinder", "10", "10"], n),
+        "STL cylinder (1,024 triangles)": lambda n: ours(["--domain", str(stl)], n),
+        "naive script (analytic cylinder)": naive,
+    }
+    print("| nodes | case | wall s (fresh process) | peak RSS GB | triangles | our stages s |")
+    print("|---|---|---|---|---|---|")
+    for n in nodes:
+        for name, body in cases.items():
+            runs = [_child(body(n)) for _ in range(repeat)]
+            best = min(runs, key=lambda r: r["wall_s"])
+            extra = best["extra"]
+            st = extra.get("timings_s")
+            st = ", ".join(f"{k} {v:.2f}" for k, v in st.items()) if st else ""
+            print(
+                f"| {n}^3 | {name} | {best['wall_s']:.2f} | {best['peak_rss_bytes'] / 1e9:.2f} | "
+                f"{extra['triangles']:,} | {st} |"
+            )
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--nodes", type=int, nargs="+", default=[128, 200])
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument(
+        "--domain-cost",
+        action="store_true",
+        help="an STL domain against the same analytic domain and the naive script (issue 21)",
+    )
     ap.add_argument(
         "--checked",
         action="store_true",
@@ -106,6 +192,15 @@ def main():
     import scaffold
 
     ours(48, Path(tempfile.mkdtemp()) / "warm.stl")  # warm Warp's kernel cache
+    if args.domain_cost:
+        print(
+            "# STL domain vs analytic domain vs naive — "
+            f"{platform.processor() or platform.machine()}, "
+            f"warp {wp.__version__}, warp-scaffold {scaffold.__version__}, "
+            f"{time.strftime('%Y-%m-%d')}"
+        )
+        domain_cost(args.nodes, args.repeat)
+        return
     print(
         f"# generate vs baseline — {platform.processor() or platform.machine()}, "
         f"warp {wp.__version__}, warp-scaffold {scaffold.__version__}, "

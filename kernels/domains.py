@@ -141,6 +141,37 @@ def row_crossings_kernel(
 
 
 @wp.kernel
+def near_blocks_kernel(
+    mesh: wp.uint64,
+    origin: wp.vec3,
+    spacing: wp.vec3,
+    z0: int,
+    zw: int,
+    block: int,
+    reach: float,
+    first: int,
+    rows: int,
+    near: wp.array3d(dtype=wp.uint8),
+):
+    """Which ``block^3`` blocks of grid nodes may hold a node within the band, one thread per
+    block: 1 where the mesh comes within ``reach`` mm (band + the block's half-diagonal) of the
+    block's centre. ``zw``: the launch's first block row in ``near`` (``z0`` unused);
+    ``first``: grid row of block row 0; ``rows``: node rows covered from ``first``.
+    """
+    t, bj, bk = wp.tid()
+    bi = t + zw
+    i0 = first + bi * block
+    i1 = wp.min(i0 + block, first + rows) - 1
+    c = wp.vec3(
+        origin[0] + (float(bk * block) + 0.5 * float(block - 1)) * spacing[0],
+        origin[1] + (float(bj * block) + 0.5 * float(block - 1)) * spacing[1],
+        origin[2] + 0.5 * float(i0 + i1) * spacing[2],
+    )
+    q = wp.mesh_query_point_no_sign(mesh, c, reach)
+    near[bi, bj, bk] = wp.uint8(1) if q.result else wp.uint8(0)
+
+
+@wp.kernel
 def mesh_distance_kernel(
     mesh: wp.uint64,
     origin: wp.vec3,
@@ -151,6 +182,8 @@ def mesh_distance_kernel(
     offsets: wp.array2d(dtype=int),
     counts: wp.array2d(dtype=int),
     crossings: wp.array(dtype=float),
+    near: wp.array3d(dtype=wp.uint8),
+    block: int,
     volume: wp.uint64,
 ):
     """A mesh domain's signed distance at every node of some grid rows, into a Warp volume.
@@ -158,21 +191,26 @@ def mesh_distance_kernel(
     Within ``band`` mm of the mesh the distance is exact (closest point, signed by the
     angle-weighted pseudo-normal, as :func:`mesh`); beyond it the node's side comes from the
     parity of its row's crossings before it (:func:`row_crossings_kernel`) and the value is
-    ``-band`` inside, ``band`` outside. One point query bounded by ``band`` per node and a few
-    rays per row, where :func:`mesh` makes an unbounded query per node and per evaluation.
-    Parameters as :func:`row_crossings_kernel`, ``band: float [mm]``, ``volume`` (id of a volume
-    allocated over the rows, index ``(k, j, i)`` for node ``[i, j, k]``).
+    ``-band`` inside, ``band`` outside. A point query bounded by ``band`` is made only for nodes
+    of blocks the mesh comes near (:func:`near_blocks_kernel`), and a few rays per row, where
+    :func:`mesh` makes an unbounded query per node and per evaluation. Parameters as
+    :func:`row_crossings_kernel`, ``band: float [mm]``, ``near`` and ``block`` (the blocks),
+    ``volume`` (id of a volume allocated over the rows, index ``(k, j, i)`` for node
+    ``[i, j, k]``).
     """
     t, j, k = wp.tid()
     i = t + z0
     r = t + zw
     p = node_position_mm(i, j, k, origin, spacing)
     d = band
-    q = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
-    if q.result:
-        closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-        d = q.sign * wp.length(p - closest)
-    else:
+    found = False
+    if near[r // block, j // block, k // block] != wp.uint8(0):
+        q = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
+        if q.result:
+            closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+            d = q.sign * wp.length(p - closest)
+            found = True
+    if not found:
         before = int(0)  # noqa: UP018 - a dynamic variable for Warp
         first = offsets[r, j]
         for c in range(counts[r, j]):

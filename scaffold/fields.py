@@ -208,7 +208,7 @@ def mesh_distance_volume(
     point query per node, once per design, where the unbounded query per node and evaluation
     was the slow case of a mesh domain.
     """
-    from kernels.domains import mesh_distance_kernel, row_crossings_kernel
+    from kernels.domains import mesh_distance_kernel, near_blocks_kernel, row_crossings_kernel
 
     wp = warp()
     dev = mesh.points.device
@@ -231,6 +231,11 @@ def mesh_distance_volume(
     crossings = wp.zeros(max(1, int(c.sum())), dtype=float, device=dev)
     tail = [length, jitter, offsets, 1]
     launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
+    block = 4
+    nb = [-(-m // block) for m in (n, ny, nx)]
+    near = wp.zeros(tuple(nb), dtype=wp.uint8, device=dev)
+    reach = band + 0.5 * (block - 1) * math.sqrt(3.0) * h * 1.001
+    launch_z(near_blocks_kernel, tuple(nb), head, [block, reach, first, n], [near], dev)
     volume = wp.Volume.allocate(
         min=[0, 0, first], max=[nx - 1, ny - 1, last], voxel_size=h, bg_value=band,
         translation=tuple(grid.origin), device=dev,
@@ -239,7 +244,7 @@ def mesh_distance_volume(
         mesh_distance_kernel,
         (n, ny, nx),
         head,
-        [band, offsets, counts, crossings, wp.uint64(volume.id)],
+        [band, offsets, counts, crossings, near, block, wp.uint64(volume.id)],
         [],
         dev,
         z0=first,

@@ -184,17 +184,20 @@ def mesh_distance_kernel(
     crossings: wp.array(dtype=float),
     near: wp.array3d(dtype=wp.uint8),
     block: int,
+    jitter_reach: float,
     volume: wp.uint64,
 ):
     """A mesh domain's signed distance at every node of some grid rows, into a Warp volume.
 
-    Within ``band`` mm of the mesh the distance is exact (closest point, signed by the
-    angle-weighted pseudo-normal, as :func:`mesh`); beyond it the node's side comes from the
-    parity of its row's crossings before it (:func:`row_crossings_kernel`) and the value is
+    The node's side comes from the parity of its row's crossings before it
+    (:func:`row_crossings_kernel`), or, within ``jitter_reach`` of the mesh (where the row's ray
+    passes too close to tell), from the angle-weighted pseudo-normal as :func:`mesh`. Within
+    ``band`` mm of the mesh the distance is exact (closest point); beyond it the value is
     ``-band`` inside, ``band`` outside. A point query bounded by ``band`` is made only for nodes
     of blocks the mesh comes near (:func:`near_blocks_kernel`), and a few rays per row, where
     :func:`mesh` makes an unbounded query per node and per evaluation. Parameters as
     :func:`row_crossings_kernel`, ``band: float [mm]``, ``near`` and ``block`` (the blocks),
+    ``jitter_reach: float [mm]``,
     ``volume`` (id of a volume allocated over the rows, index ``(k, j, i)`` for node
     ``[i, j, k]``).
     """
@@ -204,18 +207,23 @@ def mesh_distance_kernel(
     p = node_position_mm(i, j, k, origin, spacing)
     d = band
     found = False
+    before = int(0)  # noqa: UP018 - a dynamic variable for Warp
+    first = offsets[r, j]
+    for c in range(counts[r, j]):
+        if crossings[first + c] < p[0]:
+            before += 1
+    side = float(1.0)  # noqa: UP018 - a dynamic variable for Warp
+    if before % 2 == 1:
+        side = -1.0
     if near[r // block, j // block, k // block] != wp.uint8(0):
-        q = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
+        q = wp.mesh_query_point_no_sign(mesh, p, band)
         if q.result:
             closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-            d = q.sign * wp.length(p - closest)
+            d = side * wp.length(p - closest)
             found = True
+            if wp.length(p - closest) < jitter_reach:  # the row's ray passes too close
+                s = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
+                d = s.sign * wp.length(p - closest)
     if not found:
-        before = int(0)  # noqa: UP018 - a dynamic variable for Warp
-        first = offsets[r, j]
-        for c in range(counts[r, j]):
-            if crossings[first + c] < p[0]:
-                before += 1
-        if before % 2 == 1:
-            d = -band
+        d = side * band
     wp.volume_store_f(volume, k, j, i, d)

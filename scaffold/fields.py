@@ -244,7 +244,7 @@ def mesh_distance_volume(
         mesh_distance_kernel,
         (n, ny, nx),
         head,
-        [band, offsets, counts, crossings, near, block, wp.uint64(volume.id)],
+        [band, offsets, counts, crossings, near, block, 1.0e-3 * h, wp.uint64(volume.id)],
         [],
         dev,
         z0=first,

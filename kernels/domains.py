@@ -127,7 +127,9 @@ def row_crossings_kernel(
     direction = wp.vec3(1.0, 0.0, 0.0)
     travelled = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
     n = int(0)  # noqa: UP018 - a dynamic variable for Warp
-    step = 1.0e-5 * spacing[0]
+    # past each crossing by more than the float32 rounding of x (so the ray always moves on);
+    # crossings closer than this (1e-4 voxel) are one
+    step = wp.max(1.0e-4 * spacing[0], 1.0e-6 * (wp.abs(start[0]) + length))
     while travelled < length:
         q = wp.mesh_query_ray(mesh, start + direction * travelled, direction, length - travelled)
         if not q.result:

@@ -389,21 +389,23 @@ def level_counts(
     return counts.numpy()
 
 
-def field_from_terms(terms, lattice: Lattice, grid: Grid, *, level: float):
-    """The solid function at ``level`` from :func:`lattice_terms`, written over the lattice
-    term (bitwise :func:`solid_field`'s; no surface is evaluated again)."""
+def field_from_terms(terms, lattice: Lattice, grid: Grid, *, level: float, out=None):
+    """The solid function at ``level`` from :func:`lattice_terms` (bitwise :func:`solid_field`'s;
+    no surface is evaluated again), into ``out`` (a new array by default)."""
     from kernels.fields import field_from_terms_kernel
 
     a, d = terms
+    if out is None:
+        out = warp().empty_like(a)
     launch_z(
         field_from_terms_kernel,
         a.shape,
         [a, d],
         [float(level), 2.0 * math.pi / min(lattice.cell_size), grid.voxel],
-        [a],
+        [out],
         a.device,
     )
-    return a
+    return out
 
 
 def voxel_porosity(

@@ -165,12 +165,12 @@ class UniformBuilder:
             counts_at, self.level, self.target_mean, spread=0.005 * abs(self.slope)
         )
 
-    def field_from_terms(self, terms):
-        """The field at the solved level from :meth:`terms` (written over them; bitwise
+    def field_from_terms(self, terms, out=None):
+        """The field at the level from :meth:`terms` (into ``out``, or a new array; bitwise
         :meth:`evaluate`'s)."""
         from scaffold.fields import field_from_terms
 
-        return field_from_terms(terms, self.lattice, self.grid, level=self.level)
+        return field_from_terms(terms, self.lattice, self.grid, level=self.level, out=out)
 
     def evaluate(self, device, out=None, z0: int = 0):
         """The solid function on the grid, or on a brick of it starting at row ``z0``."""
@@ -608,12 +608,14 @@ def _labels_on_device(device) -> bool:
 def settle(builder, device: str, *, keep_islands: bool = False, correct_regions: bool = False):
     """Evaluate, clean and correct until the voxel porosity meets the target.
 
-    A uniform design's level is first solved on the grid from one evaluation of the field's two
-    terms (:func:`solve_level`: the voxel porosity of the raw field on target to 1e-8). Each
-    round then evaluates the field, removes loose pieces and fills closed pores (so the
-    correction sees the final solid) and measures the porosity; secant steps (per region with
-    ``correct_regions``) follow until within tolerance or ``MAX_LEVEL_CORRECTIONS`` (a uniform
-    design needs them only where the cleanup moves the porosity past the tolerance).
+    Each round evaluates the field, removes loose pieces and fills closed pores (so the
+    correction sees the final solid) and measures the porosity, until within tolerance or
+    ``MAX_LEVEL_CORRECTIONS``. A uniform design's field comes from one evaluation of its two
+    terms, at any level: where the calibrated level misses, the level is solved on the grid
+    from those terms (:func:`solve_level`: the raw field's voxel porosity on target to 1e-8)
+    and the field formed at it, with no lattice evaluated again. Otherwise (graded designs, or
+    where the cleanup still moves the porosity past the tolerance) secant steps correct the
+    level (per region with ``correct_regions``).
 
     Returns
     -------
@@ -632,16 +634,15 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     field_arr = None
     iterations = 0
     builder.islands_time = 0.0
-    solved = hasattr(builder, "solve_level")
-    if solved:  # uniform: the level, and the field at it, from one evaluation
+    terms = None
+    if hasattr(builder, "solve_level"):  # uniform: the field at any level from one evaluation
         terms = builder.terms(device)
-        builder.solve_level(lambda levels: builder.level_counts(terms, levels))
         field_arr = builder.field_from_terms(terms)
-        del terms
+    formed = field_arr is not None
     while True:
-        if not solved:
+        if not formed:
             field_arr = builder.evaluate(device, out=field_arr)
-        solved = False
+        formed = False
         t_islands = time.perf_counter()
         if _labels_on_device(field_arr.device):
             # union-find where the field is (equal to SciPy's labels, tested on CUDA too)
@@ -660,7 +661,13 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
         )
         if converged or iterations == MAX_LEVEL_CORRECTIONS:
             return field_arr, host, islands, achieved, iterations
-        builder.step(achieved, builder.regions if correct_regions else None)
+        if terms is not None and not builder.level_passes:
+            # off target: the level from the same evaluation, and the field formed at it
+            builder.solve_level(lambda levels: builder.level_counts(terms, levels))
+            field_arr = builder.field_from_terms(terms, out=field_arr)
+            formed = True
+        else:
+            builder.step(achieved, builder.regions if correct_regions else None)
         iterations += 1
 
 

@@ -637,9 +637,10 @@ def iter_tiled(
 
 
 def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, correct_regions: bool):
-    """:func:`scaffold.generate.settle` brick by brick: a uniform design's level is solved from
-    passes over the bricks' field terms; then each round labels every brick, decides the
-    cleanup over the whole grid, recounts the bricks it changes and corrects the level.
+    """:func:`scaffold.generate.settle` brick by brick: each round labels every brick, decides
+    the cleanup over the whole grid, recounts the bricks it changes and corrects the level
+    (a uniform design's first correction solved from passes over the bricks' field terms, as
+    untiled).
 
     ``run(fn, bricks, extras, **kwargs)`` maps a task over bricks in order (threads, devices or
     Dask). Returns (achieved porosity, level corrections, the final :class:`Cleanup`, or None
@@ -650,15 +651,13 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
 
     iterations = 0
     none = [None] * len(bricks)
-    if hasattr(builder, "solve_level"):  # uniform: the level from one evaluation, as untiled
 
-        def counts_at(levels):
-            total = 0.0
-            for c in run(_level_task, bricks, none, levels=levels):
-                total = total + c
-            return total
+    def counts_at(levels):
+        total = 0.0
+        for c in run(_level_task, bricks, none, levels=levels):
+            total = total + c
+        return total
 
-        builder.solve_level(counts_at)
     while True:
         join = LabelJoin()
         counts = []
@@ -683,7 +682,10 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
         )
         if converged or iterations == MAX_LEVEL_CORRECTIONS:
             return achieved, iterations, cleanup
-        builder.step(achieved, builder.regions if correct_regions else None)
+        if hasattr(builder, "solve_level") and not builder.level_passes:
+            builder.solve_level(counts_at)  # uniform: as untiled, from the bricks' terms
+        else:
+            builder.step(achieved, builder.regions if correct_regions else None)
         iterations += 1
 
 

@@ -132,17 +132,26 @@ def test_quantile_level_is_the_secant_level(device, kind, domain, porosity):
     assert q.level == pytest.approx(secant_level, abs=1e-5)
 
 
-def test_uniform_generate_needs_no_level_correction():
-    """A uniform design is on target from the solved level: no secant round, and the report
-    says how many count passes it took."""
+def test_uniform_generate_corrects_from_one_evaluation():
+    """Where the calibrated level misses (a dense small cube), a uniform design is brought on
+    target from the one evaluation of its terms: one correction, solved to 1e-6 of the target,
+    the lattice not evaluated again."""
     from scaffold.design import Domain, Grid, Lattice
-    from scaffold.generate import generate
+    from scaffold.generate import UniformBuilder, generate
 
-    lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.0)
-    domain = Domain.box(4, 4, 4)
-    report = generate(lattice, domain, Grid.covering(domain, nodes=48), keep_islands=True).report
-    assert report["level_corrections"] == 0 and 1 <= report["level_passes"] <= 3
-    assert abs(report["porosity_voxel"] - 0.7) <= 1e-6
+    lattice = Lattice(surface="gyroid", porosity=0.3, cell_size=2.5)
+    domain = Domain.box(6, 6, 6)
+    grid = Grid.covering(domain, nodes=64)
+    evaluated = []
+    real = UniformBuilder.evaluate
+    UniformBuilder.evaluate = lambda self, *a, **k: evaluated.append(1) or real(self, *a, **k)
+    try:
+        report = generate(lattice, domain, grid, keep_islands=True).report
+    finally:
+        UniformBuilder.evaluate = real
+    assert report["level_corrections"] == 1 and 1 <= report["level_passes"] <= 3
+    assert abs(report["porosity_voxel"] - 0.3) <= 1e-6
+    assert evaluated == []  # the field came from the terms, at both levels
 
 
 # a mesh domain as cheap as an analytic one (issue 21, Why) -----------------------------------

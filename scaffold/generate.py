@@ -610,12 +610,11 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
 
     Each round evaluates the field, removes loose pieces and fills closed pores (so the
     correction sees the final solid) and measures the porosity, until within tolerance or
-    ``MAX_LEVEL_CORRECTIONS``. A uniform design's field comes from one evaluation of its two
-    terms, at any level: where the calibrated level misses, the level is solved on the grid
-    from those terms (:func:`solve_level`: the raw field's voxel porosity on target to 1e-8)
-    and the field formed at it, with no lattice evaluated again. Otherwise (graded designs, or
-    where the cleanup still moves the porosity past the tolerance) secant steps correct the
-    level (per region with ``correct_regions``).
+    ``MAX_LEVEL_CORRECTIONS``. Where a uniform design's calibrated level misses, the level is
+    solved on the grid from one evaluation of the field's two terms (:func:`solve_level`: the
+    raw field's voxel porosity on target to 1e-8) and the field formed from them at it.
+    Otherwise (graded designs, or where the cleanup still moves the porosity past the
+    tolerance) secant steps correct the level (per region with ``correct_regions``).
 
     Returns
     -------
@@ -634,11 +633,7 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     field_arr = None
     iterations = 0
     builder.islands_time = 0.0
-    terms = None
-    if hasattr(builder, "solve_level"):  # uniform: the field at any level from one evaluation
-        terms = builder.terms(device)
-        field_arr = builder.field_from_terms(terms)
-    formed = field_arr is not None
+    formed = False
     while True:
         if not formed:
             field_arr = builder.evaluate(device, out=field_arr)
@@ -661,10 +656,13 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
         )
         if converged or iterations == MAX_LEVEL_CORRECTIONS:
             return field_arr, host, islands, achieved, iterations
-        if terms is not None and not builder.level_passes:
-            # off target: the level from the same evaluation, and the field formed at it
-            builder.solve_level(lambda levels: builder.level_counts(terms, levels))
+        if hasattr(builder, "solve_level") and not builder.level_passes:
+            # uniform and off target: the level from one evaluation of the field's terms, and
+            # the field formed at it
+            terms = builder.terms(device)
+            builder.solve_level(lambda levels, t=terms: builder.level_counts(t, levels))
             field_arr = builder.field_from_terms(terms, out=field_arr)
+            del terms
             formed = True
         else:
             builder.step(achieved, builder.regions if correct_regions else None)

@@ -176,3 +176,166 @@ def porosity_counts_kernel(domain: str):
         wp.atomic_add(counts, 1, solid)
 
     return porosity_counts
+
+
+@functools.cache
+def lattice_terms_kernel(surface: str, kind: str, domain: str):
+    """Kernel writing the two terms of the solid function apart: ``kind(phi(q), 0)`` and the
+    domain's signed distance (mm), so the solid function at any level can be formed from them.
+
+    Parameters: as :func:`solid_field_kernel` without ``level`` and ``sdf_scale`` (``origin``,
+    ``spacing``, ``z0``, ``zw``, ``inv_cell``, ``terms``, ``size``, ``mesh``); outputs
+    ``lattice: array3d float32`` and ``distance: array3d float32 [mm]``. ``lattice - level``
+    is bitwise the solid kind's value at ``level``.
+    """
+    surf = SURFACES[surface]
+    solid = KINDS[kind]
+    sdf = DOMAINS[domain]
+
+    @wp.kernel(module="unique")
+    def lattice_terms(
+        origin: wp.vec3,
+        spacing: wp.vec3,
+        z0: int,
+        zw: int,
+        inv_cell: wp.vec3,
+        terms: wp.array2d(dtype=float),
+        size: wp.vec3,
+        mesh: wp.uint64,
+        lattice: wp.array3d(dtype=float),
+        distance: wp.array3d(dtype=float),
+    ):
+        t, j, k = wp.tid()
+        p = node_position(t + z0, j, k, origin, spacing)
+        q = wp.cw_mul(p, inv_cell) * TWO_PI
+        lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
+        distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
+
+    return lattice_terms
+
+
+@wp.func
+def field_at_level(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    i: int,
+    j: int,
+    k: int,
+    level: float,
+    sdf_scale: float,
+    h: float,
+) -> float:
+    """The solid function at ``level`` from its two terms: bitwise ``solid_field_kernel``'s."""
+    return close_against(lattice[i, j, k] - level, distance[i, j, k], sdf_scale, h)
+
+
+@wp.kernel
+def field_from_terms_kernel(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    z0: int,
+    zw: int,
+    level: float,
+    sdf_scale: float,
+    h: float,
+    field: wp.array3d(dtype=float),
+):
+    """The solid function at ``level`` from its two terms, bitwise ``solid_field_kernel``'s
+    (``field`` may be ``lattice`` itself: each node reads and writes only its own values).
+    ``z0, zw`` as the other launches over z slabs (``z0`` unused)."""
+    t, j, k = wp.tid()
+    i = t + zw
+    field[i, j, k] = field_at_level(lattice, distance, i, j, k, level, sdf_scale, h)
+
+
+@wp.func
+def _fraction3(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    i: int,
+    j: int,
+    k: int,
+    levels: wp.vec3,
+    sdf_scale: float,
+    h: float,
+) -> wp.vec3:
+    """:func:`smooth_fraction` of node ``[i, j, k]`` at three levels, with
+    :func:`central_slope`'s stencil (each term read once for the three levels)."""
+    nz = lattice.shape[0]
+    ny = lattice.shape[1]
+    nx = lattice.shape[2]
+    i0 = wp.max(i - 1, 0)
+    i1 = wp.min(i + 1, nz - 1)
+    j0 = wp.max(j - 1, 0)
+    j1 = wp.min(j + 1, ny - 1)
+    k0 = wp.max(k - 1, 0)
+    k1 = wp.min(k + 1, nx - 1)
+    a = lattice[i, j, k]
+    d = distance[i, j, k]
+    az0 = lattice[i0, j, k]
+    dz0 = distance[i0, j, k]
+    az1 = lattice[i1, j, k]
+    dz1 = distance[i1, j, k]
+    ay0 = lattice[i, j0, k]
+    dy0 = distance[i, j0, k]
+    ay1 = lattice[i, j1, k]
+    dy1 = distance[i, j1, k]
+    ax0 = lattice[i, j, k0]
+    dx0 = distance[i, j, k0]
+    ax1 = lattice[i, j, k1]
+    dx1 = distance[i, j, k1]
+    hz = float(i1 - i0) * h
+    hy = float(j1 - j0) * h
+    hx = float(k1 - k0) * h
+    out = wp.vec3(0.0, 0.0, 0.0)
+    for m in range(3):
+        c = levels[m]
+        gz = (
+            close_against(az1 - c, dz1, sdf_scale, h) - close_against(az0 - c, dz0, sdf_scale, h)
+        ) / hz
+        gy = (
+            close_against(ay1 - c, dy1, sdf_scale, h) - close_against(ay0 - c, dy0, sdf_scale, h)
+        ) / hy
+        gx = (
+            close_against(ax1 - c, dx1, sdf_scale, h) - close_against(ax0 - c, dx0, sdf_scale, h)
+        ) / hx
+        g = wp.sqrt(gx * gx + gy * gy + gz * gz)
+        out[m] = smooth_fraction(close_against(a - c, d, sdf_scale, h), g, h)
+    return out
+
+
+@wp.kernel
+def level_counts_kernel(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    spacing: wp.vec3,
+    z0: int,
+    zw: int,
+    levels: wp.vec3,
+    sdf_scale: float,
+    counts: wp.array(dtype=wp.float64),
+):
+    """``porosity_counts_kernel``'s volumes of the solid function at three levels at once, from
+    its two terms (:func:`lattice_terms_kernel`), one thread per (z, y) row.
+
+    Output ``counts: array float64 (4,)`` accumulates ``[domain volume, solid volume at
+    levels[0], [1], [2]]`` in voxels; each is bitwise what ``porosity_counts_kernel`` adds for
+    the field evaluated at that level. ``z0`` (grid row) is unused: the distance is stored.
+    """
+    t, j = wp.tid()
+    i = t + zw
+    h = spacing[0]
+    inside = wp.float64(0.0)
+    s0 = wp.float64(0.0)
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
+    for k in range(lattice.shape[2]):
+        inside += wp.float64(smooth_fraction(distance[i, j, k], 1.0, h))
+        fr = _fraction3(lattice, distance, i, j, k, levels, sdf_scale, h)
+        s0 += wp.float64(fr[0])
+        s1 += wp.float64(fr[1])
+        s2 += wp.float64(fr[2])
+    wp.atomic_add(counts, 0, inside)
+    wp.atomic_add(counts, 1, s0)
+    wp.atomic_add(counts, 2, s1)
+    wp.atomic_add(counts, 3, s2)

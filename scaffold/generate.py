@@ -1,6 +1,7 @@
 """One TPMS scaffold, from specs to a closed triangle mesh and a report (no file I/O here).
 
-Stages: calibrate the level for the target porosity -> evaluate the solid function on the grid
+Stages: calibrate the level for the target porosity -> (uniform designs) solve the level on the
+grid from one evaluation of the field's two terms -> evaluate the solid function on the grid
 (Warp) -> correct the level so the *voxel* porosity meets the target (secant steps on the measured
 porosity; per region with ``correct_regions``) -> remove loose solid pieces -> marching cubes ->
 measure the mesh and the porosity per region.
@@ -27,6 +28,10 @@ POROSITY_TOLERANCE = 0.002
 """Voxel porosity is corrected until within this of the target (the promise is 0.005)."""
 
 MAX_LEVEL_CORRECTIONS = 6
+LEVEL_TOLERANCE = 1e-8
+"""A uniform design's level is solved until its voxel porosity (before cleanup) is this close to
+the target, or within one float32 step of the level that is (:func:`solve_level`)."""
+MAX_LEVEL_PASSES = 6
 LABEL_ON_DEVICE = True
 """Clean a field that lives on a GPU there (union-find, :mod:`kernels.components`) rather than
 copying it to the host for SciPy's labels. Both give the same pieces (tested on CPU and CUDA);
@@ -137,6 +142,35 @@ class UniformBuilder:
         self.target = SampledField.constant(lattice.porosity)
         self.target_mean = lattice.porosity
         self.previous = None
+        self.level_passes = 0
+
+    def terms(self, device, *, rows: int | None = None, z0: int = 0):
+        """The field's two terms (:func:`scaffold.fields.lattice_terms`), on the grid or on
+        ``rows`` rows from grid row ``z0``."""
+        from scaffold.fields import lattice_terms
+
+        return lattice_terms(self.lattice, self.domain, self.grid, device=device, rows=rows, z0=z0)
+
+    def level_counts(self, terms, levels, *, row0: int = 0, rows: int | None = None):
+        """``[domain, solid at each level]`` volumes from :meth:`terms` (they add up over
+        bricks); bitwise :meth:`counts` of the field evaluated at each level."""
+        from scaffold.fields import level_counts
+
+        return level_counts(terms, self.lattice, self.grid, levels, row0=row0, rows=rows)
+
+    def solve_level(self, counts_at) -> None:
+        """Set the level whose voxel porosity is the target (see :func:`solve_level`); the
+        first pass spans +-0.005 of porosity about the calibrated level."""
+        self.level, self.level_passes = solve_level(
+            counts_at, self.level, self.target_mean, spread=0.005 * abs(self.slope)
+        )
+
+    def field_from_terms(self, terms, out=None):
+        """The field at the level from :meth:`terms` (into ``out``, or a new array; bitwise
+        :meth:`evaluate`'s)."""
+        from scaffold.fields import field_from_terms
+
+        return field_from_terms(terms, self.lattice, self.grid, level=self.level, out=out)
 
     def evaluate(self, device, out=None, z0: int = 0):
         """The solid function on the grid, or on a brick of it starting at row ``z0``."""
@@ -146,10 +180,21 @@ class UniformBuilder:
             self.lattice, self.domain, self.grid, level=self.level, device=device, out=out, z0=z0
         )
 
-    def measure(self, field) -> float:
+    def counts(self, field, *, z0: int = 0, row0: int = 0, rows: int | None = None):
+        """``[domain, solid]`` volumes (voxels) of ``field``, or of a brick's rows (see
+        :func:`scaffold.fields.voxel_porosity`); they add up over bricks."""
         from scaffold.fields import voxel_porosity
 
-        return voxel_porosity(field, self.domain, self.grid).porosity
+        c = voxel_porosity(field, self.domain, self.grid, z0=z0, row0=row0, rows=rows)
+        return np.array([c.inside, c.solid])
+
+    def achieved(self, sums) -> float:
+        """Voxel porosity from the (summed) :meth:`counts`."""
+        inside, solid = (float(v) for v in sums)
+        return 1.0 - solid / inside if inside else float("nan")
+
+    def measure(self, field) -> float:
+        return self.achieved(self.counts(field))
 
     def step(self, achieved: float, regions=None) -> None:
         if self.previous is not None and abs(achieved - self.previous[1]) > 1e-6:
@@ -164,6 +209,7 @@ class UniformBuilder:
             "level": self.level,
             "level_unit_cell": float(self.cal.level_for(self.target_mean)),
             "porosity_reachable": list(self.cal.reachable),
+            "level_passes": self.level_passes,
         }
 
 
@@ -231,14 +277,30 @@ class GradedBuilder:
             z0=z0,
         )
 
-    def measure(self, field) -> float:
-        from scaffold.fields import region_porosity
+    def counts(self, field, *, z0: int = 0, row0: int = 0, rows: int | None = None):
+        """Per region ``[domain, solid, target x domain]`` volumes (voxels) of ``field``, or
+        of a brick's rows (see :func:`scaffold.fields.region_sums`); they add up over bricks."""
+        from scaffold.fields import region_sums
 
-        reg = region_porosity(field, self.domain, self.grid, self.target, self.region_size)
+        return region_sums(
+            field, self.domain, self.grid, self.target, self.region_size, z0=z0, row0=row0,
+            rows=rows,
+        )[0]  # fmt: skip
+
+    def achieved(self, sums) -> float:
+        """Voxel porosity from the (summed) :meth:`counts`; sets ``regions`` and the
+        volume-weighted ``target_mean``."""
+        from scaffold.fields import RegionPorosity, region_grid
+
+        rs, n = region_grid(self.domain, self.region_size)
+        reg = RegionPorosity.from_sums(np.asarray(sums), rs, n)
         self.regions = reg
         v = reg.volume
         self.target_mean = float(np.nansum(reg.target * v) / v.sum())
         return float(1.0 - np.nansum((1.0 - reg.achieved) * v) / v.sum())
+
+    def measure(self, field) -> float:
+        return self.achieved(self.counts(field))
 
     def step(self, achieved: float, regions=None) -> None:
         from scaffold.grading import SampledField
@@ -287,6 +349,78 @@ class GradedBuilder:
                 "offset_max": float(np.abs(self.offset.values).max()),
             },
         }
+
+
+def make_builder(
+    lattice: Lattice, domain: Domain, grid: Grid, *, region_size, correct_regions: bool = False
+):
+    """The field builder of a design: :class:`UniformBuilder` where one level serves
+    everywhere, else :class:`GradedBuilder` (tiled and untiled runs choose alike)."""
+    if lattice.is_uniform and domain.shell == 0 and not correct_regions:
+        return UniformBuilder(lattice, domain, grid)
+    return GradedBuilder(lattice, domain, grid, region_size=region_size)
+
+
+def solve_level(counts_at, level: float, target: float, spread: float) -> tuple[float, int]:
+    """The level whose voxel porosity is ``target``, for a field that depends on the level only
+    by a shift (a uniform design).
+
+    The grid's voxel porosity at level ``c`` is a smoothed quantile of the field's values inside
+    the domain: a monotone, piecewise-linear function of ``c`` whose value at any level follows
+    from one evaluation of the field's two terms (:func:`scaffold.fields.lattice_terms`). Each
+    pass counts three levels ``c - spread, c, c + spread`` at once; the root of the parabola
+    through them is the next level. A pass ends the search when the middle level is on target to
+    :data:`LEVEL_TOLERANCE`, or when the parabola's root and the chord's agree to it (the
+    counts are near-linear there), which is one pass from a calibrated level.
+
+    Parameters
+    ----------
+    counts_at : callable((3,) levels) -> (4,) float64
+        ``[domain, solid at each level]`` volumes of the grid (voxels).
+    level : float
+        Start (the unit cell's calibrated level).
+    target : float
+        Porosity.
+    spread : float
+        Level step of the first pass (units of ``phi``; a few thousandths of porosity).
+
+    Returns
+    -------
+    level : float
+    passes : int
+        Count passes made.
+    """
+    f32 = lambda v: float(np.float32(v))  # noqa: E731 - the kernels take levels in float32
+    c, d = f32(level), abs(spread)
+    for n in range(1, MAX_LEVEL_PASSES + 1):
+        x = np.array([f32(c - d), c, f32(c + d)])
+        inside, *solid = (float(v) for v in counts_at(x))
+        y = np.asarray(solid) / inside - (1.0 - target)  # solid fraction minus the wanted one
+        if abs(y[1]) <= LEVEL_TOLERANCE or not y[2] > y[0]:
+            return c, n  # on target, or flat here: the secant correction takes over
+        slope = (y[2] - y[0]) / (x[2] - x[0])
+        chord = x[1] - y[1] / slope
+        root = _parabola_root(x, y, near=chord)
+        bracketed = y[0] <= 0.0 <= y[2]
+        if bracketed and abs(root - chord) * slope <= LEVEL_TOLERANCE:
+            return f32(root), n
+        # the next pass centred on the estimate, spanning its uncertainty
+        ulp = float(np.spacing(np.float32(root)))
+        d = max(4 * abs(root - chord), 4 * ulp) if bracketed else max(2 * abs(root - c), d)
+        c = f32(root)
+    return c, MAX_LEVEL_PASSES
+
+
+def _parabola_root(x: np.ndarray, y: np.ndarray, *, near: float) -> float:
+    """The root nearest ``near`` of the parabola through three points (the chord's if none)."""
+    a, b, c = np.polyfit(x - x[1], y, 2)
+    if abs(a) < 1e-300:
+        return near
+    disc = b * b - 4 * a * c
+    if disc < 0:
+        return near
+    roots = x[1] + (-b + np.array([-1.0, 1.0]) * np.sqrt(disc)) / (2 * a)
+    return float(roots[np.argmin(np.abs(roots - near))])
 
 
 def default_region_size(lattice: Lattice, domain: Domain) -> tuple[float, float, float]:
@@ -355,11 +489,8 @@ def generate(
     timings = {}
 
     t = stage("calibrate")
-    uniform = lattice.is_uniform and domain.shell == 0 and not correct_regions
-    builder = (
-        UniformBuilder(lattice, domain, grid)
-        if uniform
-        else GradedBuilder(lattice, domain, grid, region_size=region_size)
+    builder = make_builder(
+        lattice, domain, grid, region_size=region_size, correct_regions=correct_regions
     )
     timings["calibrate"] = time.perf_counter() - t
 
@@ -478,8 +609,12 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     """Evaluate, clean and correct until the voxel porosity meets the target.
 
     Each round evaluates the field, removes loose pieces and fills closed pores (so the
-    correction sees the final solid) and measures the porosity; secant steps (per region with
-    ``correct_regions``) follow until within tolerance or ``MAX_LEVEL_CORRECTIONS``.
+    correction sees the final solid) and measures the porosity, until within tolerance or
+    ``MAX_LEVEL_CORRECTIONS``. Where a uniform design's calibrated level misses, the level is
+    solved on the grid from one evaluation of the field's two terms (:func:`solve_level`: the
+    raw field's voxel porosity on target to 1e-8) and the field formed from them at it.
+    Otherwise (graded designs, or where the cleanup still moves the porosity past the
+    tolerance) secant steps correct the level (per region with ``correct_regions``).
 
     Returns
     -------
@@ -498,8 +633,11 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     field_arr = None
     iterations = 0
     builder.islands_time = 0.0
+    formed = False
     while True:
-        field_arr = builder.evaluate(device, out=field_arr)
+        if not formed:
+            field_arr = builder.evaluate(device, out=field_arr)
+        formed = False
         t_islands = time.perf_counter()
         if _labels_on_device(field_arr.device):
             # union-find where the field is (equal to SciPy's labels, tested on CUDA too)
@@ -518,7 +656,16 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
         )
         if converged or iterations == MAX_LEVEL_CORRECTIONS:
             return field_arr, host, islands, achieved, iterations
-        builder.step(achieved, builder.regions if correct_regions else None)
+        if hasattr(builder, "solve_level") and not builder.level_passes:
+            # uniform and off target: the level from one evaluation of the field's terms, and
+            # the field formed at it
+            terms = builder.terms(device)
+            builder.solve_level(lambda levels, t=terms: builder.level_counts(t, levels))
+            field_arr = builder.field_from_terms(terms, out=field_arr)
+            del terms
+            formed = True
+        else:
+            builder.step(achieved, builder.regions if correct_regions else None)
         iterations += 1
 
 

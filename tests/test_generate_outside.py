@@ -34,6 +34,216 @@ def _leftovers(folder):
     return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
 
 
+# item 1 ---------------------------------------------------------------------------------------
+
+ISSUE_DESIGN = [
+    "generate", "--porosity", "linear:z:0.6:0.8", "--cylinder", "6", "3", "--cell-size", "2",
+    "--blend", "schwarz-d:radial:2:1", "--fractal", "3:0.3", "--shell", "0.4", "--voxel", "0.1",
+    "--mesher", "skimage", "-q",
+]  # fmt: skip
+
+
+def _null_paths(value, path=""):
+    if value is None:
+        return [path]
+    if isinstance(value, dict):
+        return [p for k, v in value.items() for p in _null_paths(v, f"{path}.{k}")]
+    return []
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_tiled_is_untiled_for_a_graded_blended_fractal_shelled_design(tmp_path, keep):
+    """The issue's design with and without --max-memory: the same triangles, porosity, islands
+    and report, with no null fields."""
+    from scipy.spatial import cKDTree
+
+    extra = ["--keep-islands"] if keep else []
+    runs = {}
+    for name, tiling in (("whole", []), ("tiled", ["--max-memory", "0.001"])):
+        out, rep = tmp_path / f"{name}.stl", tmp_path / f"{name}.json"
+        assert main([*ISSUE_DESIGN, *extra, *tiling, "-o", str(out), "--report", str(rep)]) == 0
+        runs[name] = (trimesh.load(out), json.loads(rep.read_text()))
+    (whole, u), (tiled, t) = runs["whole"], runs["tiled"]
+    assert t["tiled"]["bricks"] >= 5
+    assert set(u) - {"timings_s"} <= set(t)
+    assert _null_paths(t) == _null_paths(u) == []
+    for key in ("triangles", "vertices", "euler_number", "genus", "bodies", "islands",
+                "level_corrections", "porosity_reachable", "mesher", "watertight"):  # fmt: skip
+        assert t[key] == u[key], key
+    assert t["porosity_voxel"] == pytest.approx(u["porosity_voxel"], abs=1e-12)
+    assert t["porosity_mesh"] == pytest.approx(u["porosity_mesh"], abs=1e-7)
+    assert u["islands"]["count"] > 0  # the design has loose pieces, found alike
+    assert len(tiled.faces) == len(whole.faces) == u["triangles"]
+    a = np.sort(whole.triangles.reshape(len(whole.faces), 9), axis=0)
+    b = np.sort(tiled.triangles.reshape(len(tiled.faces), 9), axis=0)
+    assert np.abs(a - b).max() < 1e-5  # each coordinate column matches
+    dist, _ = cKDTree(whole.vertices).query(tiled.vertices)
+    assert dist.max() < 1e-5 and len(tiled.vertices) == len(whole.vertices) == u["vertices"]
+
+
+# the level from one evaluation (issue 21, Why) -------------------------------------------------
+
+
+def _secant_level(builder, device, tolerance=1e-8, steps=40):
+    """The secant correction on the evaluated field, run to the float32 resolution of the
+    level: (level, porosity) closest to the target."""
+    best = None
+    for _ in range(steps):
+        achieved = builder.measure(builder.evaluate(device))
+        if best is None or abs(achieved - builder.target_mean) < abs(best[1] - builder.target_mean):
+            best = (builder.level, achieved)
+        if abs(achieved - builder.target_mean) <= tolerance:
+            break
+        builder.step(achieved)
+    return best
+
+
+@pytest.mark.parametrize(
+    ("kind", "domain", "porosity"),
+    [("network", ("box", 6, 6, 6), 0.7), ("sheet", ("cylinder", 6, 5), 0.6),
+     ("network", ("sphere", 6), 0.8)],
+)  # fmt: skip
+def test_quantile_level_is_the_secant_level(device, kind, domain, porosity):
+    """The level solved from one evaluation of the field's terms gives the porosity the secant
+    correction converges to, to 1e-6 of the grid, without evaluating the lattice again."""
+    from scaffold.design import Domain, Grid, Lattice
+    from scaffold.generate import UniformBuilder
+
+    lattice = Lattice(surface="gyroid", kind=kind, porosity=porosity, cell_size=2.0)
+    dom = getattr(Domain, domain[0])(*domain[1:])
+    grid = Grid.covering(dom, nodes=64)
+    secant_level, secant_porosity = _secant_level(UniformBuilder(lattice, dom, grid), device)
+
+    q = UniformBuilder(lattice, dom, grid)
+    start = q.level
+    terms = q.terms(device)
+    q.solve_level(lambda levels: q.level_counts(terms, levels))
+    # the parabola through three counted levels, two or three times
+    assert 1 <= q.level_passes <= 3 and q.level != start
+    field = q.evaluate(device)
+    # the terms' counts at a level are the evaluated field's, bit for bit, and so is the field
+    # formed from them
+    counts = q.level_counts(terms, [q.level - 0.01, q.level, q.level + 0.01])
+    np.testing.assert_array_equal(counts[[0, 2]], q.counts(field))
+    np.testing.assert_array_equal(q.field_from_terms(terms).numpy(), field.numpy())
+    quantile_porosity = q.measure(field)
+    assert abs(quantile_porosity - secant_porosity) <= 1e-6
+    assert abs(quantile_porosity - porosity) <= 1e-6
+    assert q.level == pytest.approx(secant_level, abs=1e-5)
+
+
+def test_uniform_generate_corrects_from_one_evaluation():
+    """Where the calibrated level misses (a dense small cube), a uniform design is brought on
+    target from one evaluation of its terms: one correction, solved to 1e-6 of the target,
+    the lattice evaluated once at the calibrated level and not again."""
+    from scaffold.design import Domain, Grid, Lattice
+    from scaffold.generate import UniformBuilder, generate
+
+    lattice = Lattice(surface="gyroid", porosity=0.3, cell_size=2.5)
+    domain = Domain.box(6, 6, 6)
+    grid = Grid.covering(domain, nodes=64)
+    evaluated = []
+    real = UniformBuilder.evaluate
+    UniformBuilder.evaluate = lambda self, *a, **k: evaluated.append(1) or real(self, *a, **k)
+    try:
+        report = generate(lattice, domain, grid, keep_islands=True).report
+    finally:
+        UniformBuilder.evaluate = real
+    assert report["level_corrections"] == 1 and 1 <= report["level_passes"] <= 3
+    assert abs(report["porosity_voxel"] - 0.3) <= 1e-6
+    assert evaluated == [1]  # the field at the solved level came from the terms
+
+
+# a mesh domain as cheap as an analytic one (issue 21, Why) -----------------------------------
+
+
+def _winding(points, tri):
+    """Generalised winding numbers of ``points`` (N, 3) for triangles (F, 3, 3) (van Oosterom
+    and Strackee's solid angles): 1 inside a closed mesh, 0 outside."""
+    total = np.zeros(len(points))
+    for p0 in range(0, len(points), 2048):
+        a, b, c = (tri[None, :, m] - points[p0 : p0 + 2048, None] for m in range(3))
+        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (a, b, c))
+        det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+        den = la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
+        den += np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb
+        total[p0 : p0 + 2048] = 2 * np.arctan2(det, den).sum(1) / (4 * np.pi)
+    return total
+
+
+def _closest_distance(points, tri):
+    """Unsigned distance of ``points`` to triangles (F, 3, 3), by brute force (Ericson's
+    closest point on a triangle, vectorised over the triangles); yields one per point."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    for p in points[:, None, :]:
+        ap, bp, cp = p - a, p - b, p - c
+        d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+        d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+        d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+        va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            denom = 1.0 / (va + vb + vc)
+            q = a + ab * (vb * denom)[:, None] + ac * (vc * denom)[:, None]  # interior
+            cands = [q, a, b, c]
+            for e0, e1 in ((a, b), (b, c), (c, a)):  # edges
+                e = e1 - e0
+                t = np.clip(((p - e0) * e).sum(1) / (e * e).sum(1), 0, 1)
+                cands.append(e0 + e * t[:, None])
+        inside = (va >= 0) & (vb >= 0) & (vc >= 0)
+        dist = [np.where(inside, np.linalg.norm(p - cands[0], axis=1), np.inf)]
+        dist += [np.linalg.norm(p - x, axis=1) for x in cands[1:]]
+        yield float(np.min(np.stack(dist)))
+
+
+@pytest.mark.parametrize("shape", ["cylinder", "torus"])
+def test_mesh_domain_distance_volume_is_exact(tmp_path, shape):
+    """A mesh domain's distance volume (ray parity per row, exact distance in a band): every
+    node on the side a winding number puts it, in-band distances equal to a brute-force
+    closest point, and the band's value beyond (a torus's rows cross it four times; the
+    cylinder's mid-plane is where a pseudo-normal sign could go wrong)."""
+    from scaffold.design import Grid, Lattice
+    from scaffold.device import warp
+    from scaffold.fields import _domain_args, mesh_band
+    from scaffold.io.mesh import load_domain
+
+    path = tmp_path / "domain.stl"
+    if shape == "cylinder":
+        trimesh.creation.cylinder(radius=3, height=5, sections=48).export(path)
+    else:
+        trimesh.creation.torus(major_radius=2.6, minor_radius=1.2, major_sections=24,
+                               minor_sections=12).export(path)  # fmt: skip
+    domain = load_domain(path)
+    lattice = Lattice(surface="gyroid", porosity=0.6, cell_size=1.5)
+    grid = Grid.covering(domain, voxel=0.25)
+    _, vid = _domain_args(domain, "cpu", grid, None, lattice)
+    wp = warp()
+    from kernels.domains import mesh_grid
+
+    @wp.kernel
+    def read(vol: wp.uint64, origin: wp.vec3, h: float, out: wp.array3d(dtype=float)):
+        i, j, k = wp.tid()
+        p = wp.vec3(origin[0] + float(k) * h, origin[1] + float(j) * h, origin[2] + float(i) * h)
+        out[i, j, k] = mesh_grid(p, wp.vec3(0.0, 0.0, 0.0), vol)
+
+    out = wp.zeros(grid.shape, dtype=float, device="cpu")
+    wp.launch(read, dim=grid.shape, inputs=[vid, wp.vec3(*grid.origin), grid.voxel, out])
+    d = out.numpy().astype(np.float64)
+    z, y, x = np.indices(grid.shape)
+    points = np.stack([x, y, z], -1).reshape(-1, 3) * grid.voxel + np.asarray(grid.origin)
+    tri = domain.vertices[domain.faces].astype(np.float64)
+    band = mesh_band(lattice, grid) * grid.voxel
+    w = _winding(points, tri)
+    clear = np.abs(d.ravel()) > 1e-3
+    np.testing.assert_array_equal((d.ravel() < 0)[clear], (w > 0.5)[clear])
+    far = np.abs(d.ravel()) >= band * (1 - 1e-6)
+    np.testing.assert_allclose(np.abs(d.ravel()[far]), band, rtol=1e-6)
+    rng = np.random.default_rng(0)
+    near = rng.choice(np.flatnonzero(~far), 200, replace=False)
+    exact = np.fromiter(_closest_distance(points[near], tri), float)
+    np.testing.assert_allclose(np.abs(d.ravel()[near]), exact, atol=1e-5)
+
+
 # item 2 ---------------------------------------------------------------------------------------
 
 

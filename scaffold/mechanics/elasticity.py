@@ -218,13 +218,29 @@ SOLVERS = {"warp-cg": _solve_warp, "scipy-cg": _solve_scipy, "amg-cg": _solve_am
 residual). ``warp-cg`` runs on the arrays' device; the SciPy ones on the host."""
 
 
-def default_solver(device: str) -> str:
-    """``'warp-cg'`` on CUDA; ``'amg-cg'`` on the CPU.
+ASSEMBLED_SOLVERS = tuple(SOLVERS)
+"""Solvers of the assembled ``warp.fem`` matrix (the reference; periodic homogenisation)."""
 
-    Warp 1.19's CG computes its dot products with tile kernels, which run about 20 ms per dot on
-    the CPU (``bench/bench_mechanics.py``); SciPy's CG solves the same system there far faster,
-    and with PyAMG's smoothed aggregation as preconditioner in ~30 iterations instead of ~1500.
+
+def compression_solvers() -> tuple[str, ...]:
+    """Every solver :func:`compress` takes: the matrix-free ones first, then the assembled."""
+    from scaffold.mechanics.voxel_fe import SOLVERS as MATRIX_FREE
+
+    return (*MATRIX_FREE, *ASSEMBLED_SOLVERS)
+
+
+def default_solver(device: str) -> str:
+    """``'mg-cg'`` on every device: matrix-free CG with a geometric-multigrid preconditioner.
+
+    The assembled solvers stay as the reference: ``amg-cg`` on the CPU (SciPy's CG with PyAMG,
+    ~30 iterations, ~11 kB per node) and ``warp-cg`` on CUDA (Warp's Jacobi CG; its tile-kernel
+    dot products cost ~20 ms each on the CPU, ``bench/RESULTS.md``).
     """
+    return "mg-cg"
+
+
+def assembled_default_solver(device: str) -> str:
+    """``'warp-cg'`` on CUDA; ``'amg-cg'`` on the CPU (the assembled reference solvers)."""
     return "amg-cg" if str(device) == "cpu" else "warp-cg"
 
 
@@ -499,8 +515,10 @@ def compress(
         Nominal strain magnitude, in ``(0, 0.05]``.
     load : {'compression', 'tension'}
     device : {'cpu', 'cuda', 'cuda:N', 'auto'}
-    solver : {'scipy-cg', 'warp-cg'}, optional
-        Default by device (:func:`default_solver`).
+    solver : {'mg-cg', 'jacobi-cg', 'amg-cg', 'scipy-cg', 'warp-cg'}, optional
+        ``mg-cg`` (default, :func:`default_solver`) and ``jacobi-cg`` are matrix-free
+        (:mod:`scaffold.mechanics.voxel_fe`); the others solve the assembled ``warp.fem`` matrix
+        (the reference).
     tol : float
         Relative residual of the CG solve.
     max_iter : int
@@ -513,12 +531,6 @@ def compress(
     -------
     Compression
     """
-    import warp.fem as fem
-    import warp.sparse as sp
-
-    from scaffold.device import warp
-
-    wp = warp()
     a = _axis(axis)
     if load not in LOADS:
         raise ValueError(f"unknown load {load!r}; valid: {', '.join(LOADS)}")
@@ -529,6 +541,9 @@ def compress(
             "(linear elasticity; 0.01 is a 1% strain)"
         )
     tol = _check_tol(tol)
+    solver = solver or default_solver(device)
+    if solver not in compression_solvers():
+        raise ValueError(f"unknown solver {solver!r}; valid: {', '.join(compression_solvers())}")
 
     def stage(name):
         if progress is not None:
@@ -545,61 +560,45 @@ def compress(
             stiffness=model.stiffness,
             name=model.name,
         )
-    stage("assemble")
-    system = _assemble(model, material, device)
-    dev = system.device
-    solver = solver or default_solver(dev)
-    pos = system.mesh.positions
+    if solver in ASSEMBLED_SOLVERS:
+        stage("assemble")
+        system = _assemble(model, material, device)
+        mesh, dev = system.mesh, system.device
+    else:
+        from scaffold.device import resolve_device
+        from scaffold.mechanics.voxel_fe import check_memory as check_grid_memory
+
+        dev = resolve_device(device)
+        check_grid_memory(model.shape, model.voxel, dev)
+        stage("mesh")
+        t = time.perf_counter()
+        mesh = hex_mesh(model)
+        timings = {"mesh": time.perf_counter() - t}
+    pos = mesh.positions
     n = len(pos)
     lo = model.origin[a]
     length = model.size_mm[a]
-    bottom = np.isclose(pos[:, a], lo, rtol=0, atol=1e-6 * model.voxel)
-    top = np.isclose(pos[:, a], lo + length, rtol=0, atol=1e-6 * model.voxel)
     delta = LOADS[load] * strain * length
-
-    t = time.perf_counter()
-    proj = np.zeros((n, 3, 3))
-    fixed = np.zeros((n, 3))
-    proj[bottom, a, a] = 1.0
-    proj[top, a, a] = 1.0
-    fixed[top, a] = delta
-    lateral = [c for c in range(3) if c != a]
-    ib = np.nonzero(bottom)[0]
-    centre = pos[ib].mean(axis=0)
-    pin = ib[np.argmin(np.linalg.norm(pos[ib] - centre, axis=1))]
-    far = ib[np.argmax(np.linalg.norm(pos[ib] - pos[pin], axis=1))]
-    proj[pin, lateral, lateral] = 1.0
-    d = pos[far] - pos[pin]
-    # the second pin stops the rotation about the axis: fix its component across pin -> far
-    c = lateral[0] if abs(d[lateral[0]]) < abs(d[lateral[1]]) else lateral[1]
-    proj[far, c, c] = 1.0
-    P = sp.bsr_diag(wp.array(proj, dtype=wp.mat33d, device=dev))
-    fixed_w = wp.array(fixed, dtype=wp.vec3d, device=dev)
-    A = sp.bsr_copy(system.K)
-    rhs = wp.zeros(n, dtype=wp.vec3d, device=dev)
-    fem.project_linear_system(A, rhs, P, fixed_w, normalize_projector=False)
+    bottom, top, pin, far, c = _platen_nodes(pos, a, lo, length, model.voxel)
+    lateral = [k for k in range(3) if k != a]
     # start from the homogeneous solution of a solid bar: axial strain and Poisson contraction
     guess = np.zeros((n, 3))
     guess[:, a] = delta * (pos[:, a] - lo) / length
-    for c in lateral:
-        guess[:, c] = -material.poisson_ratio * delta / length * (pos[:, c] - pos[pin, c])
-    x = wp.array(guess, dtype=wp.vec3d, device=dev)
-    stage("solve")
-    iterations, residual = _run_solver(solver, A, rhs, x, tol=tol, max_iter=max_iter, positions=pos)
-    wp.synchronize_device(dev)
-    system.timings["solve"] = time.perf_counter() - t
-
-    stage("stress")
-    t = time.perf_counter()
-    f = wp.zeros_like(x)
-    sp.bsr_mv(system.K, x, f, alpha=1.0, beta=0.0)
-    f_host = f.numpy()
-    x_host = x.numpy()
+    for k in lateral:
+        guess[:, k] = -material.poisson_ratio * delta / length * (pos[:, k] - pos[pin, k])
+    if solver in ASSEMBLED_SOLVERS:
+        x_host, f_host, vm, iterations, residual, timings = _compress_assembled(
+            system, solver, a, c, bottom, top, pin, far, delta, guess, tol, max_iter, stage
+        )
+    else:
+        x_host, f_host, vm, iterations, residual, more = _compress_matrix_free(
+            model, mesh, material, solver, a, c, bottom, top, pin, far, delta, guess, tol,
+            max_iter, dev, stage,
+        )  # fmt: skip
+        timings.update(more)
     force_top = float(f_host[top, a].sum())
     section = model.envelope_volume_mm3 / length
     reaction = abs(force_top)
-    vm = _cell_von_mises(system, x)
-    system.timings["stress"] = time.perf_counter() - t
     return Compression(
         axis=str(axis).lower(),
         load=load,
@@ -612,14 +611,125 @@ def compress(
         strain_energy_mj=0.5 * float(np.sum(x_host * f_host)),
         von_mises_mpa=vm,
         displacement_mm=x_host,
-        mesh=system.mesh,
+        mesh=mesh,
         shape=model.shape,
         iterations=iterations,
         residual=residual,
         solver=solver,
         device=dev,
-        timings_s=dict(system.timings),
+        timings_s=timings,
     )
+
+
+def _platen_nodes(pos, a, lo, length, voxel):
+    """Nodes on the platens and the two lateral pins: (bottom, top, pin, far, component)."""
+    bottom = np.isclose(pos[:, a], lo, rtol=0, atol=1e-6 * voxel)
+    top = np.isclose(pos[:, a], lo + length, rtol=0, atol=1e-6 * voxel)
+    lateral = [k for k in range(3) if k != a]
+    ib = np.nonzero(bottom)[0]
+    centre = pos[ib].mean(axis=0)
+    pin = ib[np.argmin(np.linalg.norm(pos[ib] - centre, axis=1))]
+    far = ib[np.argmax(np.linalg.norm(pos[ib] - pos[pin], axis=1))]
+    d = pos[far] - pos[pin]
+    # the second pin stops the rotation about the axis: fix its component across pin -> far
+    c = lateral[0] if abs(d[lateral[0]]) < abs(d[lateral[1]]) else lateral[1]
+    return bottom, top, pin, far, c
+
+
+def _compress_assembled(system, solver, a, c, bottom, top, pin, far, delta, guess, tol, max_iter,
+                        stage):  # fmt: skip
+    import warp.fem as fem
+    import warp.sparse as sp
+
+    from scaffold.device import warp
+
+    wp = warp()
+    dev = system.device
+    pos = system.mesh.positions
+    n = len(pos)
+    t = time.perf_counter()
+    proj = np.zeros((n, 3, 3))
+    fixed = np.zeros((n, 3))
+    proj[bottom, a, a] = 1.0
+    proj[top, a, a] = 1.0
+    fixed[top, a] = delta
+    lateral = [k for k in range(3) if k != a]
+    proj[pin, lateral, lateral] = 1.0
+    proj[far, c, c] = 1.0
+    P = sp.bsr_diag(wp.array(proj, dtype=wp.mat33d, device=dev))
+    fixed_w = wp.array(fixed, dtype=wp.vec3d, device=dev)
+    A = sp.bsr_copy(system.K)
+    rhs = wp.zeros(n, dtype=wp.vec3d, device=dev)
+    fem.project_linear_system(A, rhs, P, fixed_w, normalize_projector=False)
+    x = wp.array(guess, dtype=wp.vec3d, device=dev)
+    stage("solve")
+    iterations, residual = _run_solver(solver, A, rhs, x, tol=tol, max_iter=max_iter, positions=pos)
+    wp.synchronize_device(dev)
+    system.timings["solve"] = time.perf_counter() - t
+
+    stage("stress")
+    t = time.perf_counter()
+    f = wp.zeros_like(x)
+    sp.bsr_mv(system.K, x, f, alpha=1.0, beta=0.0)
+    f_host = f.numpy()
+    x_host = x.numpy()
+    vm = _cell_von_mises(system, x)
+    system.timings["stress"] = time.perf_counter() - t
+    return x_host, f_host, vm, iterations, residual, dict(system.timings)
+
+
+def _compress_matrix_free(model, mesh, material, solver, a, c, bottom, top, pin, far, delta,
+                          guess, tol, max_iter, device, stage):  # fmt: skip
+    from scaffold.mechanics import voxel_fe
+
+    nz, ny, nx = model.shape
+    g = mesh.grid_index
+    flat = (g[:, 2] * (ny + 1) + g[:, 1]) * (nx + 1) + g[:, 0]
+    nodes = voxel_fe.node_count(model.shape)
+    bits = np.zeros(len(flat), dtype=np.uint8)
+    bits[bottom] |= np.uint8(1 << a)
+    bits[top] |= np.uint8(1 << a)
+    for k in range(3):
+        if k != a:
+            bits[pin] |= np.uint8(1 << k)
+    bits[far] |= np.uint8(1 << c)
+    fixed = np.zeros(nodes, dtype=np.uint8)
+    fixed[flat] = bits
+    prescribed = np.zeros((nodes, 3))
+    prescribed[flat[top], a] = delta
+    start = np.zeros((nodes, 3))
+    start[flat] = guess
+    scale = model.solid.astype(np.float64)
+    if model.stiffness is not None:
+        scale *= model.stiffness
+    stage("solve")
+    sol = voxel_fe.solve(
+        scale,
+        model.voxel,
+        material.lame_mpa,
+        fixed,
+        prescribed,
+        start,
+        solver=solver,
+        tol=tol,
+        max_iter=max_iter,
+        device=device,
+    )
+    del prescribed, start
+    if not np.isfinite(sol.residual) or sol.residual > 100 * tol:
+        raise ValueError(
+            f"the {solver} solver did not converge in {sol.iterations} iterations (relative "
+            f"residual {sol.residual:.1e}, wanted {tol:.0e}); the design may hang together by a "
+            "thread: try a finer --voxel or a larger --max-iter"
+        )
+    stage("stress")
+    t = time.perf_counter()
+    x_host = sol.displacement.numpy()[flat]
+    f_host = sol.force.numpy()[flat]
+    vm = voxel_fe.von_mises_at(sol, mesh.cells, material.lame_mpa)
+    timings = dict(sol.timings_s)
+    timings["stress"] = time.perf_counter() - t
+    return x_host, f_host, vm, sol.iterations, sol.residual, timings
 
 
 def _check_tol(tol) -> float:

@@ -34,6 +34,7 @@ def gather_stiffness(
     u: wp.array[wp.vec3d],
     scale: wp.array3d[wp.float64],
     ke: wp.array2d[wp.mat33d],
+    stencil: wp.array[wp.mat33d],
     k: int,
     j: int,
     i: int,
@@ -41,8 +42,28 @@ def gather_stiffness(
     ny: int,
     nx: int,
 ):
-    """Row ``[k, j, i]`` of ``K u``: the sum over the solid voxels around the node."""
+    """Row ``[k, j, i]`` of ``K u``: the sum over the solid voxels around the node.
+
+    A node inside a uniform region (all 8 voxels present with one scale) uses the 27-point
+    ``stencil`` (the 8 voxels' blocks summed per neighbour, 27 products instead of 64).
+    """
     acc = wp.vec3d()
+    uniform = int(0)  # noqa: UP018 (a Warp int the branch may reassign)
+    s0 = wp.float64(0.0)
+    if i > 0 and i < nx and j > 0 and j < ny and k > 0 and k < nz:
+        s0 = scale[k - 1, j - 1, i - 1]
+        if s0 != wp.float64(0.0):
+            uniform = 1
+            for e in range(1, 8):
+                if scale[k - 1 + ((e >> 2) & 1), j - 1 + ((e >> 1) & 1), i - 1 + (e & 1)] != s0:
+                    uniform = 0
+    if uniform == 1:
+        row = (nx + 1) * (ny + 1)
+        n = node_index(k, j, i, ny, nx)
+        for m in range(27):
+            d = (m // 9 - 1) * row + ((m // 3) % 3 - 1) * (nx + 1) + (m % 3 - 1)
+            acc += stencil[m] * u[n + d]
+        return s0 * acc
     for e in range(8):
         ex = i - 1 + (e & 1)
         ey = j - 1 + ((e >> 1) & 1)
@@ -64,6 +85,7 @@ def stiffness_apply_kernel(
     u: wp.array[wp.vec3d],
     scale: wp.array3d[wp.float64],
     ke: wp.array2d[wp.mat33d],
+    stencil: wp.array[wp.mat33d],
     free: wp.array[wp.uint8],
     masked: int,
     z0: int,
@@ -84,7 +106,7 @@ def stiffness_apply_kernel(
     if masked != 0 and bits == wp.uint8(0):
         y[n] = wp.vec3d()
         return
-    acc = gather_stiffness(u, scale, ke, k, j, i, nz, ny, nx)
+    acc = gather_stiffness(u, scale, ke, stencil, k, j, i, nz, ny, nx)
     if masked != 0:
         acc = wp.cw_mul(acc, free_vec(bits))
     y[n] = acc

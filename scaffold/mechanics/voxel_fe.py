@@ -40,7 +40,7 @@ CHEBYSHEV_DEGREE = 2
 """Smoothing steps before and after the coarse correction on every level."""
 CHEBYSHEV_LOWER = 0.1
 """The Chebyshev interval is ``[CHEBYSHEV_LOWER, 1.1] * lambda_max`` of ``D^-1 K``."""
-COARSEST_NODES = 800
+COARSEST_NODES = 600
 """Coarsening stops when a level has at most this many active nodes (solved exactly there)."""
 DENSE_LIMIT = 3000
 """The coarsest level is factorised only up to this many active nodes (a thin model whose grid
@@ -102,6 +102,22 @@ def _blocks(ke: np.ndarray) -> np.ndarray:
     return ke.reshape(8, 3, 8, 3).transpose(0, 2, 1, 3).copy()
 
 
+def uniform_stencil(blocks: np.ndarray) -> np.ndarray:
+    """(27, 3, 3): a node's couplings to its 27 neighbours inside a uniform region.
+
+    Neighbour ``m = 9 (dz + 1) + 3 (dy + 1) + (dx + 1)``; the sum over the 8 voxels around the
+    node of their ``(8, 8, 3, 3)`` element ``blocks``.
+    """
+    off = corner_offsets()
+    out = np.zeros((27, 3, 3))
+    for e in range(8):
+        a = 7 - e  # the node's corner in voxel e (voxel origin = node - 1 + offset e)
+        for b in range(8):
+            dx, dy, dz = off[e] - 1 + off[b]
+            out[9 * (dz + 1) + 3 * (dy + 1) + (dx + 1)] += blocks[a, b]
+    return out
+
+
 def node_count(shape) -> int:
     """Nodes of the grid of a ``(nz, ny, nx)`` voxel volume."""
     nz, ny, nx = shape
@@ -158,6 +174,8 @@ class VoxelLevel:
         Stiffness multiplier per voxel, 0 in void.
     ke : wp.array2d mat33d
         (8, 8) blocks of the element stiffness of a voxel of this level.
+    stencil : wp.array mat33d
+        (27,) couplings of a node inside a uniform region (:func:`uniform_stencil`).
     fixed, free : wp.array uint8
         Per node: bits of the components held by a boundary condition; bits of the free ones
         (active, not fixed).
@@ -171,6 +189,7 @@ class VoxelLevel:
     voxel: float
     scale: object
     ke: object
+    stencil: object
     fixed: object
     free: object
     dinv: object = None
@@ -208,7 +227,7 @@ class VoxelLevel:
         _launch_rows(
             stiffness_apply_kernel,
             self.node_shape,
-            [u, self.scale, self.ke, self.free, int(masked)],
+            [u, self.scale, self.ke, self.stencil, self.free, int(masked)],
             [y],
             self.device,
         )
@@ -340,7 +359,9 @@ def make_level(scale, voxel: float, lame, fixed) -> VoxelLevel:
     wp = warp()
     dev = scale.device
     shape = tuple(scale.shape)
-    ke = wp.array(_blocks(element_stiffness(voxel, lame)), dtype=wp.mat33d, device=dev)
+    blocks = _blocks(element_stiffness(voxel, lame))
+    ke = wp.array(blocks, dtype=wp.mat33d, device=dev)
+    stencil = wp.array(uniform_stencil(blocks), dtype=wp.mat33d, device=dev)
     n = node_count(shape)
     active = wp.zeros(n, dtype=wp.uint8, device=dev)
     nz, ny, nx = shape
@@ -353,7 +374,9 @@ def make_level(scale, voxel: float, lame, fixed) -> VoxelLevel:
     )
     free = wp.zeros(n, dtype=wp.uint8, device=dev)
     wp.launch(free_bits_kernel, dim=n, inputs=[active, fixed], outputs=[free], device=free.device)
-    return VoxelLevel(shape=shape, voxel=float(voxel), scale=scale, ke=ke, fixed=fixed, free=free)
+    return VoxelLevel(
+        shape=shape, voxel=float(voxel), scale=scale, ke=ke, stencil=stencil, fixed=fixed, free=free
+    )
 
 
 def coarser_level(level: VoxelLevel, lame) -> VoxelLevel:
@@ -406,14 +429,14 @@ class Multigrid:
     level : VoxelLevel
         The fine level (the operator CG solves).
     lame : (lambda, mu) float [MPa]
-    degree : int
-        Chebyshev steps before and after each coarse correction.
+    degree : int, optional
+        Chebyshev steps before and after each coarse correction (:data:`CHEBYSHEV_DEGREE`).
     """
 
     name = "mg-cg"
 
-    def __init__(self, level: VoxelLevel, lame, *, degree: int = CHEBYSHEV_DEGREE):
-        self.degree = int(degree)
+    def __init__(self, level: VoxelLevel, lame, *, degree: int | None = None):
+        self.degree = int(CHEBYSHEV_DEGREE if degree is None else degree)
         self.levels = [level]
         while True:
             last = self.levels[-1]
@@ -430,7 +453,8 @@ class Multigrid:
         return len(self.levels)
 
     def _prepare_coarsest(self) -> None:
-        from scipy.linalg import cho_factor, cho_solve, eigh
+        from scipy.linalg import cho_factor, cho_solve
+        from threadpoolctl import threadpool_limits
 
         from scaffold.device import warp
 
@@ -447,12 +471,13 @@ class Multigrid:
         inv = np.zeros_like(k)
         sub = k[np.ix_(free, free)]
         if sub.size:
-            try:
-                part = cho_solve(cho_factor(sub), np.eye(len(sub)))
-            except np.linalg.LinAlgError:  # a floating coarse piece: pseudo-inverse
-                w, v = eigh(sub)
-                keep = w > 1e-12 * w.max()
-                part = (v[:, keep] / w[keep]) @ v[:, keep].T
+            # BLAS threads fight over a small factorisation on a few shared cores
+            with threadpool_limits(limits=1, user_api="blas"):
+                try:
+                    part = cho_solve(cho_factor(sub), np.eye(len(sub)))
+                except np.linalg.LinAlgError:  # a loose coarse piece: regularised
+                    sub = sub + 1e-8 * np.diag(np.diag(sub)).max() * np.eye(len(sub))
+                    part = cho_solve(cho_factor(sub), np.eye(len(sub)))
             inv[np.ix_(free, free)] = part
         self.dense = (
             wp.array(inv, dtype=wp.float64, device=lv.device),

@@ -214,15 +214,23 @@ def test_mesh_refinement_converges_monotonically():
     assert E_S / 4 < moduli[2] < E_S
 
 
-def test_scipy_warp_and_amg_solvers_agree():
-    lattice_model = _gyroid_cell(8, porosity=0.65)
-    column = VoxelModel(solid=np.concatenate([lattice_model.solid] * 2, axis=0), voxel=0.125)
+def test_assembled_and_matrix_free_solvers_agree():
+    """The assembled warp.fem matrix (three solvers) and the matrix-free operator (two) solve
+    the same equations: the same modulus to 1e-7 and the same stress field."""
+    lattice_model = _gyroid_cell(12, porosity=0.65)
+    column = VoxelModel(solid=lattice_model.solid, voxel=1 / 12)
     a = compress(column, SOLID, axis="z", solver="scipy-cg", tol=1e-10)
-    for other in ("warp-cg", "amg-cg"):
-        b = compress(column, SOLID, axis="z", solver=other, tol=1e-10)
+    runs = {}
+    for other in ("warp-cg", "amg-cg", "mg-cg", "jacobi-cg"):
+        b = runs[other] = compress(column, SOLID, axis="z", solver=other, tol=1e-10)
+        assert b.solver == other
         np.testing.assert_allclose(a.youngs_modulus_mpa, b.youngs_modulus_mpa, rtol=1e-7)
+        np.testing.assert_allclose(a.strain_energy_mj, b.strain_energy_mj, rtol=1e-7)
         np.testing.assert_allclose(a.von_mises_mpa, b.von_mises_mpa, rtol=1e-5, atol=1e-6 * E_S)
-    assert b.iterations < a.iterations / 3  # the multigrid preconditioner earns its setup
+        np.testing.assert_allclose(a.displacement_mm, b.displacement_mm, atol=1e-8 * 0.01)
+    # the multigrid preconditioners earn their setup
+    assert runs["amg-cg"].iterations < a.iterations / 3
+    assert runs["mg-cg"].iterations < runs["jacobi-cg"].iterations / 3
 
 
 # ---------------------------------------------------------------- TPMS
@@ -451,7 +459,10 @@ def test_no_material_path_along_the_axis_is_refused():
         ({"strain": 0.5}, "at most 0.05"),
         ({"strain": -0.01}, "small positive number"),
         ({"load": "shear"}, "unknown load 'shear'; valid: compression, tension"),
-        ({"solver": "lu"}, "unknown solver 'lu'; valid: warp-cg, scipy-cg, amg-cg"),
+        (
+            {"solver": "lu"},
+            "unknown solver 'lu'; valid: mg-cg, jacobi-cg, warp-cg, scipy-cg, amg-cg",
+        ),
     ],
 )
 def test_bad_load_options_are_refused(kwargs, message):

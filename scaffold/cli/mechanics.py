@@ -1,4 +1,4 @@
-"""``scaffold mechanics``: voxel finite-element check of a design (warp.fem).
+"""``scaffold mechanics``: voxel finite-element check of a design (matrix-free, or warp.fem).
 
 ``scaffold mechanics DESIGN.json|PART.stl|VOXELS.npy --load compression:z --strain 0.01`` prints
 the apparent modulus, reaction force and von Mises statistics, and writes ``--report``,
@@ -69,8 +69,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     a.add_argument(
         "--solver",
-        choices=("amg-cg", "scipy-cg", "warp-cg"),
-        help="amg-cg (CPU default), scipy-cg (Jacobi), warp-cg (CUDA default)",
+        choices=("mg-cg", "jacobi-cg", "amg-cg", "scipy-cg", "warp-cg"),
+        help="mg-cg (default: matrix-free, geometric multigrid), jacobi-cg (matrix-free, "
+        "block Jacobi), or the assembled warp.fem matrix: amg-cg (CPU, PyAMG), scipy-cg, "
+        "warp-cg (CUDA); --periodic and --curve use the assembled ones (default amg-cg)",
+    )
+    a.add_argument(
+        "--converge",
+        action="store_true",
+        help="also solve at 1.25x and 1.5625x the voxel and report the Richardson-extrapolated "
+        "modulus with its estimated error",
     )
     a.add_argument("--tol", type=float, default=1e-8, help="CG relative residual (default 1e-8)")
     a.add_argument("--max-iter", type=int, default=20000, help="CG iteration limit")
@@ -311,6 +319,20 @@ def compression_summary(report: dict) -> str:
             + "  ".join(f"{v:,.1f}" for v in report["all_axes"]["youngs_modulus_mpa"].values())
             + " MPa"
         )
+    if "convergence" in report:
+        c = report["convergence"]
+        sizes = ", ".join(f"{v:.4g}" for v in c["voxels_mm"])
+        moduli = ", ".join(f"{v:,.1f}" for v in c["moduli_mpa"])
+        how = (
+            f"Richardson, order {c['order']:.2f}"
+            if c["order"] is not None
+            else "not monotone in the voxel: the spread"
+        )
+        lines.append(
+            f"convergence: E = {moduli} MPa at voxels {sizes} mm -> {c['extrapolated_mpa']:,.1f} "
+            f"MPa, error of the finest about {c['error_mpa']:,.1f} MPa "
+            f"({100 * c['relative_error']:.1f}%; {how})"
+        )
     t = sum(report["timings_s"].values())
     lines.append(
         f"solved by {report['solver']['name']} in {report['solver']['iterations']} iterations "
@@ -468,8 +490,26 @@ def run(args) -> int:
                 print(f"nu xy xz yz  {c['nu_xy']:.3f} {c['nu_xz']:.3f} {c['nu_yz']:.3f}")
             return 0
         kwargs = dict(strain=args.strain, load=load, drop_islands=args.drop_islands, **solve)
-        result = compress(model, material, axis=axis, progress=step, **kwargs)
         extra = {}
+        if args.converge:
+            from scaffold.mechanics.convergence import converge
+
+            if Path(args.design).suffix.lower() in (".npy", ".npz"):
+                raise ValueError(
+                    "--converge rebuilds the model at coarser voxels: give a generate report "
+                    "(.json) or a closed mesh, not a voxel volume"
+                )
+
+            def build(voxel, _args=args):
+                if voxel == model.voxel:
+                    return model
+                return load_model(argparse.Namespace(**{**vars(_args), "voxel": voxel}))
+
+            conv = converge(build, model.voxel, material, axis=axis, progress=step, **kwargs)
+            result = conv.results[0]
+            extra["convergence"] = conv.as_dict()
+        else:
+            result = compress(model, material, axis=axis, progress=step, **kwargs)
         if args.all_axes:
             moduli = {}
             for other in "xyz":

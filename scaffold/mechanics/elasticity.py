@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scaffold.mechanics.materials import Material
-from scaffold.mechanics.model import VoxelModel
+from scaffold.mechanics.model import THIN_WARN_FRACTION, VoxelModel, thin_fraction
 
 AXES = {"x": 0, "y": 1, "z": 2}
 """Load axes -> component index in (x, y, z)."""
@@ -560,6 +560,15 @@ def compress(
             stiffness=model.stiffness,
             name=model.name,
         )
+    thin = thin_fraction(model.solid)
+    if thin > THIN_WARN_FRACTION:
+        import warnings
+
+        warnings.warn(
+            f"{100 * thin:.0f}% of the solid is under 2 voxels across: the stiffness is not "
+            "resolved (use a finer --voxel)",
+            stacklevel=2,
+        )
     if solver in ASSEMBLED_SOLVERS:
         stage("assemble")
         system = _assemble(model, material, device)
@@ -855,6 +864,11 @@ def homogenize(
             f"the unit cell's solid does not connect to its neighbour cell along "
             f"{', '.join(missing)}: a periodic lattice of it would fall apart (or slide) there, "
             "so it has no homogenised stiffness"
+        )
+    if solver is not None and solver not in ASSEMBLED_SOLVERS:
+        raise ValueError(
+            f"periodic homogenisation solves the assembled matrix; solver {solver!r} is not "
+            f"one of {', '.join(ASSEMBLED_SOLVERS)}"
         )
     system = _assemble(model, material, device)
     dev = system.device

@@ -27,6 +27,10 @@ WARN_VOXELS_PER_CELL = 12
 (``bench/RESULTS.md``: +30% at 10 voxels per cell on a gyroid-network block)."""
 DEFAULT_VOXELS_PER_CELL = 16
 """Analysis voxel of a design when none is given: the smallest cell edge / 16."""
+THIN_WARN_FRACTION = 0.2
+"""Above this fraction of the solid in parts under 2 voxels across, the stiffness is not
+resolved (:func:`thin_fraction`): a gyroid network at 8 voxels per cell has 31 %, at 12.5 5 %,
+at 25 1 % (the voxel staircase); a sheet 1 voxel thick has all of it."""
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -403,6 +407,22 @@ def coarsen(model: VoxelModel, factor: int) -> VoxelModel:
         periodic=model.periodic,
         name=model.name,
     )
+
+
+def thin_fraction(solid: np.ndarray) -> float:
+    """Fraction of the solid voxels in parts under 2 voxels across.
+
+    Those a 2 x 2 x 2 block of solid voxels cannot reach: the solid minus its morphological
+    opening by that block (a strut or wall 1 voxel thick, a voxel hanging by an edge).
+    """
+    from scipy import ndimage
+
+    solid = np.asarray(solid, dtype=bool)
+    count = int(solid.sum())
+    if count == 0:
+        return 0.0
+    opened = ndimage.binary_opening(solid, structure=np.ones((2, 2, 2), bool))
+    return 1.0 - float(np.count_nonzero(opened & solid)) / count
 
 
 def largest_piece(solid: np.ndarray) -> np.ndarray:

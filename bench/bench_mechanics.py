@@ -1,4 +1,10 @@
-"""Timings, memory and discretisation error of ``scaffold mechanics`` (voxel FE with warp.fem).
+"""Timings, memory and discretisation error of ``scaffold mechanics`` (voxel finite elements).
+
+0. ``--part``: the matrix-free solver (``mg-cg``, the default) against the assembled warp.fem
+   matrix with PyAMG (``amg-cg``, the previous CPU default) on the whole part: a gyroid network
+   (porosity 0.7, 2.5 mm cells) filling a 10 mm cube, compression along z, at several voxels.
+   Every case runs in a fresh process (after one that warms Warp's kernel cache), so each peak
+   RSS is that case's own; CG iterations to relative residual 1e-8.
 
 1. Solvers on the same projected system (a gyroid-network block between platens): Warp's CG
    (``warp.optim.linear.cg``, diagonal preconditioner) as the baseline, against SciPy's CG with
@@ -12,11 +18,13 @@
 Warp's module cache is warmed first; the device is synchronised before each clock read.
 
     python bench/bench_mechanics.py [--device cpu] [--quick]
+    python bench/bench_mechanics.py --part [--voxels 0.2 0.1] [--baseline-voxels 0.2 0.1]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import resource
 import time
@@ -140,6 +148,77 @@ def stepped_bar(device, levels, material):
     return rows
 
 
+def part_case(solver: str, voxel: float, device: str, size: float = 10.0) -> dict:
+    """One whole-part compression (in this process): the row of table 0."""
+    import warnings
+
+    from scaffold.mechanics.elasticity import compress
+    from scaffold.mechanics.materials import Material
+
+    material = Material(name="E=1000", youngs_modulus_mpa=1000.0, poisson_ratio=0.3)
+    t = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = gyroid_block(voxel, size=size, device=device)
+    t_vox = time.perf_counter() - t
+    t = time.perf_counter()
+    r = compress(model, material, axis="z", solver=solver, device=device, tol=1e-8)
+    total = time.perf_counter() - t
+    return {
+        "solver": solver,
+        "voxel_mm": voxel,
+        "shape": list(model.shape),
+        "voxels": int(model.solid.size),
+        "solid_voxels": int(model.solid.sum()),
+        "nodes": len(r.mesh.positions),
+        "iterations": r.iterations,
+        "voxelise_s": t_vox,
+        "timings_s": r.timings_s,
+        "total_s": total,
+        "peak_rss_mb": peak_rss_mb(),
+        "peak_gpu_pool_mb": peak_device_mb(device),
+        "youngs_modulus_mpa": r.youngs_modulus_mpa,
+        "residual": r.residual,
+    }
+
+
+def part_table(device: str, voxels, baseline_voxels, size: float = 10.0) -> list[dict]:
+    """Table 0: each case in a fresh process; the assembled baseline at ``baseline_voxels``."""
+    import json
+    import subprocess
+    import sys
+
+    def run(solver, voxel):
+        out = subprocess.run(
+            [sys.executable, __file__, "--case", solver, str(voxel), "--device", device,
+             "--size", str(size)],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    run("mg-cg", 0.4)  # warm Warp's kernel cache (compiles), not reported
+    rows = [run("mg-cg", v) for v in voxels]
+    rows += [run("amg-cg", v) for v in baseline_voxels]
+    return rows
+
+
+def print_part_table(rows) -> None:
+    print(
+        "| solver | voxel mm | voxels | solid voxels | nodes | CG iters | voxelise s | setup s "
+        "| solve s | stress s | total s | peak RSS MB | E MPa |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        t = r["timings_s"]
+        setup = t.get("setup", 0.0) + t.get("mesh", 0.0) + t.get("assemble", 0.0)
+        print(
+            f"| {r['solver']} | {r['voxel_mm']:g} | {r['voxels']:,} | {r['solid_voxels']:,} "
+            f"| {r['nodes']:,} | {r['iterations']} | {r['voxelise_s']:.2f} | {setup:.2f} "
+            f"| {t['solve']:.2f} | {t['stress']:.2f} | {r['total_s']:.2f} "
+            f"| {r['peak_rss_mb']:.0f} | {r['youngs_modulus_mpa']:.4f} |"
+        )
+
+
 def main():
     import scipy
     import warp
@@ -156,9 +235,38 @@ def main():
         nargs="+",
         help="analysis voxels (mm) of table 2, overriding the default",
     )
+    ap.add_argument("--part", action="store_true", help="only table 0 (the whole part)")
+    ap.add_argument(
+        "--baseline-voxels",
+        type=float,
+        nargs="*",
+        default=[0.2, 0.1],
+        help="voxels (mm) of table 0's assembled amg-cg baseline (default 0.2 0.1)",
+    )
+    ap.add_argument("--size", type=float, default=10.0, help="edge of the part (mm), table 0")
+    ap.add_argument("--case", nargs=2, metavar=("SOLVER", "VOXEL"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     material = Material(name="E=1000", youngs_modulus_mpa=1000.0, poisson_ratio=0.3)
     dev = args.device
+    if args.case:
+        import json
+
+        print(json.dumps(part_case(args.case[0], float(args.case[1]), dev, args.size)))
+        return
+    if args.part:
+        import datetime
+
+        print(
+            f"device {dev}; {datetime.date.today()}; warp {warp.__version__}, scipy "
+            f"{scipy.__version__}, numpy {np.__version__}, Python {platform.python_version()}, "
+            f"{platform.machine()}, {os.cpu_count()} CPUs, load average "
+            f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}"
+        )
+        print(f"\n0. whole part: gyroid network, porosity 0.7, cell 2.5 mm, {args.size:g} mm cube")
+        rows = part_table(dev, args.voxels or (0.2, 0.1333, 0.1), args.baseline_voxels, args.size)
+        print_part_table(rows)
+        print(f"load average after: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
+        return
 
     # warm Warp's module cache (kernel compiles) on a small problem
     solver_comparison(dev, 0.4, material)

@@ -1,4 +1,9 @@
-"""Linear elasticity of a voxel model with Warp's finite elements (``warp.fem``).
+"""Linear elasticity of a voxel model: compression between platens, periodic homogenisation.
+
+A compression is solved matrix-free by default (``mg-cg``, :mod:`scaffold.mechanics.voxel_fe`:
+the same element, nodes and boundary conditions, no stored matrix). What follows describes the
+assembled system, which stays the reference (``amg-cg``, ``scipy-cg``, ``warp-cg``) and
+solves the periodic cells.
 
 Discretisation: every solid voxel is a trilinear (Q1) hexahedron of a ``fem.Hexmesh``; void
 voxels are *left out* of the geometry (no soft filler), so the stiffness matrix is exactly that

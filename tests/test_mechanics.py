@@ -1,10 +1,12 @@
-"""Mechanical check: warp.fem linear elasticity on voxels against known answers.
+"""Mechanical check: linear elasticity on voxels against known answers.
 
 Exact answers: a solid block (uniaxial stress), layers in series and in parallel (Reuss and Voigt,
 exact for trilinear elements when the layers follow voxel faces), the isotropic stiffness of a
 solid periodic cell; a nested mesh-refinement study (minimum potential energy makes the modulus
-fall monotonically); the Gibson-Ashby open-cell law for the gyroid network; a second solver
-(SciPy's CG against Warp's); a second voxeliser check (analytic volumes).
+fall monotonically); the Gibson-Ashby open-cell law for the gyroid network; other solvers
+(the matrix-free default and the assembled matrix's SciPy, PyAMG and Warp CGs against each
+other); a second voxeliser check (analytic volumes). The matrix-free operator itself is tested
+in ``test_mechanics_voxel_fe.py``.
 """
 
 import json

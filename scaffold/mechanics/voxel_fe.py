@@ -32,10 +32,10 @@ import numpy as np
 
 SOLVERS = ("mg-cg", "jacobi-cg")
 """Matrix-free solvers: multigrid- or block-Jacobi-preconditioned conjugate gradients."""
-BYTES_PER_NODE = 360
-"""Peak memory per node of the voxel grid (vectors, masks, inverse diagonal blocks and the
-coarse levels), for the memory check; a node of a porous model's grid is about 0.3-0.5 of a
-solid voxel's worth (``bench/RESULTS.md``)."""
+BYTES_PER_NODE = 520
+"""Peak memory per node of the voxel grid, for the memory check: the solver's vectors, masks,
+inverse diagonal blocks and coarse levels, and the host copies around them. Measured: 4.16 GB
+peak RSS for the 8.1 M grid nodes of a 200^3-voxel part (``bench/RESULTS.md``, issue 17)."""
 CHEBYSHEV_DEGREE = 2
 """Smoothing steps before and after the coarse correction on every level."""
 CHEBYSHEV_LOWER = 0.1

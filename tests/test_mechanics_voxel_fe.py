@@ -225,6 +225,7 @@ def test_multigrid_iterations_stay_flat_under_refinement():
     needs 721 at the coarser one, see the agreement test in test_mechanics.py)."""
     coarse, fine = _gyroid_block(12), _gyroid_block(24)
     mg = [compress(m, SOLID, solver="mg-cg") for m in (coarse, fine)]
+    assert mg[1].multigrid_levels == mg[0].multigrid_levels + 1
     assert mg[1].iterations <= 1.5 * mg[0].iterations
     assert mg[1].iterations < 40
     # the same part, a finer staircase: the modulus moves by a few percent, not more
@@ -310,11 +311,11 @@ def test_cli_default_is_matrix_free_and_reports_it(tmp_path, capsys):
     base = [str(tmp_path / "v.npy"), "--voxel", "0.5", "--material", "E=2000,nu=0.25", "--json"]
     assert _run(base) == 0
     r = json.loads(capsys.readouterr().out)
-    assert r["solver"]["name"] == "mg-cg"
+    assert r["solver"]["name"] == "mg-cg" and r["solver"]["multigrid_levels"] == 1
     np.testing.assert_allclose(r["youngs_modulus_mpa"], 2000.0, rtol=1e-6)
     assert _run([*base, "--solver", "amg-cg"]) == 0
     ref = json.loads(capsys.readouterr().out)
-    assert ref["solver"]["name"] == "amg-cg"
+    assert ref["solver"]["name"] == "amg-cg" and "multigrid_levels" not in ref["solver"]
     np.testing.assert_allclose(r["strain_energy_mj"], ref["strain_energy_mj"], rtol=1e-6)
 
 

@@ -276,6 +276,7 @@ def compression_report(result, model, material, *, extra=None) -> dict:
             "name": result.solver,
             "iterations": result.iterations,
             "relative_residual": result.residual,
+            **({"multigrid_levels": result.multigrid_levels} if result.multigrid_levels else {}),
         },
         "device": result.device,
         "timings_s": result.timings_s,

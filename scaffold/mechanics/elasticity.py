@@ -406,6 +406,8 @@ class Compression:
         Relative residual of the linear solve.
     solver, device : str
     timings_s : dict
+    multigrid_levels : int
+        Levels of the geometric multigrid (``mg-cg``); 0 for the other solvers.
     """
 
     axis: str
@@ -426,6 +428,7 @@ class Compression:
     solver: str = ""
     device: str = "cpu"
     timings_s: dict = field(default_factory=dict)
+    multigrid_levels: int = 0
 
     def von_mises_volume(self) -> np.ndarray:
         """Von Mises stress as a volume, (nz, ny, nx) float32 [MPa], NaN in void voxels."""
@@ -604,8 +607,9 @@ def compress(
         x_host, f_host, vm, iterations, residual, timings = _compress_assembled(
             system, solver, a, c, bottom, top, pin, far, delta, guess, tol, max_iter, stage
         )
+        levels = 0
     else:
-        x_host, f_host, vm, iterations, residual, more = _compress_matrix_free(
+        x_host, f_host, vm, iterations, residual, more, levels = _compress_matrix_free(
             model, mesh, material, solver, a, c, bottom, top, pin, far, delta, guess, tol,
             max_iter, dev, stage,
         )  # fmt: skip
@@ -632,6 +636,7 @@ def compress(
         solver=solver,
         device=dev,
         timings_s=timings,
+        multigrid_levels=levels,
     )
 
 
@@ -743,7 +748,8 @@ def _compress_matrix_free(model, mesh, material, solver, a, c, bottom, top, pin,
     vm = voxel_fe.von_mises_at(sol, mesh.cells, material.lame_mpa)
     timings = dict(sol.timings_s)
     timings["stress"] = time.perf_counter() - t
-    return x_host, f_host, vm, sol.iterations, sol.residual, timings
+    levels = sol.levels if solver == "mg-cg" else 0
+    return x_host, f_host, vm, sol.iterations, sol.residual, timings, levels
 
 
 def _check_tol(tol) -> float:

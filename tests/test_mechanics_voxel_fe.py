@@ -300,6 +300,23 @@ def test_too_big_for_memory_says_what_would_fit():
     voxel_fe.check_memory((20, 20, 20), 0.05, "cpu", limit_bytes=10**8)
 
 
+def test_a_model_too_big_is_refused_before_solving(tmp_path, capsys, monkeypatch):
+    import scaffold.device
+
+    monkeypatch.setattr(scaffold.device, "available_memory_bytes", lambda: 10**6)
+    model = VoxelModel(solid=np.ones((20, 20, 20), bool), voxel=0.1)
+    with pytest.raises(
+        ValueError, match=r"9,261 grid nodes needs about 0\.0 GB .* 0\.0 GB is free"
+    ):
+        compress(model, SOLID)
+    np.save(tmp_path / "v.npy", model.solid)
+    report = tmp_path / "r.json"
+    assert _run([str(tmp_path / "v.npy"), "--voxel", "0.1", "--report", str(report)]) == 2
+    err = capsys.readouterr().err
+    assert "use --voxel 0.169 or coarser" in err and err.count("\n") == 1
+    assert not report.exists()
+
+
 def _run(argv):
     from scaffold.cli import main
 

@@ -701,13 +701,15 @@ def solve(
         wp.array(np.ascontiguousarray(fixed, dtype=np.uint8), dtype=wp.uint8, device=device),
     )
     n = level.nodes
-    free = _free_components(level.free.numpy())
     held = _free_components(np.asarray(fixed, dtype=np.uint8))
     g = wp.array(np.asarray(prescribed, dtype=np.float64) * held, dtype=wp.vec3d, device=device)
+    del held
     b = wp.zeros(n, dtype=wp.vec3d, device=device)
     level.apply(g, b)
     wp.launch(axpby_kernel, dim=n, inputs=[0.0, b, -1.0, b], outputs=[b], device=b.device)
+    free = _free_components(level.free.numpy())
     x = wp.array(np.asarray(guess, dtype=np.float64) * free, dtype=wp.vec3d, device=device)
+    del free  # host copies: the solve needs none of them
     pre = Multigrid(level, lame) if solver == "mg-cg" else BlockJacobi(level)
     wp.synchronize_device(device)
     timings["setup"] = time.perf_counter() - t

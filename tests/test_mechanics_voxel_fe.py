@@ -355,6 +355,7 @@ def test_cli_converge_reports_the_extrapolated_modulus(tmp_path, capsys):
         (["--material", "E=100,nu=0.5"], "outside (-1, 0.49]"),
         (["--material", "E=-3,nu=0.3"], "is not a material's"),
         (["--converge"], "--converge rebuilds the model at coarser voxels"),
+        (["--converge", "--periodic"], "--converge checks a compression test; drop --periodic"),
         (["--periodic", "--solver", "mg-cg"], "periodic homogenisation solves the assembled"),
     ],
 )

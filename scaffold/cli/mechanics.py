@@ -420,6 +420,13 @@ def run(args) -> int:
             "--grids averages periodic unit cells: use it with --curve SURFACE or with "
             "--periodic on a generate report (.json)"
         )
+    if args.converge and (args.periodic or args.curve is not None):
+        raise ValueError("--converge checks a compression test; drop --periodic and --curve")
+    if args.converge and Path(args.design).suffix.lower() in (".npy", ".npz"):
+        raise ValueError(
+            "--converge rebuilds the model at coarser voxels: give a generate report "
+            "(.json) or a closed mesh, not a voxel volume"
+        )
     load, axis = parse_load(args.load)
     stages = len(args.porosities or range(6)) if args.curve is not None else 5
     step, close = stage_progress(stages, quiet=args.quiet)
@@ -494,12 +501,6 @@ def run(args) -> int:
         extra = {}
         if args.converge:
             from scaffold.mechanics.convergence import converge
-
-            if Path(args.design).suffix.lower() in (".npy", ".npz"):
-                raise ValueError(
-                    "--converge rebuilds the model at coarser voxels: give a generate report "
-                    "(.json) or a closed mesh, not a voxel volume"
-                )
 
             def build(voxel, _args=args):
                 if voxel == model.voxel:

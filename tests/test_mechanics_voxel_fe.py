@@ -191,6 +191,20 @@ def test_solid_block_with_every_matrix_free_solver(device):
         np.testing.assert_allclose(r.von_mises_mpa, E_S * 0.01, rtol=1e-6)
 
 
+def test_thin_plate_whose_grid_cannot_be_halved_further(device, monkeypatch):
+    """A plate 2 voxels thick: one coarsening leaves 1 voxel across, more nodes than the
+    factorisation takes (its limit lowered here to keep the test small), so the coarsest level
+    is smoothed instead of solved; the answer is still exact, in more iterations."""
+    model = VoxelModel(solid=np.ones((2, 24, 48), bool), voxel=0.1)
+    exact = compress(model, SOLID, axis="x", device=device, tol=1e-10)
+    monkeypatch.setattr(voxel_fe, "DENSE_LIMIT", 500)
+    smoothed = compress(model, SOLID, axis="x", device=device, tol=1e-10)
+    assert exact.multigrid_levels == smoothed.multigrid_levels == 2
+    assert smoothed.iterations > exact.iterations
+    for r in (exact, smoothed):
+        np.testing.assert_allclose(r.youngs_modulus_mpa, E_S, rtol=1e-8)
+
+
 def test_two_phase_gyroid_agrees_with_the_assembled_reference(device):
     """A two-phase porous model (the stiffness multiplier changes inside the solid): the
     matrix-free multigrid solve matches PyAMG on the assembled matrix to 1e-7."""

@@ -244,11 +244,6 @@ def default_solver(device: str) -> str:
     return "mg-cg"
 
 
-def assembled_default_solver(device: str) -> str:
-    """``'warp-cg'`` on CUDA; ``'amg-cg'`` on the CPU (the assembled reference solvers)."""
-    return "amg-cg" if str(device) == "cpu" else "warp-cg"
-
-
 def _relative_residual(A, b, x) -> float:
     import warp.sparse as sp
 
@@ -655,8 +650,10 @@ def _platen_nodes(pos, a, lo, length, voxel):
     return bottom, top, pin, far, c
 
 
-def _compress_assembled(system, solver, a, c, bottom, top, pin, far, delta, guess, tol, max_iter,
-                        stage):  # fmt: skip
+def _compress_assembled(
+    system, solver, a, c, bottom, top, pin, far, delta, guess, tol, max_iter, stage
+):
+    """The assembled path of :func:`compress`: project the platens into K, solve, recover."""
     import warp.fem as fem
     import warp.sparse as sp
 
@@ -697,8 +694,12 @@ def _compress_assembled(system, solver, a, c, bottom, top, pin, far, delta, gues
     return x_host, f_host, vm, iterations, residual, dict(system.timings)
 
 
-def _compress_matrix_free(model, mesh, material, solver, a, c, bottom, top, pin, far, delta,
-                          guess, tol, max_iter, device, stage):  # fmt: skip
+def _compress_matrix_free(
+    model, mesh, material, solver, a, c, bottom, top, pin, far, delta, guess, tol, max_iter,
+    device, stage,
+):  # fmt: skip
+    """The matrix-free path of :func:`compress`: platens as bit masks on the voxel grid's nodes
+    (:func:`scaffold.mechanics.voxel_fe.solve`), results back on the mesh's nodes."""
     from scaffold.mechanics import voxel_fe
 
     nz, ny, nx = model.shape

@@ -210,7 +210,7 @@ class VoxelLevel:
         return (nz + 1, ny + 1, nx + 1)
 
     def vector(self, name: str):
-        """A zeroed work vector of this level kept under ``name``."""
+        """A work vector of this level kept under ``name`` (zeros when first made)."""
         from scaffold.device import warp
 
         wp = warp()

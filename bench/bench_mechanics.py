@@ -91,7 +91,10 @@ def sizes(device, voxels, material, solver=None):
                 len(r.mesh.positions),
                 r.iterations,
                 t_vox,
-                r.timings_s["assemble"],
+                # the assembly (warp.fem), or the mesh and multigrid setup (matrix-free)
+                r.timings_s.get(
+                    "assemble", r.timings_s.get("mesh", 0) + r.timings_s.get("setup", 0)
+                ),
                 r.timings_s["solve"],
                 r.timings_s["stress"],
                 peak_rss_mb(),
@@ -287,7 +290,10 @@ def main():
 
     voxels = (0.25, 0.1667, 0.125) if args.quick else (0.25, 0.1667, 0.125, 0.1)
     voxels = tuple(args.voxels) if args.voxels else voxels
-    print("\n2. full check, same block, default solver; peak RSS is the process high-water mark")
+    print(
+        "\n2. full check, same block, default solver (mg-cg: 'assemble' is its mesh and setup); "
+        "peak RSS is the process high-water mark"
+    )
     print(
         "| voxel mm | solid voxels | nodes | CG iters | voxelise s | assemble s | solve s "
         "| stress s | peak RSS MB | peak GPU pool MB | E MPa |"

@@ -179,6 +179,46 @@ def test_restriction_is_the_transpose_of_an_exact_prolongation(device):
     np.testing.assert_allclose(out.numpy().ravel(), P.T @ r.ravel(), rtol=1e-12, atol=1e-12)
 
 
+def test_coarse_level_kernels_match_numpy(device):
+    """The coarse level's stiffness (mean of the 8 children, 0 beyond the grid), its fixed bits
+    (those of the fine nodes f with ceil(f / 2) on it), the active nodes and the dot product."""
+    rng = np.random.default_rng(7)
+    shape = (5, 4, 7)
+    scale = np.where(rng.random(shape) < 0.6, rng.uniform(0.2, 2.0, shape), 0.0)
+    n = voxel_fe.node_count(shape)
+    fixed = np.where(rng.random(n) < 0.2, rng.integers(1, 8, n), 0).astype(np.uint8)
+    fine = voxel_fe.make_level(
+        wp.array(scale, dtype=wp.float64, device=device),
+        0.5,
+        SOLID.lame_mpa,
+        wp.array(fixed, dtype=wp.uint8, device=device),
+    )
+    coarse = voxel_fe.coarser_level(fine, SOLID.lame_mpa)
+    padded = np.zeros((6, 4, 8))
+    padded[:5, :4, :7] = scale
+    ref = padded.reshape(3, 2, 2, 2, 4, 2).mean(axis=(1, 3, 5))
+    np.testing.assert_allclose(coarse.scale.numpy(), ref, rtol=1e-15)
+    assert coarse.voxel == 1.0
+    # fixed bits: OR over fine nodes f with ceil(f / 2) = C, per axis
+    grid = fixed.reshape(6, 5, 8)
+    want = np.zeros((4, 3, 5), np.uint8)
+    for k, j, i in np.ndindex(grid.shape):
+        want[(k + 1) // 2, (j + 1) // 2, (i + 1) // 2] |= grid[k, j, i]
+    np.testing.assert_array_equal(coarse.fixed.numpy().reshape(want.shape), want)
+    # active: a node touching a voxel of nonzero scale; free = active and not fixed
+    touch = np.zeros((4, 3, 5), bool)
+    for dz, dy, dx in np.ndindex(2, 2, 2):
+        touch[dz : dz + 3, dy : dy + 2, dx : dx + 4] |= ref > 0
+    free = np.where(touch, 7 & ~want, 0).astype(np.uint8)
+    np.testing.assert_array_equal(coarse.free.numpy().reshape(free.shape), free)
+    a = rng.standard_normal((n, 3))
+    b = rng.standard_normal((n, 3))
+    got = voxel_fe.dot(
+        wp.array(a, dtype=wp.vec3d, device=device), wp.array(b, dtype=wp.vec3d, device=device)
+    )
+    np.testing.assert_allclose(got, np.sum(a * b), rtol=1e-12)
+
+
 # ---------------------------------------------------------------- solves
 
 

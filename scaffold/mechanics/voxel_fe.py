@@ -715,12 +715,14 @@ def solve(
     timings["setup"] = time.perf_counter() - t
     t = time.perf_counter()
     iterations, residual = conjugate_gradient(level, b, x, pre, tol=tol, max_iter=max_iter)
+    depth = pre.depth if isinstance(pre, Multigrid) else 1
+    del pre  # the coarse levels and the work vectors go before the forces come
+    level.work.clear()
     wp.launch(axpby_kernel, dim=n, inputs=[1.0, g, 1.0, x], outputs=[x], device=x.device)
-    force = wp.zeros_like(x)
+    force = b  # b is spent: its memory holds K u
     level.apply(x, force, masked=False)
     wp.synchronize_device(device)
     timings["solve"] = time.perf_counter() - t
-    level.work.clear()
     return VoxelSolution(
         displacement=x,
         force=force,
@@ -728,7 +730,7 @@ def solve(
         iterations=iterations,
         residual=residual,
         solver=solver,
-        levels=pre.depth if isinstance(pre, Multigrid) else 1,
+        levels=depth,
         timings_s=timings,
     )
 

@@ -209,8 +209,10 @@ def test_mechanics_of_a_saved_mesh_reads_glb_in_mm(small, tmp_path):
 
 
 def test_mechanics_as_in_the_issue(small):
+    # 8 voxels per 2.5 mm cell: coarse, and said twice (cells and struts under-resolved)
     with pytest.warns(UserWarning, match="voxels per cell"):
-        k = scaffold.mechanics(small, voxel=0.3125)  # 8 voxels per 2.5 mm cell
+        with pytest.warns(UserWarning, match="under 2 voxels across"):
+            k = scaffold.mechanics(small, voxel=0.3125)
     assert isinstance(k, scaffold.Stiffness)
     assert k.report["model"]["shape_zyx"] == [16, 16, 16]
     assert 0 < k.youngs_modulus_mpa < 110e3 * k.relative_density  # below the Voigt bound

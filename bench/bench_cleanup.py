@@ -14,8 +14,8 @@ import time
 
 
 def run(grid: int, device: str, on_device: bool) -> tuple[float, dict]:
-    import scaffold.generate as g
-    from scaffold.design import Domain, Grid, Lattice
+    import scaffold.generation.generate as g
+    from scaffold.design.specs import Domain, Grid, Lattice
 
     g.LABEL_ON_DEVICE = on_device
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.7, cell_size=1.25)

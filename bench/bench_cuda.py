@@ -37,9 +37,9 @@ def numpy_gyroid(n: int, h: float, cell: float, level: float) -> np.ndarray:
 
 
 def fused_stages(wp, dev, field, grid) -> dict:
-    """The fused extraction (``scaffold.meshing.fused_extract``) timed by stage: on the GPU,
-    then copied to ordinary (pageable) host memory, then to pinned host buffers."""
-    from scaffold.meshing import fused_extract
+    """The fused extraction (``scaffold.meshing.marching_cubes.fused_extract``) timed by stage: on
+    the GPU, then copied to ordinary (pageable) host memory, then to pinned host buffers."""
+    from scaffold.meshing.marching_cubes import fused_extract
 
     fused_extract(field[:8], grid.origin, grid.voxel)  # warm: compile
     wp.synchronize_device(dev)
@@ -76,12 +76,12 @@ def main():
     ap.add_argument("--no-disk", action="store_true")
     args = ap.parse_args()
 
-    from scaffold.calibration import calibrate
-    from scaffold.design import Domain, Grid, Lattice
+    from scaffold.design.specs import Domain, Grid, Lattice
     from scaffold.device import resolve_device, warp
-    from scaffold.fields import solid_field, voxel_porosity
+    from scaffold.fields.calibration import calibrate
+    from scaffold.fields.solid import solid_field, voxel_porosity
     from scaffold.io.mesh import stl_stream
-    from scaffold.meshing import marching_cubes
+    from scaffold.meshing.marching_cubes import marching_cubes
 
     wp = warp()
     dev = resolve_device("cuda")

@@ -74,8 +74,8 @@ def baseline(
 
 
 def ours(nodes: int, out: Path, size: float = 10.0, cell: float = 2.5, porosity: float = 0.7):
-    from scaffold.design import Domain, Grid, Lattice
-    from scaffold.generate import generate
+    from scaffold.design.specs import Domain, Grid, Lattice
+    from scaffold.generation.generate import generate
     from scaffold.io.mesh import export_mesh
 
     domain = Domain.box(size, size, size)

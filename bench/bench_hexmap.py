@@ -25,7 +25,7 @@ import numpy as np
 
 
 def perturbed_lattice(n: int, size: float = 10.0, seed: int = 0):
-    from scaffold.mapping import HexMesh, boundary_nodes, structured_lattice
+    from scaffold.mapping.hexmesh import HexMesh, boundary_nodes, structured_lattice
 
     m = structured_lattice((size,) * 3, (n,) * 3)
     inner = ~boundary_nodes(m)
@@ -39,7 +39,7 @@ def baseline(mesh, grid, level: float, k: int = 8):
     """NumPy/SciPy reference of the mapped field: (nz, ny, nx) float32, NaN outside."""
     from scipy.spatial import cKDTree
 
-    from scaffold.mapping import CORNER_SIGNS
+    from scaffold.mapping.hexmesh import CORNER_SIGNS
 
     nz, ny, nx = grid.shape
     o, h = np.asarray(grid.origin), grid.voxel
@@ -82,7 +82,7 @@ def baseline(mesh, grid, level: float, k: int = 8):
 
 def ours(mesh, grid, level: float):
     from scaffold.device import warp
-    from scaffold.mapping import MappedDesign, _FieldEvaluator
+    from scaffold.mapping.mapped import MappedDesign, _FieldEvaluator
 
     wp = warp()
     ev = _FieldEvaluator(mesh, MappedDesign(surface="gyroid"), grid, "cpu")
@@ -111,7 +111,7 @@ def main() -> None:
     import scipy
 
     from scaffold.device import warp
-    from scaffold.mapping import _grid_for
+    from scaffold.mapping.mapped import _grid_for
 
     wp = warp()
     level = -0.6

@@ -46,7 +46,7 @@ def peak_device_mb(device) -> float:
 
 
 def gyroid_block(voxel: float, size: float = 5.0, cell: float = 2.5, device="cpu"):
-    from scaffold.design import Domain, Lattice
+    from scaffold.design.specs import Domain, Lattice
     from scaffold.mechanics.model import voxelize_design
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.7, cell_size=cell)
@@ -107,7 +107,7 @@ def sizes(device, voxels, material, solver=None):
 
 def unit_cell_refinement(device, per_cell, material, grids=8):
     """E_z/E_s of one gyroid-network cell on the plain grid, and the mean over shifted grids."""
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.elasticity import homogenize, homogenize_lattice
     from scaffold.mechanics.model import voxelize_unit_cell
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 
 def old_demo(folder: Path) -> float:
-    from scaffold.design import Domain, Grid, Lattice
-    from scaffold.generate import generate
+    from scaffold.design.specs import Domain, Grid, Lattice
+    from scaffold.generation.generate import generate
     from scaffold.io.files import write_json
     from scaffold.io.mesh import export_mesh
 

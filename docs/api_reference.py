@@ -59,10 +59,9 @@ the default. A script written for the CPU runs on a GPU by changing that one arg
 notebook, text on a terminal, nothing when the output is a file). `progress=False` turns it
 off; a callable receives each stage instead.
 
-**Names.** `scaffold.generate` and `scaffold.mechanics` are also the modules
-`scaffold/generate.py` and `scaffold/mechanics/`: calling either runs the API function, and
-their other contents stay where they were (`scaffold.generate.generate` is the library
-function of `Lattice`, `Domain` and `Grid` specs).
+**Names.** `scaffold.mechanics` is also the package `scaffold/mechanics/`: calling it runs
+the API function, and its modules stay where they were. The library function of
+`Lattice`, `Domain` and `Grid` specs is `scaffold.generation.generate.generate`.
 
 | name | returns | command |
 | --- | --- | --- |
@@ -171,7 +170,7 @@ def page() -> str:
     lines += ["## Functions", ""]
     for name in functions:
         obj = getattr(scaffold, name)
-        target = getattr(importlib.import_module("scaffold.api"), name)
+        target = getattr(importlib.import_module("scaffold.api.functions"), name)
         lines += [f"### scaffold.{name}", "", "```python", _signature(name, obj), "```", ""]
         lines += markdown(inspect.getdoc(target))
     lines += ["## Results", ""]

@@ -33,18 +33,18 @@ from typing import TYPE_CHECKING
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "generate": "scaffold.api",
-    "analyze": "scaffold.api",
-    "toolpath": "scaffold.api",
-    "mechanics": "scaffold.api",
-    "stream": "scaffold.api",
-    "load_volume": "scaffold.api",
-    "report": "scaffold.api",
-    "Scaffold": "scaffold.results",
-    "Analysis": "scaffold.results",
-    "PrintProgram": "scaffold.results",
-    "Stiffness": "scaffold.results",
-    "Report": "scaffold.results",
+    "generate": "scaffold.api.functions",
+    "analyze": "scaffold.api.functions",
+    "toolpath": "scaffold.api.functions",
+    "mechanics": "scaffold.api.functions",
+    "stream": "scaffold.api.functions",
+    "load_volume": "scaffold.api.functions",
+    "report": "scaffold.api.functions",
+    "Scaffold": "scaffold.api.results",
+    "Analysis": "scaffold.api.results",
+    "PrintProgram": "scaffold.api.results",
+    "Stiffness": "scaffold.api.results",
+    "Report": "scaffold.api.results",
 }
 """Public name -> the module it is imported from on first use."""
 
@@ -65,28 +65,40 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from scaffold.api import analyze, generate, load_volume, mechanics, report, stream, toolpath
-    from scaffold.results import Analysis, PrintProgram, Report, Scaffold, Stiffness
+    from scaffold.api.functions import (
+        analyze,
+        generate,
+        load_volume,
+        mechanics,
+        report,
+        stream,
+        toolpath,
+    )
+    from scaffold.api.results import Analysis, PrintProgram, Report, Scaffold, Stiffness
+
+
+def _api_function(name: str):
+    """The API function ``name``, imported from its module of :data:`_EXPORTS` on first use."""
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
 
 
 class _CallableModule(types.ModuleType):
     """A module that is also the API function of its name.
 
-    ``scaffold.generate`` and ``scaffold.mechanics`` are both a function of the API and a module
-    (``scaffold/generate.py``, ``scaffold/mechanics/``): importing the module sets the package's
-    attribute to it, so the module itself must be the function. Calling it calls
-    :func:`scaffold.api.generate` / :func:`scaffold.api.mechanics`; its attributes stay the
-    module's (``scaffold.generate.generate`` is the library function of specs).
+    ``scaffold.mechanics`` is both a function of the API and a module (``scaffold/mechanics/``):
+    importing the module sets the package's attribute to it, so the module itself must be the
+    function. Calling it calls :func:`scaffold.api.functions.mechanics`; its attributes stay the
+    module's (``scaffold.mechanics.elasticity`` is still the module).
     """
 
     def __call__(self, *args, **kwargs):
-        return getattr(importlib.import_module("scaffold.api"), self._api_name)(*args, **kwargs)
+        return _api_function(self._api_name)(*args, **kwargs)
 
     @property
     def __signature__(self):
         import inspect
 
-        return inspect.signature(getattr(importlib.import_module("scaffold.api"), self._api_name))
+        return inspect.signature(_api_function(self._api_name))
 
 
 def _callable_module(name: str) -> None:
@@ -96,7 +108,7 @@ def _callable_module(name: str) -> None:
     module.__class__ = _CallableModule
 
 
-_MODULES = ("generate", "mechanics")
+_MODULES = ("mechanics",)
 """API names that are also modules of the package (see :class:`_CallableModule`)."""
 
 

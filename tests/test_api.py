@@ -34,7 +34,7 @@ def small():
 def test_import_is_cheap_and_the_front_door_is_complete():
     code = (
         "import sys, scaffold; "
-        "print(sorted(m for m in ('numpy', 'warp', 'trimesh', 'skimage', 'scaffold.api') "
+        "print(sorted(m for m in ('numpy', 'warp', 'trimesh', 'skimage', 'scaffold.api.functions') "
         "if m in sys.modules)); print(scaffold.__all__)"
     )
     root = Path(scaffold.__file__).resolve().parent.parent  # this checkout's package
@@ -52,16 +52,17 @@ def test_import_is_cheap_and_the_front_door_is_complete():
 
 
 def test_modules_of_the_same_name_stay_modules_and_the_names_stay_callable():
-    """``scaffold.generate`` and ``scaffold.mechanics`` are modules too: importing them keeps the
-    API call working, and the modules keep their contents."""
+    """``scaffold.mechanics`` is a package too: importing its modules keeps the API call working.
+    ``scaffold.generate`` is the API function only; the library function of specs lives in
+    :mod:`scaffold.generation.generate`."""
     import inspect
 
-    import scaffold.generate as g
+    import scaffold.generation.generate as g
     import scaffold.mechanics.elasticity  # noqa: F401
 
     assert callable(scaffold.generate) and callable(scaffold.mechanics)
-    assert g is scaffold.generate and hasattr(g, "LABEL_ON_DEVICE")
-    assert g.generate is not scaffold.api.generate  # the library function of specs
+    assert scaffold.generate is scaffold.api.functions.generate and hasattr(g, "LABEL_ON_DEVICE")
+    assert g.generate is not scaffold.generate  # the library function of specs
     params = inspect.signature(scaffold.generate).parameters
     assert params["porosity"].default == 0.7 and params["device"].default == "cpu"
     assert "voxel" in inspect.signature(scaffold.mechanics).parameters

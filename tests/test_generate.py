@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from scaffold.calibration import calibrate
-from scaffold.design import SURFACE_NAMES, Domain, Grid, Lattice
-from scaffold.generate import generate
+from scaffold.design.specs import Domain, Grid, Lattice
+from scaffold.design.surfaces import SURFACE_NAMES
+from scaffold.fields.calibration import calibrate
+from scaffold.generation.generate import generate
 from scaffold.io.mesh import EXPORTERS, export_mesh
 
 NAMED = [s for s in SURFACE_NAMES if s != "periodic"]
@@ -65,7 +66,7 @@ def test_cleaning_where_the_field_is_gives_the_hosts_design(monkeypatch, mesher)
     """On CUDA ``generate`` cleans the field with the union-find where it lives and copies it
     to the host only for meshers that read it there. Forced here on Warp's CPU: the same
     islands, porosity and mesh as SciPy's labels on the host copy."""
-    import scaffold.generate as g
+    import scaffold.generation.generate as g
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.8, cell_size=2.5)
     domain = Domain.sphere(7.3)
@@ -182,7 +183,7 @@ def test_too_few_voxels_per_cell():
 
 
 def test_mesh_check_agrees_with_trimesh():
-    from scaffold.meshing import Mesh, check_mesh
+    from scaffold.geometry.mesh import Mesh, check_mesh
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.8, cell_size=2.5)
     domain = Domain.sphere(7.3)
@@ -201,7 +202,7 @@ def test_mesh_check_agrees_with_trimesh():
 def test_mesh_check_refuses_doubled_and_edge_sharing_surfaces():
     """Each edge once each way, not merely an even count: a surface listed twice, and two
     closed tetrahedra sharing one edge (four faces on it), are not watertight (trimesh agrees)."""
-    from scaffold.meshing import Mesh, check_mesh
+    from scaffold.geometry.mesh import Mesh, check_mesh
 
     tet = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, -1], [-1, -1, 0]], float)
@@ -222,7 +223,7 @@ def test_mesh_check_refuses_doubled_and_edge_sharing_surfaces():
 @pytest.mark.parametrize("mesher", ["skimage", "vtk", "warp", "fused"])
 def test_meshers_agree(mesher):
     """Every marching-cubes backend gives the same closed surface (volume, topology)."""
-    from scaffold.meshing import vtk_available
+    from scaffold.meshing.marching_cubes import vtk_available
 
     if mesher == "vtk" and not vtk_available():
         pytest.skip("VTK (the 'fast' extra) is not installed")
@@ -241,7 +242,7 @@ def test_meshers_agree(mesher):
 def test_threaded_cpu_launch_is_bitwise_single_launch():
     from kernels.fields import solid_field_kernel
     from scaffold.device import warp
-    from scaffold.fields import launch_z, solid_field, terms_array
+    from scaffold.fields.solid import launch_z, solid_field, terms_array
 
     wp = warp()
     lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.5)

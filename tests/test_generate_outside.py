@@ -106,8 +106,8 @@ def _secant_level(builder, device, tolerance=1e-8, steps=40):
 def test_quantile_level_is_the_secant_level(device, kind, domain, porosity):
     """The level solved from one evaluation of the field's terms gives the porosity the secant
     correction converges to, to 1e-6 of the grid, without evaluating the lattice again."""
-    from scaffold.design import Domain, Grid, Lattice
-    from scaffold.generate import UniformBuilder
+    from scaffold.design.specs import Domain, Grid, Lattice
+    from scaffold.generation.generate import UniformBuilder
 
     lattice = Lattice(surface="gyroid", kind=kind, porosity=porosity, cell_size=2.0)
     dom = getattr(Domain, domain[0])(*domain[1:])
@@ -136,8 +136,8 @@ def test_uniform_generate_corrects_from_one_evaluation():
     """Where the calibrated level misses (a dense small cube), a uniform design is brought on
     target from one evaluation of its terms: one correction, solved to 1e-6 of the target,
     the lattice evaluated once at the calibrated level and not again."""
-    from scaffold.design import Domain, Grid, Lattice
-    from scaffold.generate import UniformBuilder, generate
+    from scaffold.design.specs import Domain, Grid, Lattice
+    from scaffold.generation.generate import UniformBuilder, generate
 
     lattice = Lattice(surface="gyroid", porosity=0.3, cell_size=2.5)
     domain = Domain.box(6, 6, 6)
@@ -202,9 +202,9 @@ def test_mesh_domain_distance_volume_is_exact(tmp_path, shape):
     node on the side a winding number puts it, in-band distances equal to a brute-force
     closest point, and the band's value beyond (a torus's rows cross it four times; the
     cylinder's mid-plane is where a pseudo-normal sign could go wrong)."""
-    from scaffold.design import Grid, Lattice
+    from scaffold.design.specs import Grid, Lattice
     from scaffold.device import warp
-    from scaffold.fields import _domain_args, mesh_band
+    from scaffold.fields.solid import _domain_args, mesh_band
     from scaffold.io.mesh import load_domain
 
     path = tmp_path / "domain.stl"
@@ -423,8 +423,8 @@ def test_rod_at_the_end_of_its_range_meets_the_promise_or_is_refused(tmp_path, c
 
 
 def test_library_refuses_a_missed_porosity():
-    from scaffold.design import Domain, Grid, Lattice
-    from scaffold.generate import generate
+    from scaffold.design.specs import Domain, Grid, Lattice
+    from scaffold.generation.generate import generate
 
     domain = Domain.box(8.0, 8.0, 8.0)
     lattice = Lattice(surface="rod", porosity=0.5, cell_size=2.5)
@@ -458,7 +458,7 @@ def test_region_size_must_be_positive(tmp_path, capsys, sizes):
 
 
 def test_output_naming_a_folder_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
-    import scaffold.generate
+    import scaffold.generation.generate
 
     folder = tmp_path / "DIR.stl"
     folder.mkdir()
@@ -466,7 +466,7 @@ def test_output_naming_a_folder_is_refused_before_any_work(tmp_path, capsys, mon
     def never(*a, **k):
         raise AssertionError("generated before refusing the output")
 
-    monkeypatch.setattr(scaffold.generate, "generate", never)
+    monkeypatch.setattr(scaffold.generation.generate, "generate", never)
     rc, err = _run(capsys, "-o", str(folder))
     _one_line_refusal(rc, err, "it is a folder")
     assert "errno" not in err.lower() and ".part" not in err
@@ -508,8 +508,8 @@ def test_3mf_is_the_same_file_for_the_same_design(tmp_path, capsys):
 
 
 def test_3mf_uuids_follow_the_content(tmp_path):
+    from scaffold.geometry.mesh import Mesh
     from scaffold.io.mesh import export_mesh
-    from scaffold.meshing import Mesh
 
     box = trimesh.creation.box((1, 2, 3))
     export_mesh(Mesh(box.vertices.astype(np.float32), box.faces), tmp_path / "a.3mf")
@@ -584,7 +584,7 @@ def test_map_of_n_voxels_covers_n_voxels(tmp_path, capsys):
 
 
 def test_sampled_field_from_voxels_puts_values_at_voxel_centres():
-    from scaffold.grading import SampledField
+    from scaffold.design.grading import SampledField
 
     values = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
     f = SampledField.from_voxels(values, voxel=(1.0, 2.0, 0.5), corner=(10.0, 0.0, 1.0))
@@ -632,7 +632,7 @@ def test_thread_limit_holds_warp_vtk_and_blas_then_restores():
     from threadpoolctl import threadpool_info
 
     from scaffold.device import thread_counts, thread_limit, usable_cores
-    from scaffold.fields import cpu_threads
+    from scaffold.fields.solid import cpu_threads
 
     before = usable_cores()
     with thread_limit(1) as counts:

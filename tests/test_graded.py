@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from scaffold.design import Domain, Grid, Lattice
-from scaffold.generate import generate
-from scaffold.grading import Blend, Fractal, SampledField, parse_grading
+from scaffold.design.grading import Blend, Fractal, SampledField, parse_grading
+from scaffold.design.specs import Domain, Grid, Lattice
+from scaffold.generation.generate import generate
 from scaffold.io.mesh import export_mesh, load_domain
 
 
@@ -124,8 +124,8 @@ def test_fractal_adds_surface_and_keeps_porosity():
 
 def test_graded_kernel_matches_uniform_kernel():
     """The graded path with a constant map reproduces the uniform path's field."""
-    from scaffold.fields import graded_field, solid_field
-    from scaffold.generate import GradedBuilder, UniformBuilder
+    from scaffold.fields.solid import graded_field, solid_field
+    from scaffold.generation.generate import GradedBuilder, UniformBuilder
 
     lattice = Lattice(surface="iwp", porosity=0.6, cell_size=(2.0, 2.5, 3.0))
     domain = Domain.box(5.0, 5.0, 5.0)

@@ -125,7 +125,7 @@ def test_bionic_synthetic_ellipsoid_end_to_end(tmp_path):
     m = read_hex_mesh(hexm)
     assert m.n_elements == r["hex_mesh"]["elements"]
     # boundary nodes were put on the ellipsoid's surface: the mesh's volume is close to it
-    from scaffold.mapping import element_volumes
+    from scaffold.mapping.hexmesh import element_volumes
 
     nz, ny, nx = vol.shape
     ellipsoid = 4 / 3 * np.pi * np.prod([(n / 2 - 2) * voxel for n in (nx, ny, nz)])

@@ -5,23 +5,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scaffold.calibration import calibrate
+from scaffold.fields.calibration import calibrate
 from scaffold.io.hexmesh import read_hex_mesh, write_hex_mesh
-from scaffold.mapping import (
+from scaffold.mapping.hexmesh import (
     HexMesh,
-    MappedDesign,
     adapt_to_size,
     boundary_faces,
     box_face_constraints,
     check_elements,
-    distortion_levels,
     element_volumes,
     face_orientation_mismatches,
-    generate_mapped,
-    mapped_field,
     shape_functions,
     structured_lattice,
 )
+from scaffold.mapping.mapped import MappedDesign, distortion_levels, generate_mapped, mapped_field
 
 DATA = Path(__file__).parent / "data"
 
@@ -252,7 +249,7 @@ def test_porosity_outside_reachable_range_names_the_element():
 
 def np_inverse(corners, points, steps=12):
     """Vectorised NumPy Newton inversion of the trilinear map: (n, 3) natural coordinates."""
-    from scaffold.mapping import CORNER_SIGNS as S
+    from scaffold.mapping.hexmesh import CORNER_SIGNS as S
 
     xi = np.zeros((len(points), 3))
     for _ in range(steps):

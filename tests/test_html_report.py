@@ -90,8 +90,8 @@ def test_mesh_sections_of_an_annulus_have_its_area():
 def test_sections_figure(tmp_path):
     import trimesh
 
+    from scaffold.geometry.mesh import Mesh
     from scaffold.io.html_report import write_sections_figure
-    from scaffold.meshing import Mesh
 
     box = trimesh.creation.box(extents=(2.0, 3.0, 4.0))
     mesh = Mesh(np.asarray(box.vertices, np.float32), np.asarray(box.faces, np.int32))

@@ -8,8 +8,9 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from kernels.isosurface import T_MIN
-from scaffold.design import Grid
-from scaffold.meshing import MESHERS, Mesh, check_mesh, fused_extract, marching_cubes
+from scaffold.design.specs import Grid
+from scaffold.geometry.mesh import Mesh, check_mesh
+from scaffold.meshing.marching_cubes import MESHERS, fused_extract, marching_cubes
 
 
 def _cuda():
@@ -86,7 +87,7 @@ def test_exact_zeros_give_no_zero_area_triangle():
 
 
 def test_slabs_of_the_prefix_sums_give_bitwise_the_same_mesh(monkeypatch):
-    import scaffold.meshing as meshing
+    import scaffold.meshing.marching_cubes as meshing
 
     f = _closed_gyroid(40)
     whole = _fused(f)
@@ -166,7 +167,7 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not _cuda(), rea
 def test_device_cleanup_is_scipys(case, keep, device):
     """Union-find labelling on a Warp array finds SciPy's pieces and changes the same nodes."""
     from scaffold.device import warp
-    from scaffold.meshing import remove_islands
+    from scaffold.fields.islands import remove_islands
 
     wp = warp()
     if case == "hollow":

@@ -239,7 +239,7 @@ def test_assembled_and_matrix_free_solvers_agree():
 
 
 def _gyroid_cell(n, porosity):
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=porosity, cell_size=1.0)
     return voxelize_unit_cell(lattice, voxels_per_cell=n)
@@ -286,7 +286,7 @@ def test_grid_shifts_are_deterministic_and_inside_one_voxel():
 
 
 def test_shifted_grid_is_still_one_period_at_the_target_porosity():
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.7, cell_size=1.0)
     plain = voxelize_unit_cell(lattice, voxels_per_cell=12)
@@ -304,7 +304,7 @@ def test_averaging_shifted_grids_removes_most_of_the_voxel_scatter():
     cell (the staircase at the struts' joints changes with where the grid falls); the mean of 8
     shifted grids agrees to 2 % from 12 to 20 voxels per cell, which is the discretisation error
     the docs state (bench/RESULTS.md, table 3a)."""
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.elasticity import homogenize_lattice
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.7, cell_size=1.0)
@@ -338,7 +338,7 @@ def test_sheet_solids_are_stiffer_than_network_solids_and_respect_hashin_shtrikm
     density 0.2 the sheet is 2.3-2.5x the network in E and reaches 0.81 (gyroid) and 0.67
     (diamond; a level-set sheet's thickness is uneven) of the bound in bulk modulus, the
     network 0.52 and 0.45."""
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.elasticity import homogenize_lattice
 
     out = {}
@@ -383,7 +383,7 @@ def test_gyroid_sheet_poisson_ratio_against_devalk_and_lakes_2021():
     cube axis (0.33 at 32 voxels per cell) and 0.28-0.35 over five load / lateral direction
     pairs, mean 0.32: inside their band, the [110] / [1-10] pair at its lower edge
     (bench/RESULTS.md)."""
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.elasticity import homogenize_lattice
 
     polymer = Material(name="polymer", youngs_modulus_mpa=2000.0, poisson_ratio=0.35)
@@ -420,7 +420,7 @@ def test_network_tpms_at_density_0_3_against_maskery_2018(surface):
     as-built lattices. The gap is larger than the discretisation error: it is the difference
     between ideal geometry and laser-sintered parts (porosity and rough, partly fused surfaces
     of the struts), in the direction expected, and it is stated as such in docs/mechanics.md."""
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.elasticity import homogenize_lattice
 
     lattice = Lattice(surface=surface, kind="network", porosity=0.7, cell_size=1.0)
@@ -610,7 +610,7 @@ def test_cli_rebuilds_a_generate_report(tmp_path, capsys):
 
 
 def test_cli_periodic_report_cell_averages_shifted_grids(tmp_path, capsys):
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.elasticity import homogenize_lattice
 
     _write_gyroid_report(tmp_path / "g.json")
@@ -628,7 +628,7 @@ def test_cli_periodic_report_cell_averages_shifted_grids(tmp_path, capsys):
 
 
 def test_coarse_voxel_warns_and_too_coarse_is_refused():
-    from scaffold.design import Domain, Lattice
+    from scaffold.design.specs import Domain, Lattice
     from scaffold.mechanics.model import voxelize_design
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.7, cell_size=2.0)

@@ -248,7 +248,7 @@ def test_thin_plate_whose_grid_cannot_be_halved_further(device, monkeypatch):
 def test_two_phase_gyroid_agrees_with_the_assembled_reference(device):
     """A two-phase porous model (the stiffness multiplier changes inside the solid): the
     matrix-free multigrid solve matches PyAMG on the assembled matrix to 1e-7."""
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.model import voxelize_unit_cell
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.6, cell_size=1.0)
@@ -266,7 +266,7 @@ def test_two_phase_gyroid_agrees_with_the_assembled_reference(device):
 
 
 def _gyroid_block(per_cell):
-    from scaffold.design import Domain, Lattice
+    from scaffold.design.specs import Domain, Lattice
     from scaffold.mechanics.model import voxelize_design
 
     lattice = Lattice(surface="gyroid", kind="network", porosity=0.7, cell_size=1.0)

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from scaffold.geometry.mesh import Mesh
 from scaffold.io.html_report import render_html, write_html
 from scaffold.io.mesh import export_mesh, glb_bytes
 from scaffold.io.viewer3d import decimate, mesh_view, toolpath_view
-from scaffold.meshing import Mesh
 
 BROWSER_SCRIPT = Path(__file__).resolve().parents[2] / "shared" / "tools" / "headless-browser.sh"
 LAUNCH_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--headless=new"]

@@ -85,7 +85,7 @@ def test_resolved_recipe_parses_back_to_the_same_options(phantom_run):
     import argparse
 
     from scaffold.cli import run as run_command
-    from scaffold.recipes import apply_recipe
+    from scaffold.pipeline.recipes import apply_recipe
 
     _, _, out, scan = phantom_run
     run = json.loads((out / "run.json").read_text())

@@ -5,7 +5,7 @@ import pytest
 
 from scaffold.imaging.porosity_map import PorosityMap
 from scaffold.imaging.volume import Volume
-from scaffold.pipeline import PipelineSpec, print_scale, run_pipeline, scaffold_porosity
+from scaffold.pipeline.run import PipelineSpec, print_scale, run_pipeline, scaffold_porosity
 
 
 def random_phantom(seed=7):

@@ -64,7 +64,7 @@ def test_command_line_overrides_the_recipe(tmp_path):
 
 def test_resolved_recipe_reproduces_the_run(tmp_path):
     """The resolved options, dumped as TOML, give the same part again."""
-    from scaffold.recipes import dump_recipe
+    from scaffold.pipeline.recipes import dump_recipe
 
     recipe, out, rep = _generate_recipe(tmp_path)
     assert main(["generate", str(recipe), "--porosity", "0.65"]) == 0
@@ -134,7 +134,7 @@ def test_recipe_supplies_a_positional_and_required_options(tmp_path):
 def test_repeated_flags_replace_the_recipes_list():
     import argparse
 
-    from scaffold.recipes import apply_recipe
+    from scaffold.pipeline.recipes import apply_recipe
 
     p = argparse.ArgumentParser()
     p.add_argument("--term", type=float, nargs=2, action="append", default=[])

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from scaffold.design import Domain, Grid, Lattice
-from scaffold.fields import solid_field
+from scaffold.design.specs import Domain, Grid, Lattice
+from scaffold.fields.solid import solid_field
 
 c, s = np.cos, np.sin
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from scaffold.design import Domain, Grid, Lattice
-from scaffold.generate import BYTES_PER_NODE, generate
-from scaffold.grading import Blend, Fractal
-from scaffold.tiled import MeshStitch, brick_seams, iter_tiled, plan_bricks, tiled_report
+from scaffold.design.grading import Blend, Fractal
+from scaffold.design.specs import Domain, Grid, Lattice
+from scaffold.generation.generate import BYTES_PER_NODE, generate
+from scaffold.generation.tiled import MeshStitch, brick_seams, iter_tiled, plan_bricks, tiled_report
 
 
 def canonical(mesh):
@@ -35,7 +35,7 @@ def run_tiled(lattice, domain, grid, **kw):
 
 
 def merged(bricks):
-    from scaffold.meshing import Mesh
+    from scaffold.geometry.mesh import Mesh
 
     verts, faces, base = [], [], 0
     for b in bricks:
@@ -122,7 +122,7 @@ def test_tiled_equals_untiled(name):
 
 @pytest.mark.parametrize("name", ["islands", "all"])
 def test_tiled_equals_untiled_vtk(name):
-    from scaffold.meshing import vtk_available
+    from scaffold.meshing.marching_cubes import vtk_available
 
     if not vtk_available():
         pytest.skip("VTK (the 'fast' extra) is not installed")
@@ -201,8 +201,8 @@ def test_brick_cleanup_equals_remove_islands(rows, keep):
     """Bricks labelled apart and joined give remove_islands' pieces, counts and field."""
     from scipy import ndimage
 
-    from scaffold.meshing import remove_islands
-    from scaffold.tiled import LabelJoin, _label, apply_flips, summarize_labels
+    from scaffold.fields.islands import remove_islands
+    from scaffold.generation.tiled import LabelJoin, _label, apply_flips, summarize_labels
 
     f = _phantom()
     grid = Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape)

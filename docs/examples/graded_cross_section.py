@@ -16,8 +16,8 @@ import numpy as np
 
 
 def designs():
-    from scaffold.design import Domain, Lattice
-    from scaffold.grading import Blend
+    from scaffold.design.grading import Blend
+    from scaffold.design.specs import Domain, Lattice
 
     return [
         (
@@ -57,8 +57,8 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from scaffold.design import Grid
-    from scaffold.generate import GradedBuilder
+    from scaffold.design.specs import Grid
+    from scaffold.generation.generate import GradedBuilder
     from scaffold.io.files import atomic_write
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 8), gridspec_kw={"height_ratios": [3, 1.4]})

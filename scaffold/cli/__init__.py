@@ -5,7 +5,7 @@ Commands are a registry, ``COMMANDS``: name -> module. Each module defines
 ``scaffold --help`` stays fast. Library errors (``ValueError``, ``TypeError``, ``OSError``) become
 one line on stderr and exit status 2; warnings are printed as ``scaffold: warning: ...``.
 Any command's options can come from a TOML recipe, ``scaffold CMD recipe.toml [flags]``
-(:mod:`scaffold.recipes`; the flags override it, the report records the resolved options).
+(:mod:`scaffold.pipeline.recipes`; the flags override it, the report records the resolved options).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(sub)
     recipe = None
     if len(argv) > 1 and argv[1].lower().endswith(".toml") and not argv[1].startswith("-"):
-        from scaffold.recipes import apply_recipe  # scaffold CMD recipe.toml [flags]
+        from scaffold.pipeline.recipes import apply_recipe  # scaffold CMD recipe.toml [flags]
 
         try:
             recipe = apply_recipe(sub, argv.pop(1), argv[1:])

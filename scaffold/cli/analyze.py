@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from scaffold.cli.generate import check_output_paths
+from scaffold.cli.common import check_output_paths
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -228,7 +228,7 @@ def _print_plan(plan: dict) -> None:
 
 
 def run(args) -> int:
-    from scaffold.api import analyze
+    from scaffold.api.functions import analyze
     from scaffold.imaging.volume import LazyVolume
     from scaffold.io.files import write_json
     from scaffold.io.images import load_volume
@@ -260,7 +260,7 @@ def run(args) -> int:
     from scaffold.cli.tiled import _client
 
     client, cluster = _client(args.scheduler)
-    from scaffold.progress import CountBar
+    from scaffold.api.progress import CountBar
 
     # a bar per stage (bricks done, rate, ETA) on stderr, only on a terminal
     bars = CountBar(unit="brick", enabled=not args.quiet and sys.stderr.isatty())

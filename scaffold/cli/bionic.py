@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from scaffold.design import KIND_NAMES, SURFACE_NAMES
+from scaffold.design.surfaces import KIND_NAMES, SURFACE_NAMES
 
 
 def add_hex_mesh_arguments(p: argparse.ArgumentParser) -> None:
@@ -56,11 +56,11 @@ def hex_mesh_summary(report: dict) -> str:
 
 def run_hex_mesh(args) -> int:
     """``scaffold generate --hex-mesh FILE ...``."""
-    from scaffold.cli.generate import check_output_paths, stage_progress, summary
+    from scaffold.cli.common import check_output_paths, stage_progress, summary
     from scaffold.io.files import write_json
     from scaffold.io.hexmesh import read_hex_mesh
     from scaffold.io.mesh import export_mesh, exporter_for
-    from scaffold.mapping import MappedDesign, _min_edge, generate_mapped
+    from scaffold.mapping.mapped import MappedDesign, _min_edge, generate_mapped
 
     exporter_for(args.output, ascii_stl=args.ascii)
     check_output_paths(args.output, args.report)
@@ -254,11 +254,11 @@ def write_figure(path, result) -> Path:
 
 
 def run(args) -> int:
-    from scaffold.cli.generate import check_output_paths, stage_progress
+    from scaffold.cli.common import check_output_paths, stage_progress
     from scaffold.io.files import write_json
     from scaffold.io.images import load_volume
     from scaffold.io.mesh import export_mesh, exporter_for
-    from scaffold.mapping import bionic_scaffold
+    from scaffold.mapping.bionic import bionic_scaffold
 
     exporter_for(args.output)
     check_output_paths(args.output, args.report, args.figure, args.hex_mesh_out)

@@ -6,12 +6,12 @@ import argparse
 import contextlib
 import json
 import signal
-import sys
 import threading
 from pathlib import Path
 
-from scaffold.design import KIND_NAMES, SURFACE_NAMES
-from scaffold.meshing import MESHERS
+from scaffold.cli.common import stage_progress, summary
+from scaffold.design.surfaces import KIND_NAMES, SURFACE_NAMES
+from scaffold.meshing.marching_cubes import MESHERS
 
 
 def add_design_arguments(p: argparse.ArgumentParser) -> None:
@@ -122,7 +122,7 @@ def _map_or_spec(text: str, args, what: str):
     """A grading string, or a map file turned into a :class:`SampledField`."""
     from pathlib import Path
 
-    from scaffold.grading import SampledField
+    from scaffold.design.grading import SampledField
 
     if Path(text).suffix.lower() not in MAP_SUFFIXES:
         return text
@@ -143,8 +143,8 @@ def _map_or_spec(text: str, args, what: str):
 
 def design_from_args(args):
     """(Lattice, Domain, Grid) from parsed options."""
-    from scaffold.design import Domain, Grid, Lattice
-    from scaffold.grading import Blend, Fractal
+    from scaffold.design.grading import Blend, Fractal
+    from scaffold.design.specs import Domain, Grid, Lattice
 
     porosity = _map_or_spec(args.porosity, args, "porosity")
     if isinstance(porosity, str):
@@ -261,16 +261,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_hex_mesh_arguments(p)
 
 
-def check_output_paths(*paths) -> None:
-    """Refuse before any work if an output folder is missing."""
-    for path in paths:
-        if path is None:
-            continue
-        folder = Path(path).resolve().parent
-        if not folder.is_dir():
-            raise ValueError(f"cannot write {path}: folder {folder} does not exist")
-
-
 def check_mesh_and_report_paths(output, report, *, inputs=()) -> None:
     """Refuse before any work a mesh or report file that cannot be written whole (missing
     folder, a folder in its place, a read-only file), the two of one name, or either naming an
@@ -291,56 +281,8 @@ def check_mesh_and_report_paths(output, report, *, inputs=()) -> None:
             raise ValueError(f"the output {source} is also an input; give the output another name")
 
 
-def stage_progress(total: int, *, quiet: bool):
-    """A tqdm bar over named stages (on stderr, only on a terminal) and a closer."""
-    from tqdm import tqdm
-
-    bar = tqdm(
-        total=total,
-        desc="scaffold",
-        unit="stage",
-        file=sys.stderr,
-        disable=quiet or not sys.stderr.isatty(),
-        leave=False,
-    )
-
-    started = []
-
-    def step(name: str) -> None:
-        if started:
-            bar.update(1)
-        started.append(name)
-        bar.set_description(name)
-
-    return step, bar.close
-
-
-def summary(report: dict, output: Path, report_path: str | None) -> str:
-    """A short human summary of a generate report."""
-    t = sum(report["timings_s"].values())
-    size = " x ".join(f"{s:g}" for s in report["domain"]["size_mm"])
-    cell = report["cell_size_mm"]
-    cell = f"{cell[0]:g} mm" if isinstance(cell, list) else cell
-    isl = report["islands"]
-    lines = [
-        f"{report['surface']} {report['kind']}, cell {cell}, "
-        f"{report['domain']['shape']} {size} mm, voxel {report['voxel_mm']:g} mm on "
-        f"{report['device']}",
-        f"porosity  target {report['porosity_target']:.3f}   voxel {report['porosity_voxel']:.3f}"
-        f"   mesh {report['porosity_mesh']:.3f}   worst region off by "
-        f"{report['porosity_region_max_error'] or 0:.3f} "
-        f"({len(report['porosity_regions'])} regions)",
-        f"mesh      {report['triangles']:,} triangles, {report['bodies']} body, "
-        f"watertight: {'yes' if report['watertight'] else 'NO'}, "
-        f"{isl['count']} loose pieces and {isl['cavities']} closed pores "
-        f"{'removed' if isl['removed'] else 'kept'}",
-        f"wrote     {output}" + (f" and {report_path}" if report_path else "") + f" in {t:.1f} s",
-    ]
-    return "\n".join(lines)
-
-
 def _region(args):
-    from scaffold.generate import check_region_size
+    from scaffold.generation.generate import check_region_size
 
     region = args.region_size
     if region is None:
@@ -375,7 +317,7 @@ def _sigterm_as_interrupt():
 
 def _needs_tiling(args, grid) -> bool:
     from scaffold.device import available_memory_bytes
-    from scaffold.generate import BYTES_PER_NODE
+    from scaffold.generation.generate import BYTES_PER_NODE
 
     if args.max_memory is not None or args.scheduler or args.devices:
         return True
@@ -394,7 +336,7 @@ def run(args) -> int:
 
 
 def _run(args, threads: dict) -> int:
-    from scaffold.generate import check_cell_fits
+    from scaffold.generation.generate import check_cell_fits
     from scaffold.io.files import json_text, output_set
     from scaffold.io.mesh import exporter_for
 
@@ -431,7 +373,7 @@ def _run(args, threads: dict) -> int:
 
 def _untiled(args, lattice, domain, grid, region_size, outputs):
     """Generate in memory and add the mesh to ``outputs``; returns (report, mesh path)."""
-    from scaffold.api import generate
+    from scaffold.api.functions import generate
     from scaffold.io.mesh import export_mesh
 
     step, close = stage_progress(4, quiet=args.quiet)

@@ -13,9 +13,9 @@ import json
 import sys
 from pathlib import Path
 
-from scaffold.api import lattice_domain_from_report, parse_load
-from scaffold.api import mechanics_versions as _versions
-from scaffold.design import KIND_NAMES
+from scaffold.api.functions import lattice_domain_from_report, parse_load
+from scaffold.api.functions import mechanics_versions as _versions
+from scaffold.design.surfaces import KIND_NAMES
 
 MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off", ".3mf")
 
@@ -109,7 +109,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_model(args):
     """The voxel model named on the command line (:func:`scaffold.api` reads it)."""
-    from scaffold.api import _voxel_model
+    from scaffold.api.functions import _voxel_model
 
     return _voxel_model(
         args.design,
@@ -121,7 +121,7 @@ def load_model(args):
 
 
 def _check_outputs(args) -> None:
-    from scaffold.cli.generate import check_output_paths
+    from scaffold.cli.common import check_output_paths
 
     for flag, value, suffix in (
         ("--vtu", args.vtu, ".vtu"),
@@ -248,7 +248,7 @@ def _run_curve(args, material, step) -> int:
 
 
 def run(args) -> int:
-    from scaffold.cli.generate import stage_progress
+    from scaffold.cli.common import stage_progress
     from scaffold.io.files import write_json
     from scaffold.mechanics.elasticity import compress, homogenize, homogenize_lattice
     from scaffold.mechanics.materials import parse_material
@@ -344,7 +344,7 @@ def run(args) -> int:
                 print(f"nu xy xz yz  {c['nu_xy']:.3f} {c['nu_xz']:.3f} {c['nu_yz']:.3f}")
             return 0
         if args.converge:
-            from scaffold.api import compression_report
+            from scaffold.api.functions import compression_report
             from scaffold.mechanics.convergence import converge
 
             kwargs = dict(strain=args.strain, load=load, drop_islands=args.drop_islands, **solve)
@@ -365,7 +365,7 @@ def run(args) -> int:
                 extra["all_axes"] = {"youngs_modulus_mpa": moduli}
             report = compression_report(result, model, material, extra=extra)
         else:
-            from scaffold.api import mechanics
+            from scaffold.api.functions import mechanics
 
             stiffness = mechanics(
                 model,

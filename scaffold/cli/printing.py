@@ -233,7 +233,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from scaffold.cli import CommandError
-    from scaffold.cli.generate import check_output_paths
+    from scaffold.cli.common import check_output_paths
     from scaffold.io.files import write_json
     from scaffold.printer.link import ModalState, PrinterError, resume_commands
     from scaffold.printer.profiles import load_profile
@@ -268,7 +268,7 @@ def run(args) -> int:
         job = job_lines(text)
         if not job:
             raise ValueError(f"{path} has no G-code commands (only comments or blank lines)")
-        from scaffold.api import job_profile
+        from scaffold.api.functions import job_profile
 
         profile = job_profile(path, text, args.printer)
         if args.start_line is not None:

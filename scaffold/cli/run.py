@@ -1,6 +1,6 @@
 """``scaffold run``: CT scan -> analysis -> porosity map -> graded TPMS STL and/or G-code.
 
-The stages are the other commands' library functions: :func:`scaffold.pipeline.run_pipeline`
+The stages are the other commands' library functions: :func:`scaffold.pipeline.run.run_pipeline`
 (``scaffold analyze`` + ``scaffold generate --porosity MAP``), ``scaffold toolpath`` on the same
 scan at the same scale and :func:`scaffold.printer.verify.verify_gcode` on what it wrote. Every
 output lands in ``--output-dir``: the mesh, the G-code and its plan, a JSON report per stage plus
@@ -19,7 +19,7 @@ import time
 import warnings
 from pathlib import Path
 
-from scaffold.pipeline import DEFAULT_POROSITY_LIMITS
+from scaffold.pipeline.run import DEFAULT_POROSITY_LIMITS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -262,16 +262,16 @@ def summary(run: dict, folder: Path) -> str:
 
 
 def run(args) -> int:
-    from scaffold.api import BONE_HU
-    from scaffold.cli.generate import stage_progress
+    from scaffold.api.functions import BONE_HU
+    from scaffold.cli.common import stage_progress
     from scaffold.imaging.analysis import crop_box
     from scaffold.io.figures import write_figures
     from scaffold.io.files import atomic_write, write_json
     from scaffold.io.images import open_volume
     from scaffold.io.maps import save_porosity_map
     from scaffold.io.mesh import export_mesh
-    from scaffold.pipeline import PipelineSpec, run_pipeline
-    from scaffold.recipes import dump_recipe, resolved_recipe
+    from scaffold.pipeline.recipes import dump_recipe, resolved_recipe
+    from scaffold.pipeline.run import PipelineSpec, run_pipeline
 
     t0 = time.perf_counter()
     if args.no_scaffold and args.no_toolpath:

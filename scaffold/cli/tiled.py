@@ -43,8 +43,8 @@ def run_tiled(args, lattice, domain, grid, region_size=None, outputs=None) -> di
     :class:`~scaffold.io.files.OutputSet`, when given); returns the report."""
     from tqdm import tqdm
 
+    from scaffold.generation.tiled import MeshStitch, iter_tiled, tiled_report
     from scaffold.io.mesh import stl_stream
-    from scaffold.tiled import MeshStitch, iter_tiled, tiled_report
 
     if Path(args.output).suffix.lower() != ".stl" or args.ascii:
         raise ValueError("tiled generation streams binary STL: use -o FILE.stl without --ascii")

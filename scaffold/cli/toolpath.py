@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scaffold.api import GCODE_SUFFIXES
+from scaffold.printer.gcode import GCODE_SUFFIXES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -142,8 +142,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from scaffold.api import toolpath
-    from scaffold.cli.generate import check_output_paths, stage_progress
+    from scaffold.api.functions import toolpath
+    from scaffold.cli.common import check_output_paths, stage_progress
 
     t0 = time.perf_counter()
     if not str(args.output).lower().endswith(GCODE_SUFFIXES):

@@ -55,7 +55,7 @@ def run(args) -> int:
     profile = load_profile(name)
     plan = read_toolpath_json(args.plan) if args.plan else None
     if args.report:
-        from scaffold.cli.generate import check_output_paths
+        from scaffold.cli.common import check_output_paths
 
         check_output_paths(args.report)
     report = verify_gcode(

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from scaffold.io.files import atomic_write
-from scaffold.mapping import HexMesh
+from scaffold.mapping.hexmesh import HexMesh
 
 HEX_TYPES = {"hexahedron": 8, "hexahedron20": 20, "hexahedron24": 24, "hexahedron27": 27}
 """meshio cell type -> nodes per cell (the first 8 are the corners, in VTK order)."""

@@ -214,7 +214,7 @@ def mesh_sections(mesh, heights) -> list:
 
     Parameters
     ----------
-    mesh : scaffold.meshing.Mesh or trimesh.Trimesh
+    mesh : scaffold.geometry.mesh.Mesh or trimesh.Trimesh
         Vertices (x, y, z) [mm].
     heights : sequence of float [mm]
         z of each plane.
@@ -247,7 +247,7 @@ def write_sections_figure(mesh, path: str | os.PathLike, *, fractions=(0.25, 0.5
 
     Parameters
     ----------
-    mesh : scaffold.meshing.Mesh
+    mesh : scaffold.geometry.mesh.Mesh
         Vertices (x, y, z) [mm].
     path : path-like
         The PNG to write.

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from scaffold.geometry.mesh import Mesh
 from scaffold.io.files import OutputSet, atomic_write
-from scaffold.meshing import Mesh
 
 STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
 
@@ -43,7 +43,7 @@ def stl_records(mesh: Mesh) -> np.ndarray:
         return rec
     from kernels.meshes import stl_rows
     from scaffold.device import warp
-    from scaffold.meshing import host_warp_arrays
+    from scaffold.geometry.mesh import host_warp_arrays
 
     wp = warp()
     points, faces = host_warp_arrays(mesh.vertices, mesh.faces)
@@ -348,7 +348,7 @@ def load_domain(path: str | os.PathLike, *, shell: float = 0.0):
     """
     import trimesh
 
-    from scaffold.design import Domain
+    from scaffold.design.specs import Domain
 
     p = Path(path)
     if p.suffix.lower() not in DOMAIN_MESH_EXTENSIONS:

@@ -15,4 +15,4 @@ Units: millimetres, MPa, newtons (so stresses are MPa and energies mJ). Volumes 
 
 from scaffold import _callable_module
 
-_callable_module("mechanics")  # scaffold.mechanics(...) is scaffold.api.mechanics(...)
+_callable_module("mechanics")  # scaffold.mechanics(...) is scaffold.api.functions.mechanics(...)

@@ -115,7 +115,7 @@ def gibson_ashby_fit(relative_density, relative_modulus) -> tuple[float, float, 
 
 def default_porosities(surface: str, kind: str, points: int = 6) -> np.ndarray:
     """``points`` porosities spread over the reachable range, within 0.45-0.90."""
-    from scaffold.calibration import calibrate
+    from scaffold.fields.calibration import calibrate
 
     lo, hi = calibrate(surface, kind).reachable
     lo, hi = max(lo + 0.02, 0.45), min(hi - 0.02, 0.90)
@@ -142,7 +142,7 @@ def modulus_curve(
     Parameters
     ----------
     surface : str
-        A surface of :data:`scaffold.design.SURFACE_NAMES` (not ``'periodic'``).
+        A surface of :data:`scaffold.design.surfaces.SURFACE_NAMES` (not ``'periodic'``).
     kind : {'network', 'sheet'}
     porosities : (P,) float, optional
         Target void fractions (default :func:`default_porosities`).
@@ -161,7 +161,7 @@ def modulus_curve(
     """
     import time
 
-    from scaffold.design import Lattice
+    from scaffold.design.specs import Lattice
     from scaffold.mechanics.elasticity import homogenize_lattice
 
     if surface == "periodic":

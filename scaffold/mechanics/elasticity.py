@@ -994,7 +994,7 @@ def homogenize_lattice(
 
     Parameters
     ----------
-    lattice : scaffold.design.Lattice
+    lattice : scaffold.design.specs.Lattice
         A uniform lattice whose cell is a whole number of voxels on every axis.
     material : Material
     voxels_per_cell : int

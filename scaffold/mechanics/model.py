@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scaffold.design import Domain, Grid, Lattice
+from scaffold.design.specs import Domain, Grid, Lattice
 
 POROSITY_TOLERANCE = 0.005
 """The analysis model's voxel porosity is corrected to within this of the design's target."""
@@ -133,7 +133,7 @@ def _unit_lattice(lattice: Lattice) -> None:
 
 
 def _solid_fraction(lattice, domain, grid, level, device, inside):
-    from scaffold.fields import solid_field
+    from scaffold.fields.solid import solid_field
 
     field = solid_field(lattice, domain, grid, level=level, device=device).numpy()
     solid = (field <= 0) & inside
@@ -201,9 +201,9 @@ def voxelize_design(
 ) -> VoxelModel:
     """Voxel model of a uniform lattice cut to a domain, at the lattice's target porosity.
 
-    The level is calibrated (as :func:`scaffold.generate.generate` does) and corrected until the
-    model's voxel porosity is within :data:`POROSITY_TOLERANCE` of the target; solid pieces not
-    face-connected to the largest are removed unless ``keep_islands``.
+    The level is calibrated (as :func:`scaffold.generation.generate.generate` does) and corrected
+    until the model's voxel porosity is within :data:`POROSITY_TOLERANCE` of the target; solid
+    pieces not face-connected to the largest are removed unless ``keep_islands``.
 
     Parameters
     ----------
@@ -221,8 +221,8 @@ def voxelize_design(
     VoxelModel
         ``solid`` and ``envelope`` of shape ``round(size / voxel)`` per axis, ``[z, y, x]``.
     """
-    from scaffold.calibration import calibrate
     from scaffold.device import resolve_device
+    from scaffold.fields.calibration import calibrate
 
     _unit_lattice(lattice)
     voxel = _check_voxel(voxel, min(lattice.cell_size), min(domain.size))
@@ -231,7 +231,7 @@ def voxelize_design(
     grid = Grid(origin=(voxel / 2,) * 3, voxel=voxel, shape=(n[2], n[1], n[0]))
     cal = calibrate(lattice.surface, lattice.kind, lattice.terms)
     cal.check(lattice.porosity)
-    from scaffold.fields import solid_field
+    from scaffold.fields.solid import solid_field
 
     inside = solid_field(lattice, domain, grid, level=1e6, device=dev).numpy() <= 0
     if not inside.any():
@@ -284,8 +284,8 @@ def voxelize_unit_cell(
     VoxelModel
         ``periodic=True``, shape ``round(cell_size / voxel)`` per axis ``[z, y, x]``.
     """
-    from scaffold.calibration import calibrate
     from scaffold.device import resolve_device
+    from scaffold.fields.calibration import calibrate
 
     _unit_lattice(lattice)
     if int(voxels_per_cell) != voxels_per_cell or voxels_per_cell < MIN_VOXELS_PER_CELL:

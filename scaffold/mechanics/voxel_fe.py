@@ -153,7 +153,7 @@ def check_memory(shape, voxel: float, device: str, *, limit_bytes: int | None = 
 
 def _launch_rows(kernel, shape_nodes, head, outputs, device):
     """A node-grid kernel ``(*head, z0, zw, *outputs)``, split into z slabs on the CPU."""
-    from scaffold.fields import launch_z
+    from scaffold.fields.solid import launch_z
 
     launch_z(kernel, shape_nodes, head, [], outputs, device)
 

@@ -32,6 +32,9 @@ import numpy as np
 from scaffold.printer.profiles import PrinterProfile, Tool
 from scaffold.printer.toolpath import Toolpath
 
+GCODE_SUFFIXES = (".gcode", ".gco", ".nc", ".g")
+
+
 HEADER_END = "; end of header"
 
 

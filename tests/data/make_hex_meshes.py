@@ -10,7 +10,7 @@
 import numpy as np
 
 from scaffold.io.hexmesh import write_hex_mesh
-from scaffold.mapping import HexMesh, boundary_nodes, structured_lattice
+from scaffold.mapping.hexmesh import HexMesh, boundary_nodes, structured_lattice
 
 
 def perturbed() -> HexMesh:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scaffold.device import warp
-from scaffold.fields import terms_array
+from scaffold.fields.solid import terms_array
 
 CALIBRATION_SAMPLES = 96
 CONNECTIVITY_SAMPLES = 40
@@ -84,7 +84,7 @@ def sample_unit_cell(
 ) -> np.ndarray:
     """``phi`` at ``n^3`` cell-centred points of one unit cell, shape ``(n, n, n)`` [z, y, x].
 
-    With ``fractal`` (:class:`scaffold.grading.Fractal`) the hierarchical function
+    With ``fractal`` (:class:`scaffold.design.grading.Fractal`) the hierarchical function
     ``phi(q) + amplitude * phi(ratio * q)`` is sampled, through the graded kernel.
     """
     wp = warp()
@@ -157,7 +157,7 @@ def _connected(solid: np.ndarray) -> tuple[bool, bool]:
     """(solid is one body, void is open to the outside) for a boolean sample."""
     from scipy import ndimage
 
-    from scaffold.meshing import border_labels
+    from scaffold.fields.islands import border_labels
 
     def largest_fraction(mask):
         labels, n = ndimage.label(mask)
@@ -182,7 +182,8 @@ def _connected(solid: np.ndarray) -> tuple[bool, bool]:
 def calibrate(surface: str, kind: str, terms: tuple = (), fractal=None) -> Calibration:
     """Calibration table and reachable range of ``surface``/``kind`` (cached).
 
-    ``fractal`` (:class:`scaffold.grading.Fractal`, hashable) calibrates the hierarchical form.
+    ``fractal`` (:class:`scaffold.design.grading.Fractal`, hashable) calibrates the hierarchical
+    form.
     """
     raw = sample_unit_cell(surface, terms, fractal=fractal)
     values = np.sort(_kind_values(raw, kind).ravel())

@@ -2,7 +2,8 @@
 
 Stages: :func:`scaffold.imaging.analysis.analyze` (segmentation, morphometry, profiles and the
 moving-window porosity map) -> :func:`scaffold_porosity` (the map at print scale, limited to what
-the lattice can make) -> :func:`scaffold.generate.generate` (a graded TPMS cut to the scan's box).
+the lattice can make) -> :func:`scaffold.generation.generate.generate` (a graded TPMS cut to the
+scan's box).
 
 Scale. A micro-CT region of trabecular bone is a fraction of a millimetre across (the shipped
 shrew scan is 0.47 mm); a printed part is millimetres. The scan is mapped onto the part by one
@@ -84,7 +85,7 @@ class PipelineSpec:
     device: str = "cpu"
 
     def __post_init__(self):
-        from scaffold.design import KIND_NAMES, SURFACE_NAMES
+        from scaffold.design.surfaces import KIND_NAMES, SURFACE_NAMES
 
         if (self.size_mm is None) == (self.scale is None):
             raise ValueError("give either a part size (--size MM) or a scale (--scale), not both")
@@ -147,7 +148,7 @@ class PipelineResult:
     scale : float
         Print mm per scan mm.
     porosity : ScaffoldPorosity or None
-    scaffold : scaffold.generate.Result or None
+    scaffold : scaffold.generation.generate.Result or None
         The graded TPMS mesh and its report (None with ``make_scaffold=False``).
     report : dict
         JSON-ready summary of the run (scale, map, achieved vs target per region).
@@ -210,8 +211,8 @@ def scaffold_porosity(
         The field's node ``[0, 0, 0]`` sits at the centre of scan voxel ``[0, 0, 0]``, i.e. half a
         scaled voxel inside the part's corner; the part is ``shape * voxel * scale``.
     """
-    from scaffold.design import Domain
-    from scaffold.grading import SampledField
+    from scaffold.design.grading import SampledField
+    from scaffold.design.specs import Domain
 
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number, got {scale!r}")
@@ -283,9 +284,9 @@ def run_pipeline(
     ValueError
         Bad options, an empty or all-bone segmentation, a 2-D image with a scaffold asked for.
     """
-    from scaffold.calibration import calibrate
-    from scaffold.design import Grid, Lattice
-    from scaffold.generate import generate
+    from scaffold.design.specs import Grid, Lattice
+    from scaffold.fields.calibration import calibrate
+    from scaffold.generation.generate import generate
     from scaffold.imaging.analysis import AnalysisOptions, analyze
 
     spec = spec or PipelineSpec()

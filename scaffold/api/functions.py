@@ -1,7 +1,7 @@
 """The public Python API: what a script or a notebook calls (``import scaffold``).
 
 Each function takes the command line's options as keywords (same names, same defaults, lengths in
-mm) and returns a result object (:mod:`scaffold.results`): values, not files; each result's
+mm) and returns a result object (:mod:`scaffold.api.results`): values, not files; each result's
 ``save`` writes a file. The commands of :mod:`scaffold.cli` are thin layers over these.
 
 Devices: ``device='cpu' | 'cuda' | 'cuda:N' | 'auto'``. Where a function takes an array, a Warp
@@ -20,14 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from scaffold.results import Analysis, PrintProgram, Report, Scaffold, Stiffness
+from scaffold.api.results import Analysis, PrintProgram, Report, Scaffold, Stiffness
 
 PathLike = str | os.PathLike
 
 BONE_HU = 200.0
 """Default bone threshold of ``toolpath`` for CT in Hounsfield units."""
-
-GCODE_SUFFIXES = (".gcode", ".gco", ".nc", ".g")
 
 
 def _device_of(data, device: str | None) -> str:
@@ -107,7 +105,7 @@ def _lazy_volume(volume, voxel_size):
 
 def _porosity_spec(porosity, *, map_voxel, map_origin, map_scale, porosity_limits, lattice):
     """(porosity for the Lattice, the map's own Domain or None)."""
-    from scaffold.grading import SampledField
+    from scaffold.design.grading import SampledField
     from scaffold.imaging.porosity_map import PorosityMap
 
     if isinstance(porosity, (int, float, str, SampledField)) and not isinstance(porosity, bool):
@@ -118,8 +116,8 @@ def _porosity_spec(porosity, *, map_voxel, map_origin, map_scale, porosity_limit
                 return porosity, None
         return porosity, None
     if isinstance(porosity, PorosityMap):
-        from scaffold.calibration import calibrate
-        from scaffold.pipeline import scaffold_porosity
+        from scaffold.fields.calibration import calibrate
+        from scaffold.pipeline.run import scaffold_porosity
 
         reachable = calibrate(lattice["surface"], lattice["kind"]).reachable
         laid = scaffold_porosity(
@@ -147,7 +145,7 @@ def _porosity_spec(porosity, *, map_voxel, map_origin, map_scale, porosity_limit
 
 
 def _domain(*, box, cylinder, sphere, domain, shell, from_map):
-    from scaffold.design import Domain
+    from scaffold.design.specs import Domain
 
     given = [n for n, v in (("box", box), ("cylinder", cylinder), ("sphere", sphere),
                             ("domain", domain)) if v is not None]  # fmt: skip
@@ -224,19 +222,19 @@ def generate(
     sphere : float [mm], optional
         Sphere diameter.
     domain : Domain or path-like, optional
-        A :class:`~scaffold.design.Domain`, or a closed mesh file (``.stl .obj .ply .off
+        A :class:`~scaffold.design.specs.Domain`, or a closed mesh file (``.stl .obj .ply .off
         .3mf``, mm, kept where it is).
     shell : float [mm]
         Dense skin over the sides (top and bottom stay open).
     voxel : float [mm], optional
         Node spacing; default ``cell size / 25``. Exclusive with ``grid``.
     grid : int or Grid, optional
-        Nodes along the longest domain edge (or a ready :class:`~scaffold.design.Grid`).
+        Nodes along the longest domain edge (or a ready :class:`~scaffold.design.specs.Grid`).
     terms : sequence of (A, hx, hy, hz, lambda, p)
         Terms of the ``'periodic'`` surface.
     blend : str or Blend, optional
         ``'SURFACE:DIR:POS:WIDTH'`` (e.g. ``'schwarz-d:radial:3:1'``) or a
-        :class:`~scaffold.grading.Blend`.
+        :class:`~scaffold.design.grading.Blend`.
     fractal : (2,) float or Fractal, optional
         ``(ratio, amplitude)`` of hierarchical pores.
     map_voxel : float or (3,) float [mm], optional
@@ -278,12 +276,12 @@ def generate(
     0.7003
     >>> s.save("part.stl")  # doctest: +SKIP
     """
-    from scaffold.design import Grid, Lattice
-    from scaffold.generate import check_cell_fits, check_region_size
-    from scaffold.generate import generate as build
-    from scaffold.grading import Blend, Fractal
-    from scaffold.pipeline import DEFAULT_POROSITY_LIMITS
-    from scaffold.progress import StageBar
+    from scaffold.api.progress import StageBar
+    from scaffold.design.grading import Blend, Fractal
+    from scaffold.design.specs import Grid, Lattice
+    from scaffold.generation.generate import check_cell_fits, check_region_size
+    from scaffold.generation.generate import generate as build
+    from scaffold.pipeline.run import DEFAULT_POROSITY_LIMITS
 
     if not (isinstance(map_scale, (int, float)) and math.isfinite(map_scale) and map_scale > 0):
         raise ValueError(f"map_scale must be a positive number, got {map_scale!r}")
@@ -430,9 +428,9 @@ def analyze(
     >>> round(a["bv_tv"], 3)  # doctest: +SKIP
     0.293
     """
+    from scaffold.api.progress import CountBar
     from scaffold.imaging.analysis import AnalysisOptions, crop_box, crop_to_mask
     from scaffold.imaging.analysis import analyze as measure
-    from scaffold.progress import CountBar
 
     dev = _device_of(volume, device)
     options = AnalysisOptions(
@@ -695,13 +693,13 @@ def toolpath(
     """
     import shapely
 
+    from scaffold.api.progress import StageBar
     from scaffold.io.toolpath import toolpath_document
     from scaffold.printer.contours import OutlineOptions, slice_outline
     from scaffold.printer.gcode import read_header, to_gcode
     from scaffold.printer.profiles import load_profile
     from scaffold.printer.spacing import GreyToPorosity, min_porosity
     from scaffold.printer.toolpath import design_from_slices
-    from scaffold.progress import StageBar
 
     t0 = time.perf_counter()
     profile = load_profile(printer)
@@ -902,7 +900,7 @@ def parse_load(text: str) -> tuple[str, str]:
 
 def lattice_domain_from_report(report: dict, path):
     """The uniform (Lattice, Domain) a generate report describes (``ValueError`` if none)."""
-    from scaffold.design import Domain, Lattice
+    from scaffold.design.specs import Domain, Lattice
 
     try:
         surface, kind = report["surface"], report["kind"]
@@ -1137,9 +1135,9 @@ def mechanics(
     >>> k.youngs_modulus_mpa  # doctest: +SKIP
     8813.1
     """
+    from scaffold.api.progress import StageBar
     from scaffold.mechanics.elasticity import compress
     from scaffold.mechanics.materials import parse_material
-    from scaffold.progress import StageBar
 
     dev = _device_of(design, device)
     if device is None and isinstance(design, Scaffold):
@@ -1260,9 +1258,9 @@ def stream(
     ValueError
         Bad options, a job for another profile.
     """
+    from scaffold.api.progress import CountBar
     from scaffold.printer.link import ModalState, PrinterLink, resume_commands
     from scaffold.printer.protocol import job_lines
-    from scaffold.progress import CountBar
 
     if baud <= 0:
         raise ValueError(f"baud rate must be positive, got {baud}")

@@ -19,10 +19,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scaffold.design import Domain, Grid, Lattice
+from scaffold.design.grading import check_target
+from scaffold.design.specs import Domain, Grid, Lattice
 from scaffold.device import available_memory_bytes
-from scaffold.grading import check_target
-from scaffold.meshing import Mesh
+from scaffold.geometry.mesh import Mesh
 
 POROSITY_TOLERANCE = 0.002
 """Voxel porosity is corrected until within this of the target (the promise is 0.005)."""
@@ -131,8 +131,8 @@ class UniformBuilder:
     """One level everywhere; corrected by secant steps on the level itself."""
 
     def __init__(self, lattice: Lattice, domain: Domain, grid: Grid):
-        from scaffold.calibration import calibrate
-        from scaffold.grading import SampledField
+        from scaffold.design.grading import SampledField
+        from scaffold.fields.calibration import calibrate
 
         self.lattice, self.domain, self.grid = lattice, domain, grid
         self.cal = calibrate(lattice.surface, lattice.kind, lattice.terms)
@@ -145,16 +145,16 @@ class UniformBuilder:
         self.level_passes = 0
 
     def terms(self, device, *, rows: int | None = None, z0: int = 0):
-        """The field's two terms (:func:`scaffold.fields.lattice_terms`), on the grid or on
+        """The field's two terms (:func:`scaffold.fields.solid.lattice_terms`), on the grid or on
         ``rows`` rows from grid row ``z0``."""
-        from scaffold.fields import lattice_terms
+        from scaffold.fields.solid import lattice_terms
 
         return lattice_terms(self.lattice, self.domain, self.grid, device=device, rows=rows, z0=z0)
 
     def level_counts(self, terms, levels, *, row0: int = 0, rows: int | None = None):
         """``[domain, solid at each level]`` volumes from :meth:`terms` (they add up over
         bricks); bitwise :meth:`counts` of the field evaluated at each level."""
-        from scaffold.fields import level_counts
+        from scaffold.fields.solid import level_counts
 
         return level_counts(terms, self.lattice, self.grid, levels, row0=row0, rows=rows)
 
@@ -168,13 +168,13 @@ class UniformBuilder:
     def field_from_terms(self, terms, out=None):
         """The field at the level from :meth:`terms` (into ``out``, or a new array; bitwise
         :meth:`evaluate`'s)."""
-        from scaffold.fields import field_from_terms
+        from scaffold.fields.solid import field_from_terms
 
         return field_from_terms(terms, self.lattice, self.grid, level=self.level, out=out)
 
     def evaluate(self, device, out=None, z0: int = 0):
         """The solid function on the grid, or on a brick of it starting at row ``z0``."""
-        from scaffold.fields import solid_field
+        from scaffold.fields.solid import solid_field
 
         return solid_field(
             self.lattice, self.domain, self.grid, level=self.level, device=device, out=out, z0=z0
@@ -182,8 +182,8 @@ class UniformBuilder:
 
     def counts(self, field, *, z0: int = 0, row0: int = 0, rows: int | None = None):
         """``[domain, solid]`` volumes (voxels) of ``field``, or of a brick's rows (see
-        :func:`scaffold.fields.voxel_porosity`); they add up over bricks."""
-        from scaffold.fields import voxel_porosity
+        :func:`scaffold.fields.solid.voxel_porosity`); they add up over bricks."""
+        from scaffold.fields.solid import voxel_porosity
 
         c = voxel_porosity(field, self.domain, self.grid, z0=z0, row0=row0, rows=rows)
         return np.array([c.inside, c.solid])
@@ -221,9 +221,9 @@ class GradedBuilder:
     """
 
     def __init__(self, lattice: Lattice, domain: Domain, grid: Grid, *, region_size):
-        from scaffold.calibration import calibrate
-        from scaffold.fields import GradedInputs
-        from scaffold.grading import SampledField, parse_grading, phase_map
+        from scaffold.design.grading import SampledField, parse_grading, phase_map
+        from scaffold.fields.calibration import calibrate
+        from scaffold.fields.solid import GradedInputs
 
         self.lattice, self.domain, self.grid = lattice, domain, grid
         self.region_size = region_size
@@ -233,7 +233,7 @@ class GradedBuilder:
         hi = min(cal.reachable[1], cal2.reachable[1])
         name = lattice.surface + (f"/{lattice.blend.surface}" if lattice.blend else "")
         target = parse_grading(lattice.porosity, domain.size, what="porosity")
-        self.target = check_target(target, domain, (lo, hi), f"{name} {lattice.kind}")
+        self.target = check_target(target, domain.size, (lo, hi), f"{name} {lattice.kind}")
         self.cal = cal
         self.reachable = (lo, hi)
         if isinstance(lattice.cell_size, tuple):
@@ -264,7 +264,7 @@ class GradedBuilder:
 
     def evaluate(self, device, out=None, z0: int = 0):
         """The solid function on the grid, or on a brick of it starting at row ``z0``."""
-        from scaffold.fields import graded_field
+        from scaffold.fields.solid import graded_field
 
         return graded_field(
             self.lattice,
@@ -279,8 +279,9 @@ class GradedBuilder:
 
     def counts(self, field, *, z0: int = 0, row0: int = 0, rows: int | None = None):
         """Per region ``[domain, solid, target x domain]`` volumes (voxels) of ``field``, or
-        of a brick's rows (see :func:`scaffold.fields.region_sums`); they add up over bricks."""
-        from scaffold.fields import region_sums
+        of a brick's rows (see :func:`scaffold.fields.solid.region_sums`); they add up over
+        bricks."""
+        from scaffold.fields.solid import region_sums
 
         return region_sums(
             field, self.domain, self.grid, self.target, self.region_size, z0=z0, row0=row0,
@@ -290,7 +291,7 @@ class GradedBuilder:
     def achieved(self, sums) -> float:
         """Voxel porosity from the (summed) :meth:`counts`; sets ``regions`` and the
         volume-weighted ``target_mean``."""
-        from scaffold.fields import RegionPorosity, region_grid
+        from scaffold.fields.solid import RegionPorosity, region_grid
 
         rs, n = region_grid(self.domain, self.region_size)
         reg = RegionPorosity.from_sums(np.asarray(sums), rs, n)
@@ -303,7 +304,7 @@ class GradedBuilder:
         return self.achieved(self.counts(field))
 
     def step(self, achieved: float, regions=None) -> None:
-        from scaffold.grading import SampledField
+        from scaffold.design.grading import SampledField
 
         if regions is None:
             shift = self.target_mean - achieved
@@ -367,7 +368,7 @@ def solve_level(counts_at, level: float, target: float, spread: float) -> tuple[
 
     The grid's voxel porosity at level ``c`` is a smoothed quantile of the field's values inside
     the domain: a monotone, piecewise-linear function of ``c`` whose value at any level follows
-    from one evaluation of the field's two terms (:func:`scaffold.fields.lattice_terms`). Each
+    from one evaluation of the field's two terms (:func:`scaffold.fields.solid.lattice_terms`). Each
     pass counts three levels ``c - spread, c, c + spread`` at once; the root of the parabola
     through them is the next level. A pass ends the search when the middle level is on target to
     :data:`LEVEL_TOLERANCE`, or when the parabola's root and the chord's agree to it (the
@@ -473,8 +474,9 @@ def generate(
     Result
     """
     from scaffold.device import resolve_device, warp
-    from scaffold.fields import region_porosity
-    from scaffold.meshing import check_mesh, default_mesher, marching_cubes
+    from scaffold.fields.solid import region_porosity
+    from scaffold.geometry.mesh import check_mesh
+    from scaffold.meshing.marching_cubes import default_mesher, marching_cubes
 
     def stage(name):
         if progress is not None:
@@ -627,7 +629,7 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     iterations : int
     """
     from scaffold.device import warp
-    from scaffold.meshing import remove_islands
+    from scaffold.fields.islands import remove_islands
 
     wp = warp()
     field_arr = None
@@ -692,8 +694,3 @@ def _region_error(builder) -> float:
         return 0.0
     err = np.abs(regions.target - regions.achieved)
     return float(np.nanmax(err)) if np.isfinite(err).any() else 0.0
-
-
-from scaffold import _callable_module  # noqa: E402
-
-_callable_module("generate")  # scaffold.generate(...) is scaffold.api.generate(...)

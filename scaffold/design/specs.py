@@ -1,9 +1,9 @@
 """Design specifications: what to build (frozen, keyword-only dataclasses, millimetres).
 
 A design flows one way: :class:`Lattice` + :class:`Domain` + :class:`Grid` (specs) -> solid
-function on a device (:mod:`scaffold.fields`) -> triangle mesh (:mod:`scaffold.meshing`) ->
-file (:mod:`scaffold.io.mesh`). Constructors validate their values and raise ``ValueError``
-with what was received and what is allowed.
+function on a device (:mod:`scaffold.fields.solid`) -> triangle mesh
+(:mod:`scaffold.meshing.marching_cubes`) -> file (:mod:`scaffold.io.mesh`). Constructors validate
+their values and raise ``ValueError`` with what was received and what is allowed.
 """
 
 from __future__ import annotations
@@ -13,22 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SURFACE_NAMES = (
-    "gyroid",
-    "schwarz-p",
-    "schwarz-d",
-    "iwp",
-    "neovius",
-    "lidinoid",
-    "fischer-koch-s",
-    "frd",
-    "rod",
-    "periodic",
-)
-"""Surfaces available (``periodic`` is Shi et al. eq. 10 with user-given terms)."""
-
-KIND_NAMES = ("network", "sheet")
-"""Solid kinds: ``network`` is solid where ``phi <= c``; ``sheet`` where ``|phi| <= t``."""
+from scaffold.design.surfaces import KIND_NAMES, SURFACE_NAMES
 
 MAX_SIZE_MM = 1000.0
 """Largest domain edge accepted, in mm (a bone implant is far smaller)."""
@@ -68,7 +53,7 @@ class Lattice:
         Which side of the surface is solid (see :data:`KIND_NAMES`).
     porosity : float or str or SampledField
         Target void fraction in (0, 1): a number, ``linear:AXIS:P0:P1``, ``radial:PC:PE`` or a
-        map (see :mod:`scaffold.grading`).
+        map (see :mod:`scaffold.design.grading`).
     cell_size : (3,) float [mm] or str or SampledField
         Unit-cell edge along x, y, z (a number means the same on all axes), or a graded size
         (``linear:AXIS:A0:A1`` or a map; isotropic then).
@@ -76,9 +61,9 @@ class Lattice:
         Terms of the general periodic surface (eq. 10 of Shi et al.), only for ``'periodic'``:
         ``phi = sum A cos(2 pi (h . r/a) / lambda + p)``, ``p`` in radians.
     blend : Blend, optional
-        Smooth transition to a second surface (:class:`scaffold.grading.Blend`).
+        Smooth transition to a second surface (:class:`scaffold.design.grading.Blend`).
     fractal : Fractal, optional
-        Finer TPMS carried by the surface (:class:`scaffold.grading.Fractal`).
+        Finer TPMS carried by the surface (:class:`scaffold.design.grading.Fractal`).
     """
 
     surface: str = "gyroid"
@@ -90,7 +75,7 @@ class Lattice:
     fractal: object = None
 
     def __post_init__(self):
-        from scaffold.grading import SampledField, parse_grading
+        from scaffold.design.grading import SampledField, parse_grading
 
         _choice("surface", self.surface, SURFACE_NAMES)
         _choice("kind", self.kind, KIND_NAMES)
@@ -149,7 +134,7 @@ class Lattice:
         """Smallest cell edge anywhere, mm."""
         if isinstance(self.cell_size, tuple):
             return min(self.cell_size)
-        from scaffold.grading import parse_grading
+        from scaffold.design.grading import parse_grading
 
         values = parse_grading(self.cell_size, (1.0, 1.0, 1.0), what="cell size").values
         return float(np.nanmin(values))
@@ -234,7 +219,7 @@ class Domain:
         """
         import warnings
 
-        from scaffold.meshing import Mesh, check_mesh, self_intersections
+        from scaffold.geometry.mesh import Mesh, check_mesh, self_intersections
 
         v = np.asarray(vertices, dtype=np.float64)
         f = np.asarray(faces, dtype=np.int64)
@@ -278,7 +263,7 @@ class Domain:
         """Exact volume of the shape, mm^3."""
         x, y, z = self.size
         if self.shape == "mesh":
-            from scaffold.meshing import Mesh
+            from scaffold.geometry.mesh import Mesh
 
             return Mesh(self.vertices, self.faces).volume_mm3
         return {

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scaffold.design import Domain, Grid, Lattice
+from scaffold.design.specs import Domain, Grid, Lattice
 from scaffold.device import resolve_device, warp
 
 

@@ -6,8 +6,8 @@ Memory is bounded by a brick, not the part, and the result is an untiled run's:
   every brick that holds it. Each brick is evaluated with one halo row below it, so the voxel
   porosity's slope at its first row is the whole grid's, and each node is counted by one brick.
 - *Same level.* The level is corrected on the grid itself, brick by brick, by the loop of
-  :func:`scaffold.generate.settle`: each round labels the bricks, joins the labels across the
-  shared planes, cleans and measures; the measured porosities (and so the levels) are an
+  :func:`scaffold.generation.generate.settle`: each round labels the bricks, joins the labels across
+  the shared planes, cleans and measures; the measured porosities (and so the levels) are an
   untiled run's up to the order of float64 sums.
 - *Same cleanup.* Loose solid pieces and closed pores are face-connected components joined across
   bricks (a graph over every brick's labels); as untiled, loose pieces are made void first and
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scaffold.design import Domain, Grid, Lattice
-from scaffold.meshing import Mesh
+from scaffold.design.specs import Domain, Grid, Lattice
+from scaffold.geometry.mesh import Mesh
 
 MAX_GRID_NODES = 2**35
 """Largest grid generated (about 3250^3 nodes, 4 x 10^10 triangles' worth of STL at most)."""
@@ -134,7 +134,8 @@ class BrickLabels:
     Attributes
     ----------
     counts : ndarray
-        The builder's counts (:meth:`~scaffold.generate.UniformBuilder.counts`) of the raw field.
+        The builder's counts (:meth:`~scaffold.generation.generate.UniformBuilder.counts`) of the
+        raw field.
     solid_sizes, void_sizes : (n,) int64
         Nodes per label in the rows the brick owns (so each node is counted once).
     solid_bottom, solid_top, void_bottom, void_top : (k, ny, nx) int32
@@ -316,8 +317,8 @@ class LabelJoin:
         self.nv += nv
 
     def cleanup(self, *, keep: bool = False) -> Cleanup:
-        """Decide as :func:`scaffold.meshing.remove_islands` does on the whole grid: solid not
-        in the largest solid piece is loose; then, in the void with the loose pieces made void,
+        """Decide as :func:`scaffold.fields.islands.remove_islands` does on the whole grid: solid
+        not in the largest solid piece is loose; then, in the void with the loose pieces made void,
         pieces not on the grid's border are closed pores (none where there is only one void
         piece)."""
         self._prev = None
@@ -422,7 +423,7 @@ def count_brick(builder, brick: Brick, device: str, flips: Flips) -> np.ndarray:
 
 def _level_task(brick: Brick, extra, *, builder, device: str, levels):
     """Level-search task: one brick's owned volumes at several levels, from the field's two
-    terms (:meth:`~scaffold.generate.UniformBuilder.level_counts`)."""
+    terms (:meth:`~scaffold.generation.generate.UniformBuilder.level_counts`)."""
     terms = builder.terms(device, rows=brick.rows + brick.halo, z0=brick.e0)
     return builder.level_counts(terms, levels, row0=brick.halo, rows=brick.owned)
 
@@ -451,7 +452,7 @@ class BrickResult:
     mesh: Mesh
     regions: np.ndarray | None = None
     """Per porosity region ``[domain, solid, target x domain]`` volumes (voxels), to be added
-    up over the bricks (:meth:`scaffold.fields.RegionPorosity.from_sums`)."""
+    up over the bricks (:meth:`scaffold.fields.solid.RegionPorosity.from_sums`)."""
     labels: BrickLabels | None = None
     """The brick's labels, where the islands are only counted (``keep_islands``)."""
 
@@ -467,8 +468,9 @@ def mesh_brick(
 ) -> BrickResult:
     """Last pass for one brick: field, cleanup (``flips``; None: islands kept and their labels
     returned), per-region counts (when ``region_size`` is given, mm), marching cubes."""
-    from scaffold.fields import region_sums
-    from scaffold.meshing import Mesh, marching_cubes
+    from scaffold.fields.solid import region_sums
+    from scaffold.geometry.mesh import Mesh
+    from scaffold.meshing.marching_cubes import marching_cubes
 
     field, host, labelled = _cleaned_field(builder, brick, device, flips)
     regions = None
@@ -512,8 +514,8 @@ def iter_tiled(
     """Generate brick by brick; yields each :class:`BrickResult` in order, then a summary dict.
 
     The level is corrected on the grid itself, brick by brick, exactly as
-    :func:`scaffold.generate.generate` corrects it on the whole grid, so the bricks hold an
-    untiled run's triangles.
+    :func:`scaffold.generation.generate.generate` corrects it on the whole grid, so the bricks hold
+    an untiled run's triangles.
 
     Parameters
     ----------
@@ -535,8 +537,8 @@ def iter_tiled(
     from concurrent.futures import ThreadPoolExecutor
 
     from scaffold.device import resolve_device
-    from scaffold.fields import RegionPorosity, region_grid
-    from scaffold.generate import (
+    from scaffold.fields.solid import RegionPorosity, region_grid
+    from scaffold.generation.generate import (
         check_cell_fits,
         check_porosity_met,
         check_region_size,
@@ -637,8 +639,8 @@ def iter_tiled(
 
 
 def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, correct_regions: bool):
-    """:func:`scaffold.generate.settle` brick by brick: each round labels every brick, decides
-    the cleanup over the whole grid, recounts the bricks it changes and corrects the level
+    """:func:`scaffold.generation.generate.settle` brick by brick: each round labels every brick,
+    decides the cleanup over the whole grid, recounts the bricks it changes and corrects the level
     (a uniform design's first correction solved from passes over the bricks' field terms, as
     untiled).
 
@@ -646,8 +648,12 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
     Dask). Returns (achieved porosity, level corrections, the final :class:`Cleanup`, or None
     where islands are kept: they are counted in the mesh pass).
     """
-    from scaffold.generate import MAX_LEVEL_CORRECTIONS, POROSITY_TOLERANCE, REGION_TOLERANCE
-    from scaffold.generate import _region_error as region_error
+    from scaffold.generation.generate import (
+        MAX_LEVEL_CORRECTIONS,
+        POROSITY_TOLERANCE,
+        REGION_TOLERANCE,
+    )
+    from scaffold.generation.generate import _region_error as region_error
 
     iterations = 0
     none = [None] * len(bricks)
@@ -782,8 +788,8 @@ def tiled_report(
 ) -> dict:
     """The report of a tiled run: an untiled report's keys (same values, up to float
     rounding), and ``tiled`` (bricks, rows per brick, devices)."""
-    from scaffold.generate import _versions, design_report, region_report
-    from scaffold.meshing import default_mesher
+    from scaffold.generation.generate import _versions, design_report, region_report
+    from scaffold.meshing.marching_cubes import default_mesher
 
     devices = summary["devices"]
     bodies = stitch.bodies

@@ -349,7 +349,7 @@ class PrintProgram:
 
     def save(self, path: PathLike) -> Path:
         """Write the G-code (``.gcode .gco .nc .g``) or the JSON plan (``.json``)."""
-        from scaffold.api import GCODE_SUFFIXES
+        from scaffold.printer.gcode import GCODE_SUFFIXES
 
         suffix = _suffix(path)
         if suffix == ".json":

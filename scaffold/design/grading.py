@@ -23,12 +23,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from scaffold.design import Domain
 
 AXES = {"x": 0, "y": 1, "z": 2}
 BLEND_DIRECTIONS = ("x", "y", "z", "radial")
@@ -212,7 +208,7 @@ class Blend:
     width: float = 1.0
 
     def __post_init__(self):
-        from scaffold.design import SURFACE_NAMES
+        from scaffold.design.surfaces import SURFACE_NAMES
 
         if self.surface not in SURFACE_NAMES or self.surface == "periodic":
             valid = ", ".join(s for s in SURFACE_NAMES if s != "periodic")
@@ -294,8 +290,9 @@ def phase_map(cell_size: SampledField, size, *, pad: float):
     return (lo, lo, lo), spacing, u.astype(np.float32)
 
 
-def check_target(target: SampledField, domain: Domain, reachable, name: str) -> SampledField:
-    """Validate a porosity map against the domain and the reachable range.
+def check_target(target: SampledField, domain_size, reachable, name: str) -> SampledField:
+    """Validate a porosity map against the domain's extent ``domain_size`` ((x, y, z) mm)
+    and the reachable range.
 
     NaN values are filled with the map's mean and out-of-range values clamped, each with a
     warning saying how many and where; a map that does not cover the domain, or a number /
@@ -315,14 +312,14 @@ def check_target(target: SampledField, domain: Domain, reachable, name: str) -> 
         short = [
             (a, i)
             for i, a in enumerate("xyz")
-            if n[i] > 0 and (extent_lo[i] > tol[i] or extent_hi[i] < domain.size[i] - tol[i])
+            if n[i] > 0 and (extent_lo[i] > tol[i] or extent_hi[i] < domain_size[i] - tol[i])
         ]
         if short:
             a, i = short[0]
             half = 0.5 * target.spacing[i]  # a node is its voxel's centre
             raise ValueError(
                 f"the porosity map covers {a} {extent_lo[i] - half:g}..{extent_hi[i] + half:g} mm "
-                f"(its voxels) but the domain spans 0..{domain.size[i]:g} mm; give --map-origin / "
+                f"(its voxels) but the domain spans 0..{domain_size[i]:g} mm; give --map-origin / "
                 "--map-voxel or a larger map"
             )
     bad = ~np.isfinite(v)

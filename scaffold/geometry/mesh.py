@@ -1,0 +1,301 @@
+"""Indexed triangle meshes: the :class:`Mesh` type, its measures (area, signed volume)
+and its checks (:func:`check_mesh`: watertight, Euler number, bodies;
+:func:`self_intersections`), on the host or where the mesh lives (Warp kernels of
+:mod:`kernels.components` and :mod:`kernels.meshes`).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from dataclasses import field as dataclass_field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """Indexed triangle mesh.
+
+    Attributes
+    ----------
+    vertices : (V, 3) float32 [mm]
+    faces : (F, 3) int64, or int32 from the ``'fused'`` backend
+        Vertex indices, counter-clockwise seen from outside.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    on_device: tuple | None = dataclass_field(default=None, repr=False, compare=False)
+    """``(points, faces)`` Warp arrays of the same mesh on a GPU, when the mesher made it there:
+    :func:`check_mesh` and the measures then run on the device."""
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """(F, 3, 3) float64 [mm] corner coordinates."""
+        return self.vertices.astype(np.float64)[self.faces]
+
+    @functools.cached_property
+    def _measures(self) -> tuple[float, float]:
+        """(area mm^2, signed volume mm^3): one Warp kernel pass (where the mesh is; on the host
+        the arrays are shared, not copied), each triangle and the sums in float64."""
+        if self.on_device is not None:
+            return _measures_device(*self.on_device)
+        if len(self.vertices) < 2**31:
+            return _measures_device(*self._host_warp)
+        area = volume = 0.0
+        step = 1 << 20
+        for start in range(0, len(self.faces), step):
+            # float32 per triangle (as stored), float64 sums: relative error ~1e-7
+            t = self.vertices[self.faces[start : start + step]]
+            c = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+            area += 0.5 * float(np.sqrt(np.einsum("ij,ij->i", c, c)).sum(dtype=np.float64))
+            v = np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2]))
+            volume += float(v.sum(dtype=np.float64))
+        return area, volume / 6.0
+
+    @functools.cached_property
+    def _host_warp(self) -> tuple:
+        """Warp CPU arrays of this host mesh (shared by the measures and the check)."""
+        return host_warp_arrays(self.vertices, self.faces)
+
+    @property
+    def area_mm2(self) -> float:
+        """Surface area, mm^2."""
+        return self._measures[0]
+
+    @property
+    def volume_mm3(self) -> float:
+        """Signed enclosed volume (divergence theorem), mm^3; positive when wound outwards."""
+        return self._measures[1]
+
+    def translated(self, offset) -> Mesh:
+        """The mesh moved by ``offset`` (3,) mm, on its device too."""
+        shift = np.asarray(offset, np.float32)
+        moved = None
+        if self.on_device is not None:
+            from kernels.meshes import translate_points
+            from scaffold.device import warp
+
+            wp = warp()
+            points, faces = self.on_device
+            out = wp.empty_like(points)
+            wp.launch(
+                translate_points, dim=len(points), inputs=[points, wp.vec3(*shift.tolist())],
+                outputs=[out], device=points.device,
+            )  # fmt: skip
+            moved = (out, faces)
+        return Mesh(self.vertices + shift, self.faces, on_device=moved)
+
+    def to_trimesh(self):
+        """The same mesh as a :class:`trimesh.Trimesh` (no processing)."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+
+def self_intersections(mesh: Mesh, *, device: str = "cpu") -> int:
+    """Number of pairs of triangles of ``mesh`` that cross each other (Warp BVH query)."""
+    from kernels.meshes import count_self_intersections
+    from scaffold.device import warp
+
+    wp = warp()
+    points = wp.array(mesh.vertices.astype(np.float32), dtype=wp.vec3, device=device)
+    indices = wp.array(mesh.faces.astype(np.int32), dtype=int, device=device)
+    wmesh = wp.Mesh(points=points, indices=indices.flatten())
+    count = wp.zeros(1, dtype=int, device=device)
+    wp.launch(
+        count_self_intersections,
+        dim=len(mesh.faces),
+        inputs=[wmesh.id, points, indices],
+        outputs=[count],
+        device=device,
+    )
+    return int(count.numpy()[0])
+
+
+@dataclass(frozen=True)
+class MeshCheck:
+    """Topology of a mesh.
+
+    Attributes
+    ----------
+    watertight : bool
+        Every edge is shared by exactly two faces, consistently wound.
+    euler_number : int
+        V - E + F (2 per sphere-like body, minus 2 per handle).
+    bodies : int
+        Connected pieces.
+    """
+
+    watertight: bool
+    euler_number: int
+    bodies: int
+
+
+def check_mesh(mesh: Mesh) -> MeshCheck:
+    """Watertightness, Euler number and body count, from the face indices alone.
+
+    Watertight and consistently wound means every directed edge ``(a, b)`` occurs exactly once
+    and so does its reverse ``(b, a)`` (one sort of the ``3F`` edge keys, each undirected key
+    tagged with its direction).
+    Bodies are connected components of the edge graph (scipy). Agrees with trimesh's
+    ``is_watertight``, ``euler_number`` and ``body_count`` (tested) at a fraction of the cost.
+    Vertices no face uses are not counted.
+    """
+    if mesh.on_device is not None:
+        return _check_mesh_device(*mesh.on_device)
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0:
+        return MeshCheck(False, 0, 0)
+    nv = len(mesh.vertices)
+    used = np.zeros(nv, bool)
+    used[faces.ravel()] = True
+    a = faces.ravel()
+    b = faces[:, [1, 2, 0]].ravel()
+
+    def components():
+        """Bodies: union-find over the edges in one Warp CPU pass (several times SciPy's
+        graph search); SciPy for meshes past int32 indices."""
+        if nv < 2**31:
+            from scaffold.device import warp
+
+            wp = warp()
+            flags = wp.array(used.view(np.uint8), dtype=wp.uint8, device="cpu")
+            return _bodies_union_find(mesh._host_warp[1], flags)[1]
+        graph = coo_matrix(
+            (np.ones(2 * len(faces), dtype=np.int8), (faces[:, :2].ravel(), faces[:, 1:].ravel())),
+            shape=(nv, nv),
+        )
+        return connected_components(graph, directed=False)[0] - int(nv - used.sum())
+
+    def paired():
+        """(watertight, undirected edges) from one sort of ``2 key(min, max) + (a > b)``:
+        watertight and consistently wound exactly when the sorted keys pair up as
+        ``2k, 2k + 1`` with every ``k`` once (each edge once each way)."""
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        keys = lo * nv + hi
+        keys <<= 1
+        keys += a > b
+        keys.sort()
+        even, odd = keys[0::2], keys[1::2]
+        ok = len(keys) % 2 == 0 and not (even & 1).any() and np.array_equal(odd, even + 1)
+        if ok and len(even) > 1:
+            ok = bool((even[1:] > even[:-1]).all())
+        if ok:
+            return True, len(even)
+        keys >>= 1
+        return False, int(np.count_nonzero(keys[1:] != keys[:-1])) + 1
+
+    # the sort and the graph search release the GIL: run them side by side
+    with ThreadPoolExecutor(2) as pool:
+        n_components = pool.submit(components)
+        if nv < 2**30:  # 2 nv^2 fits int64
+            watertight, edges = paired()
+        else:
+            forward = np.sort(a * nv + b)
+            backward = np.sort(b * nv + a)
+            unique_directed = bool(np.all(forward[1:] != forward[:-1]))
+            watertight = unique_directed and bool(np.array_equal(forward, backward))
+            und = np.minimum(a, b) * nv + np.maximum(a, b)
+            edges = len(a) // 2 if watertight else len(np.unique(und))
+        n_components = n_components.result()
+    euler = int(used.sum()) - edges + len(faces)
+    return MeshCheck(watertight=watertight, euler_number=euler, bodies=int(n_components))
+
+
+def _check_mesh_device(points, faces) -> MeshCheck:
+    """:func:`check_mesh` where the mesh is: Warp radix sorts of the directed edge keys,
+    compared, and union-find over the edges (:mod:`kernels.components`)."""
+    from kernels import components as cc
+    from scaffold.device import warp
+
+    wp = warp()
+    dev = faces.device
+    nf, nv = faces.shape[0], points.shape[0]
+    if nf == 0:
+        return MeshCheck(False, 0, 0)
+    ne = 3 * nf
+    forward = wp.empty(2 * ne, dtype=wp.int64, device=dev)  # radix sort needs 2n of room
+    backward = wp.empty(2 * ne, dtype=wp.int64, device=dev)
+    used = wp.zeros(nv, dtype=wp.uint8, device=dev)
+    wp.launch(
+        cc.edge_keys_kernel, dim=(nf, 3), inputs=[faces, wp.int64(nv)],
+        outputs=[forward, backward, used], device=dev,
+    )  # fmt: skip
+    values = wp.empty(2 * ne, dtype=int, device=dev)
+    wp.utils.radix_sort_pairs(forward, values, ne)
+    wp.utils.radix_sort_pairs(backward, values, ne)
+    bad = wp.zeros(2, dtype=int, device=dev)
+    wp.launch(
+        cc.compare_sorted_kernel, dim=ne, inputs=[forward, backward], outputs=[bad], device=dev
+    )
+    watertight = not bad.numpy().any()
+    del backward
+    if watertight:
+        edges = ne // 2
+    else:
+        wp.launch(
+            cc.undirected_keys_kernel, dim=(nf, 3), inputs=[faces, wp.int64(nv)],
+            outputs=[forward], device=dev,
+        )  # fmt: skip
+        wp.utils.radix_sort_pairs(forward, values, ne)
+        unique = wp.zeros(1, dtype=int, device=dev)
+        wp.launch(cc.count_unique_kernel, dim=ne, inputs=[forward], outputs=[unique], device=dev)
+        edges = int(unique.numpy()[0])
+    del forward, values
+    used_vertices, bodies = _bodies_union_find(faces, used)
+    return MeshCheck(watertight=watertight, euler_number=used_vertices - edges + nf, bodies=bodies)
+
+
+def host_warp_arrays(vertices: np.ndarray, faces: np.ndarray):
+    """Warp CPU views of a host mesh: the float32 vertices shared, the faces as int32."""
+    from scaffold.device import warp
+
+    wp = warp()
+    points = np.ascontiguousarray(vertices, dtype=np.float32)
+    return (
+        wp.array(points, dtype=wp.vec3, device="cpu", copy=False),
+        wp.array(np.ascontiguousarray(faces, dtype=np.int32), dtype=wp.int32, device="cpu"),
+    )
+
+
+def _bodies_union_find(faces, used) -> tuple[int, int]:
+    """(used vertices, connected pieces among them), by union-find over the faces' edges;
+    ``faces`` (F, 3) int32 and ``used`` (V,) uint8 Warp arrays on one device."""
+    from kernels import components as cc
+    from scaffold.device import warp
+
+    wp = warp()
+    dev = faces.device
+    nv = used.shape[0]
+    parent = wp.empty(nv, dtype=int, device=dev)
+    wp.launch(cc.iota_kernel, dim=nv, outputs=[parent], device=dev)
+    wp.launch(
+        cc.unite_faces_kernel, dim=faces.shape[0], inputs=[faces], outputs=[parent], device=dev
+    )
+    counts = wp.zeros(2, dtype=int, device=dev)  # roots stay roots: no flatten needed
+    wp.launch(cc.count_roots_kernel, dim=nv, inputs=[parent, used], outputs=[counts], device=dev)
+    used_vertices, bodies = (int(v) for v in counts.numpy())
+    return used_vertices, bodies
+
+
+def _measures_device(points, faces) -> tuple[float, float]:
+    """(area mm^2, signed volume mm^3) of a mesh on its device, float64 sums."""
+    from kernels import components as cc
+    from scaffold.device import warp
+
+    wp = warp()
+    sums = wp.zeros((4096, 2), dtype=wp.float64, device=faces.device)
+    if faces.shape[0]:
+        wp.launch(
+            cc.measures_kernel, dim=faces.shape[0], inputs=[points, faces], outputs=[sums],
+            device=faces.device,
+        )  # fmt: skip
+    area2, volume6 = sums.numpy().sum(axis=0)
+    return 0.5 * float(area2), float(volume6) / 6.0

@@ -77,11 +77,11 @@ def main():
     args = ap.parse_args()
 
     from scaffold.design.specs import Domain, Grid, Lattice
-    from scaffold.device import resolve_device, warp
     from scaffold.fields.calibration import calibrate
     from scaffold.fields.solid import solid_field, voxel_porosity
     from scaffold.io.mesh import stl_stream
     from scaffold.meshing.marching_cubes import marching_cubes
+    from scaffold.runtime.device import resolve_device, warp
 
     wp = warp()
     dev = resolve_device("cuda")

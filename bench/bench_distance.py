@@ -64,8 +64,8 @@ def case_inputs(bone, device):
 
 
 def case_warp(bone, device):
-    from scaffold.device import resolve_device, warp
     from scaffold.imaging.distance import distance_transform_sq
+    from scaffold.runtime.device import resolve_device, warp
 
     wp = warp()
     dev = resolve_device(device)
@@ -119,7 +119,7 @@ def worker(name: str, n: int, device: str, save: str) -> None:
     import edt  # noqa: F401  (every child imports the same libraries)
     import scipy.ndimage  # noqa: F401
 
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     warp()
     bone = phantom(n)

@@ -81,8 +81,8 @@ def baseline(mesh, grid, level: float, k: int = 8):
 
 
 def ours(mesh, grid, level: float):
-    from scaffold.device import warp
     from scaffold.mapping.mapped import MappedDesign, _FieldEvaluator
+    from scaffold.runtime.device import warp
 
     wp = warp()
     ev = _FieldEvaluator(mesh, MappedDesign(surface="gyroid"), grid, "cpu")
@@ -110,8 +110,8 @@ def main() -> None:
 
     import scipy
 
-    from scaffold.device import warp
     from scaffold.mapping.mapped import _grid_for
+    from scaffold.runtime.device import warp
 
     wp = warp()
     level = -0.6

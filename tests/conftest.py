@@ -11,7 +11,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 
 def _cuda_params():
-    from scaffold.device import cuda_devices
+    from scaffold.runtime.device import cuda_devices
 
     names = cuda_devices()
     if names:

@@ -225,7 +225,7 @@ def test_mechanics_of_a_solid_block_is_its_material(device):
     a Warp array's device is used."""
     import warp as wp
 
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     warp()
     solid = wp.array(np.ones((6, 5, 4), dtype=np.uint8), dtype=wp.uint8, device=device)

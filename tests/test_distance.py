@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from scaffold.device import warp
 from scaffold.imaging import distance as dist_mod
 from scaffold.imaging.distance import NO_FEATURE, distance_transform, distance_transform_sq
+from scaffold.runtime.device import warp
 
 
 def ours(features, vox, device):

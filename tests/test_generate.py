@@ -241,8 +241,8 @@ def test_meshers_agree(mesher):
 
 def test_threaded_cpu_launch_is_bitwise_single_launch():
     from kernels.fields import solid_field_kernel
-    from scaffold.device import warp
     from scaffold.fields.solid import launch_z, solid_field, terms_array
+    from scaffold.runtime.device import warp
 
     wp = warp()
     lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.5)

@@ -203,9 +203,9 @@ def test_mesh_domain_distance_volume_is_exact(tmp_path, shape):
     closest point, and the band's value beyond (a torus's rows cross it four times; the
     cylinder's mid-plane is where a pseudo-normal sign could go wrong)."""
     from scaffold.design.specs import Grid, Lattice
-    from scaffold.device import warp
     from scaffold.fields.solid import _domain_args, mesh_band
     from scaffold.io.mesh import load_domain
+    from scaffold.runtime.device import warp
 
     path = tmp_path / "domain.stl"
     if shape == "cylinder":
@@ -631,8 +631,8 @@ def test_threads_option_sets_every_pool_and_is_reported(tmp_path, capsys):
 def test_thread_limit_holds_warp_vtk_and_blas_then_restores():
     from threadpoolctl import threadpool_info
 
-    from scaffold.device import thread_counts, thread_limit, usable_cores
     from scaffold.fields.solid import cpu_threads
+    from scaffold.runtime.device import thread_counts, thread_limit, usable_cores
 
     before = usable_cores()
     with thread_limit(1) as counts:

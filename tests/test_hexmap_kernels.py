@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from scaffold.device import warp
+from scaffold.runtime.device import warp
 
 # Corner signs in the documented VTK order (written out, not computed like the kernel does).
 SIGNS = np.array(

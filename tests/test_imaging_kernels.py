@@ -77,8 +77,8 @@ def test_local_thickness_equals_painting_every_sphere(device, seed, vox):
 def test_both_painting_kernels_agree(device):
     """The parallel (atomic) and the sorted sequential painters give the same map."""
     from kernels.imaging import paint_spheres, paint_spheres_sorted
-    from scaffold.device import warp
     from scaffold.imaging.morphometry import paint_free_blocks
+    from scaffold.runtime.device import warp
 
     wp = warp()
     rng = np.random.default_rng(7)
@@ -131,8 +131,8 @@ def test_both_painting_kernels_agree(device):
 def test_level_painter_equals_brute_force(device):
     """The GPU painter (one launch per distinct radius, its spheres in parallel) gives the
     brute-force maximum on the target voxels, with many spheres sharing each radius."""
-    from scaffold.device import warp
     from scaffold.imaging.morphometry import _paint_levels
+    from scaffold.runtime.device import warp
 
     wp = warp()
     rng = np.random.default_rng(11)

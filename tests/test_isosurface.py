@@ -14,7 +14,7 @@ from scaffold.meshing.marching_cubes import MESHERS, fused_extract, marching_cub
 
 
 def _cuda():
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     return any(str(d).startswith("cuda") for d in warp().get_devices())
 
@@ -129,7 +129,7 @@ def test_refuses_a_brick_over_int32_indices():
 
 @pytest.mark.skipif(not _cuda(), reason="no CUDA device")
 def test_cuda_gives_the_cpu_mesh():
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     f = _closed_gyroid(96)
@@ -166,8 +166,8 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not _cuda(), rea
 @pytest.mark.parametrize("keep", [True, False])
 def test_device_cleanup_is_scipys(case, keep, device):
     """Union-find labelling on a Warp array finds SciPy's pieces and changes the same nodes."""
-    from scaffold.device import warp
     from scaffold.fields.islands import remove_islands
+    from scaffold.runtime.device import warp
 
     wp = warp()
     if case == "hollow":
@@ -188,7 +188,7 @@ def test_device_cleanup_is_scipys(case, keep, device):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("case", ["closed", "islands", "opened", "flipped"])
 def test_device_mesh_check_and_measures_are_the_hosts(case, device):
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     f = _hollow_balls() if case == "islands" else _closed_gyroid(48)

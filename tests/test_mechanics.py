@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from kernels.mechanics import hooke_stress, von_mises
-from scaffold.device import warp
 from scaffold.mechanics.elasticity import (
     check_load_path,
     compress,
@@ -26,6 +25,7 @@ from scaffold.mechanics.elasticity import (
 )
 from scaffold.mechanics.materials import MATERIALS, Material, parse_material
 from scaffold.mechanics.model import VoxelModel, coarsen, voxelize_mesh, voxelize_unit_cell
+from scaffold.runtime.device import warp
 
 E_S = 1000.0
 SOLID = Material(name="test", youngs_modulus_mpa=E_S, poisson_ratio=0.3)

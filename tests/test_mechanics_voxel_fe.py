@@ -12,11 +12,11 @@ import json
 import numpy as np
 import pytest
 
-from scaffold.device import warp
 from scaffold.mechanics import voxel_fe
 from scaffold.mechanics.elasticity import _assemble, _to_scipy, compress
 from scaffold.mechanics.materials import Material
 from scaffold.mechanics.model import VoxelModel, thin_fraction
+from scaffold.runtime.device import warp
 
 wp = warp()
 E_S = 1000.0
@@ -355,9 +355,9 @@ def test_too_big_for_memory_says_what_would_fit():
 
 
 def test_a_model_too_big_is_refused_before_solving(tmp_path, capsys, monkeypatch):
-    import scaffold.device
+    import scaffold.runtime.device
 
-    monkeypatch.setattr(scaffold.device, "available_memory_bytes", lambda: 10**6)
+    monkeypatch.setattr(scaffold.runtime.device, "available_memory_bytes", lambda: 10**6)
     model = VoxelModel(solid=np.ones((20, 20, 20), bool), voxel=0.1)
     with pytest.raises(
         ValueError, match=r"9,261 grid nodes needs about 0\.0 GB .* 0\.0 GB is free"

@@ -13,13 +13,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-TOP_LEVEL = {"scaffold", "scaffold.__main__", "scaffold.device"}
+TOP_LEVEL = {"scaffold", "scaffold.__main__"}
 """The modules allowed directly in ``scaffold/``: the front door's ``__init__`` (its names are
-imported on first use, by name), ``__main__`` and the device choice every stage shares."""
+imported on first use, by name) and ``__main__``."""
 
 STAGES = [
     ("kernels",),
-    ("scaffold", "scaffold.device"),
+    ("scaffold.runtime",),
+    ("scaffold",),
     ("scaffold.geometry",),
     ("scaffold.design",),
     ("scaffold.fields",),

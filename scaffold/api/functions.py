@@ -930,7 +930,7 @@ def mechanics_versions() -> dict:
     import scipy
 
     import scaffold
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     return {
         "warp-scaffold": scaffold.__version__,

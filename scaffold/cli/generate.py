@@ -316,8 +316,8 @@ def _sigterm_as_interrupt():
 
 
 def _needs_tiling(args, grid) -> bool:
-    from scaffold.device import available_memory_bytes
     from scaffold.generation.generate import BYTES_PER_NODE
+    from scaffold.runtime.device import available_memory_bytes
 
     if args.max_memory is not None or args.scheduler or args.devices:
         return True
@@ -325,7 +325,7 @@ def _needs_tiling(args, grid) -> bool:
 
 
 def run(args) -> int:
-    from scaffold.device import thread_limit
+    from scaffold.runtime.device import thread_limit
 
     with _sigterm_as_interrupt(), thread_limit(args.threads) as threads:
         if getattr(args, "hex_mesh", None):

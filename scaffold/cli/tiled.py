@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def _devices(spec: str | None) -> list[str] | None:
-    from scaffold.device import cuda_devices
+    from scaffold.runtime.device import cuda_devices
 
     if not spec:
         return None
@@ -48,7 +48,7 @@ def run_tiled(args, lattice, domain, grid, region_size=None, outputs=None) -> di
 
     if Path(args.output).suffix.lower() != ".stl" or args.ascii:
         raise ValueError("tiled generation streams binary STL: use -o FILE.stl without --ascii")
-    from scaffold.device import available_memory_bytes
+    from scaffold.runtime.device import available_memory_bytes
 
     if args.max_memory is not None and not args.max_memory > 0:
         raise ValueError(f"--max-memory must be positive, got {args.max_memory:g} GB")

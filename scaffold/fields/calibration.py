@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scaffold.device import warp
 from scaffold.fields.solid import terms_array
+from scaffold.runtime.device import warp
 
 CALIBRATION_SAMPLES = 96
 CONNECTIVITY_SAMPLES = 40

@@ -105,7 +105,7 @@ def _label_phase(wp, cc, field, solid: int):
 def _remove_islands_device(field, grid: Grid, keep: bool) -> Islands:
     """:func:`remove_islands` on the field's device: the same pieces as SciPy's labels."""
     from kernels import components as cc
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = field.device

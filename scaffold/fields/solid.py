@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scaffold.design.specs import Domain, Grid, Lattice
-from scaffold.device import resolve_device, warp
+from scaffold.runtime.device import resolve_device, warp
 
 
 @dataclass(frozen=True)

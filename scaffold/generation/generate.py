@@ -21,8 +21,8 @@ import numpy as np
 
 from scaffold.design.grading import check_target
 from scaffold.design.specs import Domain, Grid, Lattice
-from scaffold.device import available_memory_bytes
 from scaffold.geometry.mesh import Mesh
+from scaffold.runtime.device import available_memory_bytes
 
 POROSITY_TOLERANCE = 0.002
 """Voxel porosity is corrected until within this of the target (the promise is 0.005)."""
@@ -473,10 +473,10 @@ def generate(
     -------
     Result
     """
-    from scaffold.device import resolve_device, warp
     from scaffold.fields.solid import region_porosity
     from scaffold.geometry.mesh import check_mesh
     from scaffold.meshing.marching_cubes import default_mesher, marching_cubes
+    from scaffold.runtime.device import resolve_device, warp
 
     def stage(name):
         if progress is not None:
@@ -628,8 +628,8 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     achieved : float
     iterations : int
     """
-    from scaffold.device import warp
     from scaffold.fields.islands import remove_islands
+    from scaffold.runtime.device import warp
 
     wp = warp()
     field_arr = None

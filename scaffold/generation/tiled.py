@@ -112,7 +112,7 @@ def _label(host: np.ndarray):
 
 
 def _brick_field(builder, brick: Brick, device: str):
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     out = wp.empty((brick.rows + brick.halo, *builder.grid.shape[1:]), dtype=float, device=device)
@@ -403,7 +403,7 @@ def apply_flips(host: np.ndarray, solid, void, flips: Flips) -> bool:
 
 def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None):
     """A brick's field with the cleanup applied: (field on the device, host copy, labels)."""
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     field = _brick_field(builder, brick, device)
@@ -536,7 +536,6 @@ def iter_tiled(
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from scaffold.device import resolve_device
     from scaffold.fields.solid import RegionPorosity, region_grid
     from scaffold.generation.generate import (
         check_cell_fits,
@@ -546,6 +545,7 @@ def iter_tiled(
         default_region_size,
         make_builder,
     )
+    from scaffold.runtime.device import resolve_device
 
     check_cell_fits(lattice, domain)
     check_resolution(lattice, grid)

@@ -75,7 +75,7 @@ class Mesh:
         moved = None
         if self.on_device is not None:
             from kernels.meshes import translate_points
-            from scaffold.device import warp
+            from scaffold.runtime.device import warp
 
             wp = warp()
             points, faces = self.on_device
@@ -97,7 +97,7 @@ class Mesh:
 def self_intersections(mesh: Mesh, *, device: str = "cpu") -> int:
     """Number of pairs of triangles of ``mesh`` that cross each other (Warp BVH query)."""
     from kernels.meshes import count_self_intersections
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     points = wp.array(mesh.vertices.astype(np.float32), dtype=wp.vec3, device=device)
@@ -163,7 +163,7 @@ def check_mesh(mesh: Mesh) -> MeshCheck:
         """Bodies: union-find over the edges in one Warp CPU pass (several times SciPy's
         graph search); SciPy for meshes past int32 indices."""
         if nv < 2**31:
-            from scaffold.device import warp
+            from scaffold.runtime.device import warp
 
             wp = warp()
             flags = wp.array(used.view(np.uint8), dtype=wp.uint8, device="cpu")
@@ -213,7 +213,7 @@ def _check_mesh_device(points, faces) -> MeshCheck:
     """:func:`check_mesh` where the mesh is: Warp radix sorts of the directed edge keys,
     compared, and union-find over the edges (:mod:`kernels.components`)."""
     from kernels import components as cc
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = faces.device
@@ -255,7 +255,7 @@ def _check_mesh_device(points, faces) -> MeshCheck:
 
 def host_warp_arrays(vertices: np.ndarray, faces: np.ndarray):
     """Warp CPU views of a host mesh: the float32 vertices shared, the faces as int32."""
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     points = np.ascontiguousarray(vertices, dtype=np.float32)
@@ -269,7 +269,7 @@ def _bodies_union_find(faces, used) -> tuple[int, int]:
     """(used vertices, connected pieces among them), by union-find over the faces' edges;
     ``faces`` (F, 3) int32 and ``used`` (V,) uint8 Warp arrays on one device."""
     from kernels import components as cc
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = faces.device
@@ -288,7 +288,7 @@ def _bodies_union_find(faces, used) -> tuple[int, int]:
 def _measures_device(points, faces) -> tuple[float, float]:
     """(area mm^2, signed volume mm^3) of a mesh on its device, float64 sums."""
     from kernels import components as cc
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     sums = wp.zeros((4096, 2), dtype=wp.float64, device=faces.device)

@@ -258,7 +258,7 @@ def _versions() -> dict:
     import skimage
 
     from scaffold import __version__
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     return {
         "warp-scaffold": __version__,
@@ -404,13 +404,13 @@ def analyze(
     """
     import warnings
 
-    from scaffold.device import available_memory_bytes, resolve_device
     from scaffold.imaging import bricks as bk
     from scaffold.imaging import thickness as th
     from scaffold.imaging.porosity_map import window_half_widths
     from scaffold.imaging.profiles import fit_bezier, mean_profiles, quantize
     from scaffold.imaging.segment import hu_threshold_note, parse_threshold
     from scaffold.imaging.texture import merge_glcm_features
+    from scaffold.runtime.device import available_memory_bytes, resolve_device
 
     opt = options or AnalysisOptions()
     tell = progress or (lambda stage, done, total: None)
@@ -836,9 +836,9 @@ def segment_slices(
     -------
     SliceSegmentation
     """
-    from scaffold.device import available_memory_bytes
     from scaffold.imaging import bricks as bk
     from scaffold.imaging.segment import parse_threshold
+    from scaffold.runtime.device import available_memory_bytes
 
     lazy = _as_lazy(volume)
     opt = AnalysisOptions(threshold=threshold, smooth_sigma=smooth_sigma, invert=invert)

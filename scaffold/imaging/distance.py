@@ -32,8 +32,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from scaffold.device import resolve_device, warp
 from scaffold.imaging.volume import voxel_triple
+from scaffold.runtime.device import resolve_device, warp
 
 if TYPE_CHECKING:
     import warp as wp

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scaffold.device import resolve_device, warp
 from scaffold.imaging.volume import voxel_triple
+from scaffold.runtime.device import resolve_device, warp
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scaffold.device import resolve_device, warp
 from scaffold.imaging.morphometry import ValueCounts
+from scaffold.runtime.device import resolve_device, warp
 
 THICKNESS_BYTES_PER_VOXEL = 24
 """Host memory of the thickness pass per slab voxel: masks, the distances (float32) and their

@@ -42,8 +42,8 @@ def stl_records(mesh: Mesh) -> np.ndarray:
         rec["corners"] = tri
         return rec
     from kernels.meshes import stl_rows
-    from scaffold.device import warp
     from scaffold.geometry.mesh import host_warp_arrays
+    from scaffold.runtime.device import warp
 
     wp = warp()
     points, faces = host_warp_arrays(mesh.vertices, mesh.faces)

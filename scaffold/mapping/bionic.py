@@ -313,11 +313,11 @@ def bionic_scaffold(
     -------
     BionicResult
     """
-    from scaffold.device import resolve_device
     from scaffold.fields.calibration import calibrate
     from scaffold.imaging.morphometry import local_thickness, thickness_stats
     from scaffold.imaging.porosity_map import porosity_map
     from scaffold.imaging.segment import segment
+    from scaffold.runtime.device import resolve_device
 
     def stage(name):
         if progress is not None:

@@ -214,7 +214,7 @@ def element_quality(mesh: HexMesh, *, device: str = "cpu") -> np.ndarray:
     (E, 3) float64 (det J in mm^3; the scaled Jacobian is 1 for a cube, <= 0 when inverted)
     """
     from kernels.hexmap import element_quality as kernel
-    from scaffold.device import resolve_device, warp
+    from scaffold.runtime.device import resolve_device, warp
 
     wp = warp()
     dev = resolve_device(device)
@@ -441,7 +441,7 @@ def adapt_to_size(
 
 
 def _warp_mesh(mesh: HexMesh, device: str):
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     verts = wp.array(mesh.points.astype(np.float32), dtype=wp.vec3, device=device)

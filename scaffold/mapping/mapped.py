@@ -110,8 +110,8 @@ def _natural_samples(design: MappedDesign) -> tuple[np.ndarray, np.ndarray]:
     from scipy.stats import qmc
 
     from kernels.hexmap import natural_phi_kernel
-    from scaffold.device import warp
     from scaffold.fields.solid import terms_array
+    from scaffold.runtime.device import warp
 
     wp = warp()
     cells = int(np.prod(design.cells_per_element))
@@ -150,8 +150,8 @@ def distortion_levels(
     (E,) float64
     """
     from kernels.hexmap import detj_samples
-    from scaffold.device import resolve_device, warp
     from scaffold.fields.calibration import calibrate
+    from scaffold.runtime.device import resolve_device, warp
 
     wp = warp()
     dev = resolve_device(device)
@@ -260,8 +260,8 @@ class _FieldEvaluator:
     """Holds the device arrays of one mesh and evaluates the field for given element levels."""
 
     def __init__(self, mesh: HexMesh, design: MappedDesign, grid: Grid, device: str):
-        from scaffold.device import warp
         from scaffold.fields.solid import terms_array
+        from scaffold.runtime.device import warp
 
         wp = warp()
         self.wp, self.mesh, self.design, self.grid, self.device = wp, mesh, design, grid, device
@@ -343,7 +343,7 @@ def element_counts(
     (E, 2) float64 [voxels]
     """
     from kernels.hexmap import element_porosity_counts
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = device or getattr(field, "device", "cpu")
@@ -427,10 +427,10 @@ def mapped_field(
     -------
     MappedField
     """
-    from scaffold.device import resolve_device
     from scaffold.fields.calibration import calibrate
     from scaffold.fields.islands import remove_islands
     from scaffold.generation.generate import check_memory
+    from scaffold.runtime.device import resolve_device
 
     voxel = float(voxel)
     if not (voxel > 0) or not math.isfinite(voxel):
@@ -567,7 +567,7 @@ def generate_mapped(
         report holds ``elements`` (``index``, ``target``, ``achieved``, ``volume_mm3``, ``level``,
         ``scaled_jacobian``), ``element_error_max`` and ``element_error_worst``.
     """
-    from scaffold.device import resolve_device
+    from scaffold.runtime.device import resolve_device
 
     timings = {}
     dev = resolve_device(device)
@@ -613,10 +613,10 @@ def finish_mapped(
     progress: Callable[[str], None] | None = None,
 ):
     """Marching cubes and the report of a mapped field (see :func:`generate_mapped`)."""
-    from scaffold.device import warp
     from scaffold.generation.generate import Result, _versions
     from scaffold.geometry.mesh import check_mesh
     from scaffold.meshing.marching_cubes import default_mesher, marching_cubes
+    from scaffold.runtime.device import warp
 
     def stage(name):
         if progress is not None:

@@ -107,7 +107,7 @@ def _solve_warp(A, b, x, *, tol: float, max_iter: int, positions=None) -> tuple[
     """Warp's CG (``warp.optim.linear.cg``) with a diagonal preconditioner, on A's device."""
     from warp.optim.linear import cg, preconditioner
 
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     end_iter, _err, _atol = cg(
@@ -247,7 +247,7 @@ def default_solver(device: str) -> str:
 def _relative_residual(A, b, x) -> float:
     import warp.sparse as sp
 
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     r = b.numpy().copy()
     ax = warp().empty_like(x)
@@ -289,7 +289,7 @@ class _System:
 
 def check_memory(nodes: int, *, limit_bytes: int | None = None) -> None:
     """Refuse a model whose estimated peak memory exceeds what is available."""
-    from scaffold.device import available_memory_bytes
+    from scaffold.runtime.device import available_memory_bytes
 
     need = nodes * BYTES_PER_NODE
     have = available_memory_bytes() if limit_bytes is None else limit_bytes
@@ -304,7 +304,7 @@ def _assemble(model: VoxelModel, material: Material, device: str) -> _System:
     import warp.fem as fem
 
     from kernels.mechanics import elasticity_form
-    from scaffold.device import resolve_device, warp
+    from scaffold.runtime.device import resolve_device, warp
 
     wp = warp()
     dev = resolve_device(device)
@@ -351,7 +351,7 @@ def _cell_von_mises(system: _System, displacement) -> np.ndarray:
     import warp.fem as fem
 
     from kernels.mechanics import von_mises_integrand
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     u = system.space.make_field()
@@ -577,8 +577,8 @@ def compress(
         system = _assemble(model, material, device)
         mesh, dev = system.mesh, system.device
     else:
-        from scaffold.device import resolve_device
         from scaffold.mechanics.voxel_fe import check_memory as check_grid_memory
+        from scaffold.runtime.device import resolve_device
 
         dev = resolve_device(device)
         check_grid_memory(model.shape, model.voxel, dev)
@@ -657,7 +657,7 @@ def _compress_assembled(
     import warp.fem as fem
     import warp.sparse as sp
 
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = system.device
@@ -859,7 +859,7 @@ def homogenize(
     """
     import warp.sparse as sp
 
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     tol = _check_tol(tol)

@@ -221,8 +221,8 @@ def voxelize_design(
     VoxelModel
         ``solid`` and ``envelope`` of shape ``round(size / voxel)`` per axis, ``[z, y, x]``.
     """
-    from scaffold.device import resolve_device
     from scaffold.fields.calibration import calibrate
+    from scaffold.runtime.device import resolve_device
 
     _unit_lattice(lattice)
     voxel = _check_voxel(voxel, min(lattice.cell_size), min(domain.size))
@@ -284,8 +284,8 @@ def voxelize_unit_cell(
     VoxelModel
         ``periodic=True``, shape ``round(cell_size / voxel)`` per axis ``[z, y, x]``.
     """
-    from scaffold.device import resolve_device
     from scaffold.fields.calibration import calibrate
+    from scaffold.runtime.device import resolve_device
 
     _unit_lattice(lattice)
     if int(voxels_per_cell) != voxels_per_cell or voxels_per_cell < MIN_VOXELS_PER_CELL:
@@ -343,7 +343,7 @@ def voxelize_mesh(vertices, faces, *, voxel: float, device: str = "cpu") -> Voxe
         Covering the mesh's bounding box (rounded to whole voxels); the envelope is that box.
     """
     from kernels.mechanics import inside_mesh_kernel
-    from scaffold.device import resolve_device, warp
+    from scaffold.runtime.device import resolve_device, warp
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)

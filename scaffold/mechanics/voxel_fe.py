@@ -132,7 +132,7 @@ def check_memory(shape, voxel: float, device: str, *, limit_bytes: int | None = 
     ValueError
         With the estimated need, what is available and a voxel size that would fit.
     """
-    from scaffold.device import available_memory_bytes, warp
+    from scaffold.runtime.device import available_memory_bytes, warp
 
     nodes = node_count(shape)
     need = nodes * BYTES_PER_NODE
@@ -211,7 +211,7 @@ class VoxelLevel:
 
     def vector(self, name: str):
         """A work vector of this level kept under ``name`` (zeros when first made)."""
-        from scaffold.device import warp
+        from scaffold.runtime.device import warp
 
         wp = warp()
         v = self.work.get(name)
@@ -235,7 +235,7 @@ class VoxelLevel:
     def prepare_smoother(self, *, power_steps: int = 12, seed: int = 0) -> None:
         """Inverse diagonal blocks and the power-iteration estimate of ``lambda_max(D^-1 K)``."""
         from kernels.voxel_fe import block_diagonal_inverse_kernel, block_jacobi_kernel
-        from scaffold.device import warp
+        from scaffold.runtime.device import warp
 
         wp = warp()
         dev = self.device
@@ -271,7 +271,7 @@ class VoxelLevel:
     def jacobi(self, r, z) -> None:
         """``z = D^-1 r``."""
         from kernels.voxel_fe import block_jacobi_kernel
-        from scaffold.device import warp
+        from scaffold.runtime.device import warp
 
         warp().launch(
             block_jacobi_kernel, dim=self.nodes, inputs=[self.dinv, r], outputs=[z], device=z.device
@@ -280,7 +280,7 @@ class VoxelLevel:
     def smooth(self, b, x, *, degree: int, zero_start: bool, q=None) -> None:
         """``degree`` Chebyshev steps on ``K x = b`` (``x`` 0 on entry when ``zero_start``)."""
         from kernels.voxel_fe import axpby_kernel, chebyshev_step_kernel
-        from scaffold.device import warp
+        from scaffold.runtime.device import warp
 
         wp = warp()
         r, d = self.vector("smooth_r"), self.vector("smooth_d")
@@ -327,7 +327,7 @@ def _free_components(bits: np.ndarray) -> np.ndarray:
 
 def _scale_vector(v, factor: float) -> None:
     from kernels.voxel_fe import axpby_kernel
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     warp().launch(
         axpby_kernel,
@@ -341,7 +341,7 @@ def _scale_vector(v, factor: float) -> None:
 def dot(a, b) -> float:
     """``a . b`` of two node vectors (partial sums on the device, the rest on the host)."""
     from kernels.voxel_fe import dot_partial_kernel
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = a.device
@@ -354,7 +354,7 @@ def dot(a, b) -> float:
 def make_level(scale, voxel: float, lame, fixed) -> VoxelLevel:
     """A level from a voxel ``scale`` (wp.array3d float64) and per-node ``fixed`` bits."""
     from kernels.voxel_fe import active_nodes_kernel, free_bits_kernel
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = scale.device
@@ -382,7 +382,7 @@ def make_level(scale, voxel: float, lame, fixed) -> VoxelLevel:
 def coarser_level(level: VoxelLevel, lame) -> VoxelLevel:
     """The next level: half the voxels per axis (rounded up), stiffness the children's mean."""
     from kernels.voxel_fe import coarsen_bits_kernel, coarsen_scale_kernel
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     dev = level.device
@@ -456,7 +456,7 @@ class Multigrid:
         from scipy.linalg import cho_factor, cho_solve
         from threadpoolctl import threadpool_limits
 
-        from scaffold.device import warp
+        from scaffold.runtime.device import warp
 
         wp = warp()
         lv = self.levels[-1]
@@ -496,7 +496,7 @@ class Multigrid:
             prolong_add_kernel,
             restrict_kernel,
         )
-        from scaffold.device import warp
+        from scaffold.runtime.device import warp
 
         wp = warp()
         lv = self.levels[i]
@@ -583,7 +583,7 @@ def conjugate_gradient(
         ``||b - K x|| / ||b||`` recomputed at the end.
     """
     from kernels.voxel_fe import axpby_kernel, cg_step_kernel, xpby_kernel
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     n = level.nodes
@@ -687,7 +687,7 @@ def solve(
     VoxelSolution
     """
     from kernels.voxel_fe import axpby_kernel
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     if solver not in SOLVERS:
         raise ValueError(f"unknown matrix-free solver {solver!r}; valid: {', '.join(SOLVERS)}")
@@ -738,7 +738,7 @@ def solve(
 def von_mises_at(solution: VoxelSolution, cells: np.ndarray, lame) -> np.ndarray:
     """Von Mises stress at the centres of voxels ``cells`` ((C, 3) int ``[z, y, x]``), MPa."""
     from kernels.voxel_fe import voxel_stress_kernel
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     lv = solution.level

@@ -52,7 +52,7 @@ def _mc_skimage(field):
 
 
 def _mc_warp(field):
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     from warp.geometry import IsoSurfaceMarchingCubes
@@ -101,7 +101,7 @@ counts never overflow int32."""
 @functools.cache
 def _fused_tables(device: str):
     from kernels import isosurface as iso
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     return (
@@ -135,7 +135,7 @@ def fused_extract(field, origin=(0.0, 0.0, 0.0), voxel: float = 1.0, z0: int = 0
         bricks (``--max-memory``).
     """
     from kernels import isosurface as iso
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     nz, ny, nx = field.shape
@@ -259,7 +259,7 @@ def _mc_warp_on_device(field, grid: Grid, z0: int, host) -> Mesh:
     """Warp's marching cubes with the conversion to mm, the winding and the degenerate check done
     on the GPU; only the finished vertices and faces are copied to the host."""
     from kernels.meshes import face_volume_sums, flip_faces, index_to_mm, swap_xz
-    from scaffold.device import warp
+    from scaffold.runtime.device import warp
 
     wp = warp()
     from warp.geometry import IsoSurfaceMarchingCubes

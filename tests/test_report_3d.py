@@ -5,6 +5,7 @@ page loads, every canvas draws non-blank pixels, no console error)."""
 import base64
 import functools
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -17,7 +18,22 @@ from scaffold.io.html_report import render_html, write_html
 from scaffold.io.mesh import export_mesh, glb_bytes
 from scaffold.io.viewer3d import decimate, mesh_view, toolpath_view
 
-BROWSER_SCRIPT = Path(__file__).resolve().parents[2] / "shared" / "tools" / "headless-browser.sh"
+
+def _browser_script() -> Path:
+    """``$HEADLESS_BROWSER_SCRIPT``, else ``shared/tools/headless-browser.sh`` beside the
+    checkout or beside any folder above it."""
+    env = os.environ.get("HEADLESS_BROWSER_SCRIPT")
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parents[1]
+    for folder in here.parents:
+        candidate = folder / "shared" / "tools" / "headless-browser.sh"
+        if candidate.is_file():
+            return candidate
+    return here.parent / "shared" / "tools" / "headless-browser.sh"
+
+
+BROWSER_SCRIPT = _browser_script()
 LAUNCH_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--headless=new"]
 
 

@@ -940,6 +940,18 @@ def mechanics_versions() -> dict:
     }
 
 
+def all_axes_moduli(result, model, material, **kwargs) -> dict:
+    """The report's ``all_axes`` entry: Young's modulus [MPa] along x, y and z, ``result``'s
+    axis from ``result`` and the other two solved with the same ``compress`` options."""
+    from scaffold.mechanics.elasticity import compress
+
+    moduli = {}
+    for other in "xyz":
+        r = result if other == result.axis else compress(model, material, axis=other, **kwargs)
+        moduli[f"E_{other}_mpa"] = r.youngs_modulus_mpa
+    return {"youngs_modulus_mpa": moduli}
+
+
 def compression_report(result, model, material, *, extra=None) -> dict:
     """The JSON report of a compression check (``Stiffness.report``)."""
     from scaffold.mechanics.materials import CORTICAL_RANGE_MPA, TRABECULAR_RANGE_MPA
@@ -1162,11 +1174,7 @@ def mechanics(
         result = compress(model, mat, axis=axis, progress=step, **kwargs)
         extra = {}
         if all_axes:
-            moduli = {}
-            for other in "xyz":
-                r = result if other == axis else compress(model, mat, axis=other, **kwargs)
-                moduli[f"E_{other}_mpa"] = r.youngs_modulus_mpa
-            extra["all_axes"] = {"youngs_modulus_mpa": moduli}
+            extra["all_axes"] = all_axes_moduli(result, model, mat, **kwargs)
     report = compression_report(result, model, mat, extra=extra)
     return Stiffness(result=result, model=model, material=mat, report=report)
 

@@ -250,7 +250,7 @@ def _run_curve(args, material, step) -> int:
 def run(args) -> int:
     from scaffold.cli.common import stage_progress
     from scaffold.io.files import write_json
-    from scaffold.mechanics.elasticity import compress, homogenize, homogenize_lattice
+    from scaffold.mechanics.elasticity import homogenize, homogenize_lattice
     from scaffold.mechanics.materials import parse_material
 
     material = parse_material(args.material)
@@ -344,7 +344,7 @@ def run(args) -> int:
                 print(f"nu xy xz yz  {c['nu_xy']:.3f} {c['nu_xz']:.3f} {c['nu_yz']:.3f}")
             return 0
         if args.converge:
-            from scaffold.api.functions import compression_report
+            from scaffold.api.functions import all_axes_moduli, compression_report
             from scaffold.mechanics.convergence import converge
 
             kwargs = dict(strain=args.strain, load=load, drop_islands=args.drop_islands, **solve)
@@ -358,11 +358,7 @@ def run(args) -> int:
             result = conv.results[0]
             extra = {"convergence": conv.as_dict()}
             if args.all_axes:
-                moduli = {}
-                for other in "xyz":
-                    r = result if other == axis else compress(model, material, axis=other, **kwargs)
-                    moduli[f"E_{other}_mpa"] = r.youngs_modulus_mpa
-                extra["all_axes"] = {"youngs_modulus_mpa": moduli}
+                extra["all_axes"] = all_axes_moduli(result, model, material, **kwargs)
             report = compression_report(result, model, material, extra=extra)
         else:
             from scaffold.api.functions import mechanics

@@ -247,7 +247,7 @@ def paint_ridge_spheres(centres, radii, target, voxel_size_mm, radius_map) -> No
 def _paint_levels(centres, radii, target, vox, radius_map) -> None:
     """Largest radius first on ``radius_map``'s device, one launch per distinct radius
     (:func:`kernels.imaging.paint_spheres_level`); spheres of one radius paint in parallel."""
-    from kernels.imaging import pack_blocks, paint_spheres_level
+    from kernels.imaging import paint_spheres_level
 
     wp = warp()
     dev = radius_map.device
@@ -256,11 +256,7 @@ def _paint_levels(centres, radii, target, vox, radius_map) -> None:
     order = np.argsort(-radii, kind="stable")
     centres, radii = centres[order], radii[order]
     starts = np.r_[0, np.nonzero(np.diff(radii))[0] + 1, len(radii)]
-    blocks = tuple(-(-n // PAINT_BLOCK) for n in target.shape)
-    free_w = wp.empty(blocks, dtype=wp.uint64, device=dev)
-    mask_w = wp.array(np.ascontiguousarray(target).view(np.uint8), dtype=wp.uint8, device=dev)
-    wp.launch(pack_blocks, dim=blocks, inputs=[mask_w], outputs=[free_w], device=dev)
-    del mask_w
+    free_w = _free_bits(target, dev)
     centres_w = wp.array(centres, dtype=wp.vec3i, device=dev)
     spacing = wp.vec3(*vox)
     for a, b in zip(starts[:-1], starts[1:], strict=True):
@@ -275,20 +271,28 @@ def _paint_levels(centres, radii, target, vox, radius_map) -> None:
         )
 
 
-def paint_free_blocks(target: np.ndarray):
-    """The sorted painter's bookkeeping for ``target`` (host Warp arrays): one ``uint64`` bit
-    mask per 4^3 block of the voxels still to paint, and the block rows' links over empty
-    blocks (see :func:`kernels.imaging.paint_spheres_sorted`)."""
+def _free_bits(target: np.ndarray, device):
+    """One ``uint64`` bit mask per 4^3 block of the ``target`` voxels (still to paint), a Warp
+    array on ``device`` (:func:`kernels.imaging.pack_blocks`)."""
     from kernels.imaging import pack_blocks
 
     wp = warp()
-    b = PAINT_BLOCK
-    blocks = tuple(-(-n // b) for n in target.shape)
-    free_w = wp.empty(blocks, dtype=wp.uint64, device="cpu")
-    mask_w = wp.array(np.ascontiguousarray(target).view(np.uint8), dtype=wp.uint8, device="cpu")
-    wp.launch(pack_blocks, dim=blocks, inputs=[mask_w], outputs=[free_w], device="cpu")
-    links = np.empty((*blocks[:2], blocks[2] + 1), dtype=np.int32)
-    links[...] = np.arange(blocks[2] + 1, dtype=np.int32)
+    blocks = tuple(-(-n // PAINT_BLOCK) for n in target.shape)
+    free_w = wp.empty(blocks, dtype=wp.uint64, device=device)
+    mask_w = wp.array(np.ascontiguousarray(target).view(np.uint8), dtype=wp.uint8, device=device)
+    wp.launch(pack_blocks, dim=blocks, inputs=[mask_w], outputs=[free_w], device=device)
+    return free_w
+
+
+def paint_free_blocks(target: np.ndarray):
+    """The sorted painter's bookkeeping for ``target`` (host Warp arrays): the block bit masks
+    (:func:`_free_bits`) and the block rows' links over empty blocks (see
+    :func:`kernels.imaging.paint_spheres_sorted`)."""
+    wp = warp()
+    free_w = _free_bits(target, "cpu")
+    bz, by, bx = free_w.shape
+    links = np.empty((bz, by, bx + 1), dtype=np.int32)
+    links[...] = np.arange(bx + 1, dtype=np.int32)
     links[:, :, :-1][free_w.numpy() == 0] += 1  # nothing to paint: skip the block
     return free_w, wp.array(links, dtype=wp.int32, device="cpu")
 

@@ -1177,12 +1177,15 @@ def fit_grey_mapping(fits, regions, image_porosity, *, levels: int, theta: float
         raise ValueError(f"unknown porosity mapping {kind!r}; give a callable or 'fit'")
     sums = np.zeros(6)
     for (fx, fy), region, pmap in zip(fits, regions, image_porosity, strict=True):
-        ny, nx = region.shape
         gx, gy = fx.samples(), fy.samples()
         ok = region & np.isfinite(pmap)
-        rows, cols = np.nonzero(ok)
-        g = 0.5 * (gx[cols] + gy[rows])
-        sums += _line_sums(np.clip(g, 0.0, levels - 1) / (levels - 1), pmap[ok])
+        # t on the whole grid, then the part's pixels in raster order: the same floats as
+        # gathering each pixel's column and row value first (elementwise, no index arrays)
+        t = gy[:, None] + gx[None, :]
+        t *= 0.5
+        np.clip(t, 0.0, levels - 1, out=t)
+        t /= levels - 1
+        sums += _line_sums(t[ok], pmap[ok])
     n, st, stt, sp, stp, _ = sums
     if n < 2:
         raise ValueError("no pixel of the part has an image porosity to fit the mapping to")

@@ -33,26 +33,36 @@ FORMAT_VERSION = 1
 def toolpath_document(toolpath: Toolpath, *, meta: dict | None = None) -> dict:
     """The JSON-ready hierarchical toolpath (see the module docstring)."""
     layers = []
+    rounded: dict[float, float] = {}  # round(s, 5) of each spacing (a few values per layer)
     for layer in toolpath.layers:
+        z = layer.z_mm
+        # every path's points of the layer rounded and listed at once (the same values as
+        # path by path: the rounding is elementwise), then cut into the paths
+        counts = [len(path.points) for path in layer.paths]
+        if layer.paths:
+            xy = np.concatenate([path.points for path in layer.paths])
+            rows = np.column_stack([xy, np.full(len(xy), z)]).round(4).tolist()
+        cuts = np.concatenate([[0], np.cumsum(counts, dtype=np.intp)]).tolist()
         paths = []
         prev = None
-        for path in layer.paths:
-            z = layer.z_mm
+        for j, path in enumerate(layer.paths):
             if prev is not None:
                 paths.append(
                     {"valve": "closed", "points": [[*prev, z], [*path.points[0].tolist(), z]]}
                 )
+            spacing = []
+            for s in path.spacing_mm.tolist():
+                if not math.isfinite(s):
+                    spacing.append(None)
+                    continue
+                r = rounded.get(s) if s > 0 else None  # (-0.0 and 0.0 share a key)
+                if r is None:
+                    r = round(s, 5)
+                    if s > 0:
+                        rounded[s] = r
+                spacing.append(r)
             paths.append(
-                {
-                    "valve": "open",
-                    "points": np.column_stack([path.points, np.full(len(path.points), z)])
-                    .round(4)
-                    .tolist(),
-                    "spacing_mm": [
-                        None if not math.isfinite(s) else round(float(s), 5)
-                        for s in path.spacing_mm
-                    ],
-                }
+                {"valve": "open", "points": rows[cuts[j] : cuts[j + 1]], "spacing_mm": spacing}
             )
             prev = path.points[-1].tolist()
         layers.append(

@@ -227,6 +227,17 @@ class GreyToPorosity:
         p = np.clip(p, 0.0, 0.999)
         return float(p) if p.ndim == 0 else p
 
+    def scalar(self, grey: float) -> float:
+        """``self(grey)`` for one Python float, in floats (the same operations and value)."""
+        top = self.levels - 1
+        g = grey
+        if not 0.0 < g < top:
+            g = float(np.clip(np.float64(g), 0.0, top))
+        p = self.porosity_max - (self.porosity_max - self.porosity_min) * g / top
+        if not 0.0 < p < 0.999:
+            p = float(np.clip(np.float64(p), 0.0, 0.999))
+        return p
+
 
 def variational_spacing(
     porosity_at: Callable[[float], float],

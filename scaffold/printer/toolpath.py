@@ -497,6 +497,28 @@ def walk_porosity(walk_deg: float, porosity_x: PorosityFn, porosity_y: PorosityF
     return porosity_at
 
 
+def _walk_scalar(walk_deg: float, porosity_x, porosity_y, centre) -> Callable[[float], float]:
+    """``float(walk_porosity(...)(np.asarray([v]))[0])`` in Python floats, for profiles with a
+    ``scalar`` method (the same operations in the same order, so the same float)."""
+    n, _ = _frame(walk_deg)
+    c = np.asarray(centre, dtype=np.float64)
+    wx, wy = float(n[0] ** 2), float(n[1] ** 2)
+    cn = float(c @ n)
+    (cx, cy), (nx, ny) = c.tolist(), n.tolist()
+    fx, fy = porosity_x.scalar, porosity_y.scalar
+
+    def porosity_at(v: float) -> float:
+        s = v - cn
+        out = 0.0
+        if wx > 1e-12:
+            out = out + wx * fx(cx + s * nx)
+        if wy > 1e-12:
+            out = out + wy * fy(cy + s * ny)
+        return out
+
+    return porosity_at
+
+
 def layer_span(outline, *, walk_deg: float, diameter: float):
     """The region strands are clipped to (the outline shrunk by half a strand) and its extent.
 
@@ -565,6 +587,9 @@ def paper_offsets(
 
     def scalar(x):
         return float(porosity_at(np.asarray([x]))[0])
+
+    if all(isinstance(f, _ProfilePorosity) for f in (porosity_x, porosity_y)):
+        scalar = _walk_scalar(walk_deg, porosity_x, porosity_y, centre)
 
     p0 = max(scalar(vmin), min_porosity(theta=theta))
     first = vmin + 0.5 * spacing_from_porosity(p0, diameter=diameter, theta=theta)
@@ -1084,22 +1109,64 @@ def _fit_profiles(profiles: Sequence[np.ndarray], *, initial_points: int, mse_th
     return out
 
 
-def _profile_porosity(fit, origin: float, pitch: float, count: int, chosen: list) -> PorosityFn:
+def _clip_float(x: float, lo: float, hi: float) -> float:
+    """``float(np.clip(x, lo, hi))`` for a Python float (NumPy's own where ``x`` is a bound or
+    NaN, so a signed zero comes out as NumPy gives it)."""
+    if lo < x < hi:
+        return x
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return float(np.clip(np.float64(x), lo, hi))
+
+
+class _ProfilePorosity:
     """``coordinate [mm] -> chosen[0](fit at its sample)``, clipped to the profile's samples.
 
-    ``fit.evaluate``; for one position (Algorithm 2's walk asks one at a time) straight from
-    its segment, which is what ``fit.evaluate`` computes there, without its checks.
+    Calling it is ``fit.evaluate``; for one position (Algorithm 2's walk asks one at a time)
+    straight from its segment, which is what ``fit.evaluate`` computes there, without its
+    checks. :meth:`scalar` is that one-position value for a Python float, the same float:
+    the same operations, in Python floats where NumPy would work on one-element arrays.
     """
-    stops = [g.stop for g in fit.segments]
 
-    def porosity(v):
-        t = np.clip((np.asarray(v, dtype=np.float64) - origin) / pitch, 0, count - 1)
+    def __init__(self, fit, origin: float, pitch: float, count: int, chosen: list):
+        self.fit, self.origin, self.pitch, self.count, self.chosen = (
+            fit, origin, pitch, count, chosen,
+        )  # fmt: skip
+        self.stops = [g.stop for g in fit.segments]
+
+    def __call__(self, v):
+        t = np.clip((np.asarray(v, dtype=np.float64) - self.origin) / self.pitch, 0, self.count - 1)
         if t.size == 1 and math.isfinite(float(t.flat[0])):
-            k = min(bisect.bisect_left(stops, float(t.flat[0])), len(stops) - 1)
-            return chosen[0](fit.segments[k].evaluate(t))
-        return chosen[0](fit.evaluate(t))
+            k = min(bisect.bisect_left(self.stops, float(t.flat[0])), len(self.stops) - 1)
+            return self.chosen[0](self.fit.segments[k].evaluate(t))
+        return self.chosen[0](self.fit.evaluate(t))
 
-    return porosity
+    def scalar(self, v: float) -> float:
+        """``float(self(np.asarray([v]))[0])``."""
+        from scaffold.imaging.profiles import _bernstein
+        from scaffold.printer.spacing import GreyToPorosity
+
+        t = (v - self.origin) / self.pitch
+        if not math.isfinite(t):
+            return float(np.asarray(self(np.asarray([v])))[0])
+        t = _clip_float(t, 0.0, float(self.count - 1))
+        seg = self.fit.segments[min(bisect.bisect_left(self.stops, t), len(self.stops) - 1)]
+        if seg.degree == 0:
+            grey = np.full(1, seg.control_points[0, 1])
+        else:
+            u = _clip_float((t - seg.start) / seg.degree, 0.0, 1.0)
+            grey = _bernstein(seg.degree, np.array([u])) @ seg.control_points[:, 1]
+        mapping = self.chosen[0]
+        if type(mapping) is GreyToPorosity:
+            return mapping.scalar(float(grey[0]))
+        return float(np.asarray(mapping(grey))[0])
+
+
+def _profile_porosity(fit, origin: float, pitch: float, count: int, chosen: list) -> PorosityFn:
+    """``coordinate [mm] -> chosen[0](fit at its sample)`` (see :class:`_ProfilePorosity`)."""
+    return _ProfilePorosity(fit, origin, pitch, count, chosen)
 
 
 def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:

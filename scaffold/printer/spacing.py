@@ -325,10 +325,6 @@ def solid_factor(*, diameter: float, theta: float = 90.0) -> float:
     return math.pi * _check_diameter(diameter) * _cell_factor(theta) / 16.0
 
 
-def _weighted_l1(residual: np.ndarray, weight: np.ndarray) -> float:
-    return float(np.sum(weight * np.abs(residual)))
-
-
 def fit_separable_density(
     solid,
     weight,
@@ -416,29 +412,42 @@ def fit_separable_density(
     target = s / k
 
     # the samples' densities u[ia] and v[ib] are gathered once per update and reused (the same
-    # arithmetic on the same floats as gathering them afresh each time)
+    # arithmetic on the same floats as gathering them afresh each time); every per-sample
+    # step writes into arrays kept for the whole fit (the same operations, no temporaries)
     ua, vb = np.take(u, ia), np.take(v, ib)
     total = ua + vb
+    buf, c = np.empty_like(s), np.empty_like(s)
 
     def objective(total):
-        return _weighted_l1(k * total - s, w)
+        np.multiply(k, total, out=buf)
+        np.subtract(buf, s, out=buf)
+        np.abs(buf, out=buf)
+        np.multiply(w, buf, out=buf)
+        return float(np.sum(buf))
 
     best = (objective(total), u.copy(), v.copy())
     eps = 1e-2 / k  # IRLS smoothing, in density units; halved each outer step down to 1e-6 / k
     for _ in range(int(iterations)):
-        c = w / np.maximum(np.abs(total - target), eps)
+        np.subtract(total, target, out=buf)
+        np.abs(buf, out=buf)
+        np.maximum(buf, eps, out=buf)
+        np.divide(w, buf, out=c)
         den_a = np.bincount(ia, c, na)
         den_b = np.bincount(ib, c, nb)
         has_a, has_b = den_a > 0, den_b > 0
         for _ in range(inner):
-            num = np.bincount(ia, c * (target - vb), na)
+            np.subtract(target, vb, out=buf)
+            np.multiply(c, buf, out=buf)
+            num = np.bincount(ia, buf, na)
             u[has_a] = np.clip(num[has_a] / den_a[has_a], lo, hi)
-            ua = np.take(u, ia)
+            np.take(u, ia, out=ua)
             if not fixed_b:
-                num = np.bincount(ib, c * (target - ua), nb)
+                np.subtract(target, ua, out=buf)
+                np.multiply(c, buf, out=buf)
+                num = np.bincount(ib, buf, nb)
                 v[has_b] = np.clip(num[has_b] / den_b[has_b], lo, hi)
-                vb = np.take(v, ib)
-        total = ua + vb
+                np.take(v, ib, out=vb)
+        np.add(ua, vb, out=total)
         obj = objective(total)
         if obj < best[0]:
             best = (obj, u.copy(), v.copy())

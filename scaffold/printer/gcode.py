@@ -203,8 +203,23 @@ class _Batch:
     finite is left to ``moves_xy``, and so is one the head does not stand at the start of.
     """
 
-    def __init__(self, code: str, polylines, *, feed: float, profile: PrinterProfile):
-        self.code, self.feed, self.polylines = code, feed, polylines
+    def __init__(self, code: str, polylines, *, feed: float, profile: PrinterProfile, like=None):
+        """``like``: a batch of the same code and profile over the same point arrays (the
+        cross-linker's passes along the strands): its words and bounds are taken, and only
+        the times are worked out again, at this feed (the same floats as from scratch)."""
+        if (
+            like is not None
+            and like.code == code
+            and like.profile is profile
+            and len(like.polylines) == len(polylines)
+            and all(a is b for a, b in zip(like.polylines, polylines, strict=True))
+        ):
+            self.__dict__.update(like.__dict__)
+            self.feed, self.polylines = feed, polylines
+            self.step = (self.dist / feed * 60.0).tolist() if self.dist is not None else []
+            return
+        self.code, self.feed, self.polylines, self.profile = code, feed, polylines, profile
+        self.dist = None
         n = len(polylines)
         self.count = np.array([max(len(pl) - 1, 0) for pl in polylines], dtype=np.intp)
         self.offset = np.concatenate([[0], np.cumsum(self.count)])
@@ -234,7 +249,8 @@ class _Batch:
         )
         bad = np.bincount(run[~good], minlength=n) > 0
         self.ok = (~bad) & (self.count > 0)
-        self.step = (np.sqrt(dx * dx + dy * dy + 0.0) / feed * 60.0).tolist()  # dz = 0
+        self.dist = np.sqrt(dx * dx + dy * dy + 0.0)  # dz = 0
+        self.step = (self.dist / feed * 60.0).tolist()
         safe = np.where(np.isfinite(pts), pts, 0.0)
         heads_all = self.offset[:-1][self.ok]
         self.lo = np.full((n, 2), np.inf)
@@ -344,8 +360,11 @@ def crosslink_passes(layer, tool: Tool) -> list[np.ndarray]:
     return out
 
 
-def _crosslink(em: _Emitter, layer, z: float) -> None:
-    """The cross-linker over what ``layer`` printed, at height ``z``, then its dwell."""
+def _crosslink(em: _Emitter, layer, z: float, like: _Batch | None = None) -> None:
+    """The cross-linker over what ``layer`` printed, at height ``z``, then its dwell.
+
+    ``like``: the layer's deposition batch, whose words the passes along the strands reuse.
+    """
     p = em.profile
     xl = p.crosslinker
     feed = xl.feed or p.print_feed
@@ -353,7 +372,7 @@ def _crosslink(em: _Emitter, layer, z: float) -> None:
     em.move("G0", z=z, feed=p.z_feed)
     _tool_on(em, xl, on=True)
     passes = crosslink_passes(layer, xl)
-    batch = _Batch("G1", passes, feed=feed, profile=p)
+    batch = _Batch("G1", passes, feed=feed, profile=p, like=like)
     for i, points in enumerate(passes):
         em.move("G0", x=points[0][0], y=points[0][1], feed=p.travel_feed)
         em.valve(True, xl)
@@ -424,7 +443,7 @@ def to_gcode(
             em.valve(False, ink)
             em.move("G0", z=z + th, feed=p.z_feed)
         if xl.mode == "per-layer" and layer.paths:
-            _crosslink(em, layer, z + th)
+            _crosslink(em, layer, z + th, like=batch)
             _tool_on(em, ink, on=True)
     _tool_on(em, ink, on=False)
     if xl.mode == "end":

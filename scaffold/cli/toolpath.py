@@ -9,6 +9,7 @@ image's porosity map, and with a uniform design at the same mean (the paper's Ta
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import time
@@ -141,7 +142,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     w.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
 
 
+GC_THRESHOLD = (100_000, 50, 100)
+"""The cyclic collector's thresholds while the command runs (Python's are ``(700, 10, 10)``).
+
+A 100-layer plan allocates millions of small lists (strand ends, ring arcs, the JSON plan's
+points) and almost no reference cycles; with the default thresholds the collector's full
+passes over them cost about 0.7 s of a run. The command's own process only: the thresholds are
+restored when it returns, and the library functions leave the collector alone.
+"""
+
+
 def run(args) -> int:
+    old = gc.get_threshold()
+    gc.set_threshold(*GC_THRESHOLD)
+    try:
+        return _run(args)
+    finally:
+        gc.set_threshold(*old)
+
+
+def _run(args) -> int:
     from scaffold.api.functions import toolpath
     from scaffold.cli.common import check_output_paths, stage_progress
 

@@ -298,3 +298,51 @@ def test_batched_bezier_fits_equal_fit_bezier(points, mse):
             np.testing.assert_array_equal(a.control_points, b.control_points)
     with pytest.raises(ValueError, match="initial_points"):
         _fit_profiles(profiles[:1], initial_points=1, mse_threshold=mse)
+
+
+def test_one_position_porosity_in_floats_is_the_array_value():
+    """Algorithm 2's one-position lookup in Python floats gives the one-element array's float,
+    bit for bit: inside the profile, at and beyond its ends, on segment joins, through the grey
+    mapping (with its clips active) and through any other mapping."""
+    from scaffold.printer.spacing import GreyToPorosity
+    from scaffold.printer.toolpath import _profile_porosity, _walk_scalar, walk_porosity
+
+    rng = np.random.default_rng(3)
+    profile = np.cumsum(rng.normal(0, 0.8, 90)) % 8  # overshooting Bezier curves as well
+    fit = fit_bezier(profile, initial_points=4, mse_threshold=0.05)
+    joins = [float(s.stop) for s in fit.segments]
+    mappings = [
+        GreyToPorosity(levels=8, porosity_min=0.2146, porosity_max=0.95),
+        GreyToPorosity(levels=8, porosity_min=0.0, porosity_max=0.9995),  # both clips bite
+        lambda g: np.clip(np.asarray(g, dtype=np.float64) * 0.1, 0.0, 0.999),
+    ]
+    origin, pitch = 3.25, 0.082
+    vs = np.concatenate(
+        [
+            origin + pitch * np.array(joins),
+            origin + pitch * rng.uniform(-5, 95, 400),
+            [origin, origin + pitch * 89, -1e3, 1e3],
+        ]
+    )
+    for mapping in mappings:
+        fn = _profile_porosity(fit, origin, pitch, profile.size, [mapping])
+        for v in vs.tolist():
+            want = float(np.asarray(fn(np.asarray([v])))[0])
+            got = fn.scalar(v)
+            assert np.float64(got).tobytes() == np.float64(want).tobytes(), (v, got, want)
+        for walk in (0.0, 90.0, 30.0):
+            centre = (origin + 2.0, origin + 1.5)
+            arr = walk_porosity(walk, fn, fn, centre)
+            flt = _walk_scalar(walk, fn, fn, centre)
+            for v in vs[::7].tolist():
+                want = float(arr(np.asarray([v]))[0])
+                assert np.float64(flt(v)).tobytes() == np.float64(want).tobytes(), (walk, v)
+
+
+def test_grey_mapping_scalar_matches_call():
+    from scaffold.printer.spacing import GreyToPorosity
+
+    m = GreyToPorosity(levels=8, porosity_min=0.0, porosity_max=0.9995)
+    for g in [-1.0, -0.0, 0.0, 1e-300, 3.5, 7.0, 7.0000001, 9.0, math.nan]:
+        want, got = float(m(np.asarray([g]))[0]), m.scalar(g)
+        assert np.float64(got).tobytes() == np.float64(want).tobytes(), g

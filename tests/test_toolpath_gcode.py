@@ -308,3 +308,23 @@ def test_user_profile_with_a_macro_in_its_start_code(design, plan, tmp_path):
     # the same line is refused when the profile does not name it
     other = verify_gcode(program, load_profile("klipper-pneumatic"), plan=plan)
     assert "unsupported" in _kinds(other)
+
+
+def test_batch_reused_at_another_feed_is_the_fresh_batch():
+    """The cross-linker's batch over the strands takes the deposition batch's words: the same
+    lines, checks, bounds and (at its own feed) move times as one worked out from scratch."""
+    from scaffold.printer.gcode import _Batch
+
+    prof = load_profile("marlin-pneumatic")
+    rng = np.random.default_rng(5)
+    polylines = [100 + np.cumsum(rng.normal(0, 0.7, (n, 2)), axis=0) for n in (5, 1, 9, 3)]
+    polylines.append(np.array([[100.0, 100.0], [100.0, 100.0], [101.0, 100.0]]))  # a dropped move
+    first = _Batch("G1", polylines, feed=prof.print_feed, profile=prof)
+    fresh = _Batch("G1", polylines, feed=777.0, profile=prof)
+    reused = _Batch("G1", polylines, feed=777.0, profile=prof, like=first)
+    assert reused.step == fresh.step and reused.step != first.step
+    for key in ("lines", "lo", "hi", "end", "start"):
+        assert getattr(reused, key) == getattr(fresh, key), key
+    np.testing.assert_array_equal(reused.ok, fresh.ok)
+    copies = [pl.copy() for pl in polylines]  # other arrays: worked out afresh
+    assert _Batch("G1", copies, feed=777.0, profile=prof, like=first).dist is not first.dist

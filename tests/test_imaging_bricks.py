@@ -163,13 +163,26 @@ def test_brick_thickness_maps_equal_the_whole_volume_map(phase):
     )  # fmt: skip
     target = m if phase == "bone" else ~m
     want = M.local_thickness(target, vox)
-    for slices in (3, 7):
+    whole = bk.plan_bricks(m.shape, budget_bytes=1e9, bytes_per_voxel=1, halo=0)
+    assert len(whole) == 1
+    one = th.thickness_brick(whole[0], inp=inp, phase=phase, keep=True)
+    np.testing.assert_array_equal(one.core_map, want)
+    for slices, first_halo, paint_slices in ((3, 1, 4), (7, 16, 2), (5, 2, 30)):
         bricks = bk.plan_bricks(m.shape, budget_bytes=1e9, bytes_per_voxel=1, halo=0,
                                 core_slices=slices)  # fmt: skip
-        radius = max(th.max_radius_brick(b, inp=inp, phase=phase)[0] for b in bricks)
+        parts = [th.ridge_brick(b, inp=inp, phase=phase, first_halo=first_halo) for b in bricks]
+        # the halo grows only as far as the largest sphere needs (doubling at most once past it)
+        reach = int(np.ceil(one.radius_mm / vox[0])) + 1
+        assert first_halo <= max(p.halo for p in parts) <= max(first_halo, 2 * reach)
+        balls = th.RidgeSpheres(parts, m.shape)
+        # pass 1 finds the whole volume's ridge, sphere for sphere
+        assert len(balls) == one.ridge_spheres
+        assert balls.max_radius_mm == one.radius_mm
+        painted = bk.plan_bricks(m.shape, budget_bytes=1e9, bytes_per_voxel=1, halo=0,
+                                 core_slices=paint_slices)  # fmt: skip
         got = np.concatenate(
-            [th.thickness_brick(b, inp=inp, phase=phase, radius_mm=radius, keep=True).core_map
-             for b in bricks]
+            [th.paint_brick(b, inp=inp, phase=phase, spheres=balls, keep=True).core_map
+             for b in painted]
         )  # fmt: skip
         np.testing.assert_array_equal(got, want)
 

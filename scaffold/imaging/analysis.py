@@ -596,41 +596,23 @@ def analyze(
                     core_slices=brick_slices,
                 )
                 if len(one) == 1:  # the whole volume at once: its own largest sphere
-                    t_bricks, t_halo = one, 0
-                    parts_t = stage(name, th.thickness_brick, one, inp=inp, phase=phase,
-                                    radius_mm=None, shown=k)  # fmt: skip
-                    radius = parts_t[0].radius_mm
+                    parts_t = stage(name, th.thickness_brick, one, inp=inp, phase=phase, shown=k)
+                    info = {
+                        "bricks": 1,
+                        "ridge_bricks": 1,
+                        "halo_slices": 0,
+                        "max_radius_mm": parts_t[0].radius_mm,
+                        "ridge_spheres": parts_t[0].ridge_spheres,
+                    }
                 else:
-                    # the first brick finds the halo the others start from
-                    found = stage(
-                        f"{name}: reach", th.max_radius_brick, one[:1], inp=inp, phase=phase
-                    )
-                    found += stage(f"{name}: reach", th.max_radius_brick, one[1:], inp=inp,
-                                   phase=phase, first_halo=found[0][1])  # fmt: skip
-                    if not any(f[3] for f in found):
-                        raise ValueError(
-                            "the region holds only one phase; local thickness needs both"
-                        )
-                    radius = max(f[0] for f in found)
-                    _, t_halo = th.paint_halo(radius, vox[0], morph.RIDGE_HOOD)
-                    t_bricks = bk.plan_bricks(
-                        lazy.shape,
-                        budget_bytes=budget,
-                        bytes_per_voxel=th.THICKNESS_BYTES_PER_VOXEL,
-                        halo=t_halo + inp.smooth_reach,
-                        core_slices=brick_slices,
-                    )
-                    parts_t = stage(name, th.thickness_brick, t_bricks, inp=inp, phase=phase,
-                                    radius_mm=radius, shown=k)  # fmt: skip
+                    parts_t, info = _thickness_in_bricks(
+                        stage, name, lazy.shape, inp=inp, phase=phase, budget=budget,
+                        core_slices=brick_slices, shown=k,
+                    )  # fmt: skip
                 table = morph.ValueCounts.merge(p.table for p in parts_t)
                 stats[phase] = morph.table_stats(table)
                 shown[phase] = next(p.shown for p in parts_t if p.shown is not None)
-                report.setdefault("thickness_bricks", {})[phase] = {
-                    "bricks": len(t_bricks),
-                    "halo_slices": t_halo,
-                    "max_radius_mm": radius,
-                    "ridge_spheres": int(sum(p.ridge_spheres for p in parts_t)),
-                }
+                report.setdefault("thickness_bricks", {})[phase] = info
             t_s, s_s = stats["bone"], stats["pores"]
             report["tb_th_mm"] = t_s["mean_mm"]
             report["tb_th_sd_mm"] = t_s["sd_mm"]
@@ -759,6 +741,55 @@ def analyze(
         porosity_map=pmap,
         porosity_slices=pslices,
     )
+
+
+def _thickness_in_bricks(stage, name, shape, *, inp, phase, budget, core_slices, shown):
+    """Local thickness of a volume that does not fit at once, in two passes over z-bricks.
+
+    Pass 1 (``"<name>: ridge"``, :func:`scaffold.imaging.thickness.ridge_brick`): exact
+    distances and the distance ridge of each core, the halo grown until the distances are
+    exact; the first brick finds the halo the others start from. Pass 2 (``name``,
+    :func:`~scaffold.imaging.thickness.paint_brick`): every brick's core painted from the
+    ridge spheres of the whole volume, with no halo. Returns the bricks' parts and the
+    report's ``thickness_bricks`` entry.
+    """
+    from scaffold.imaging import bricks as bk
+    from scaffold.imaging import thickness as th
+
+    hood = morph.RIDGE_HOOD
+
+    def ridge_plan(z0, halo):  # bricks over slices z0.. with this halo
+        rest = bk.plan_bricks((shape[0] - z0, *shape[1:]), budget_bytes=budget,
+                              bytes_per_voxel=th.RIDGE_BYTES_PER_VOXEL,
+                              halo=halo + hood + inp.smooth_reach,
+                              core_slices=core_slices)  # fmt: skip
+        return [bk.Brick(i, z0 + r.z0, z0 + r.z1) for i, r in enumerate(rest)]
+
+    # the first brick finds the halo; the rest of the volume is planned with it
+    r_bricks = ridge_plan(0, th.FIRST_HALO)
+    found = stage(f"{name}: ridge", th.ridge_brick, r_bricks[:1], inp=inp, phase=phase)
+    if found[0].halo > th.FIRST_HALO and len(r_bricks) > 1:
+        r_bricks = r_bricks[:1] + ridge_plan(r_bricks[0].z1, found[0].halo)
+    found += stage(f"{name}: ridge", th.ridge_brick, r_bricks[1:], inp=inp, phase=phase,
+                   first_halo=found[0].halo)  # fmt: skip
+    halo = max(f.halo for f in found) + hood
+    if not any(f.any_other for f in found):
+        raise ValueError("the region holds only one phase; local thickness needs both")
+    spheres = th.RidgeSpheres(found, shape)
+    del found
+    free = budget - spheres.nbytes
+    p_bricks = bk.plan_bricks(shape, budget_bytes=max(free, 0.25 * budget),
+                              bytes_per_voxel=th.PAINT_BYTES_PER_VOXEL, halo=inp.smooth_reach,
+                              core_slices=core_slices)  # fmt: skip
+    parts = stage(name, th.paint_brick, p_bricks, inp=inp, phase=phase, spheres=spheres,
+                  shown=shown)  # fmt: skip
+    return parts, {
+        "bricks": len(p_bricks),
+        "ridge_bricks": len(r_bricks),
+        "halo_slices": halo,
+        "max_radius_mm": spheres.max_radius_mm,
+        "ridge_spheres": len(spheres),
+    }
 
 
 def _pore_report(ms) -> dict:

@@ -2,17 +2,17 @@
 
 The definition is :func:`scaffold.imaging.morphometry.local_thickness`'s (Hildebrand &
 Ruegsegger, spheres centred on voxel centres, radius = Euclidean distance to the nearest
-other-phase voxel centre in the ROI). A brick's thickness needs:
+other-phase voxel centre in the ROI). A volume that does not fit at once takes two passes
+over z-bricks:
 
-1. the distance ``D`` exact on every centre whose sphere can reach the core. A slab's distance
-   is exact at a voxel when it is no larger than the voxel's distance to the slab's cut ends
-   (the true nearest voxel cannot lie beyond them); a first pass finds the largest distance
-   ``R`` of the whole volume with halos grown until every core is exact;
-2. then centres within ``P = floor(R / h_z) + 1`` slices of the core (a sphere reaches at most
-   ``R``), their ridge test needs ``D`` on ``RIDGE_HOOD`` more slices, and those distances are
-   exact with ``ceil(R / h_z) + 1`` slices beyond: the slab is the core with
-   ``P + RIDGE_HOOD + ceil(R / h_z) + 1`` slices each side;
-3. the ridge spheres of those centres are painted onto the core only.
+1. **ridge** (:func:`ridge_brick`): the distance ``D`` and the distance ridge of each core. A
+   slab's distance is exact at a voxel when it is no larger than the voxel's distance to the
+   slab's cut ends (the true nearest voxel cannot lie beyond them); the ridge test of a core
+   voxel reads ``D`` up to ``RIDGE_HOOD`` slices away, so the slab's halo grows until those
+   rows are exact. The ridge spheres (centre and radius, 8 bytes each) are kept;
+2. **paint** (:func:`paint_brick`): every sphere centred within ``P = floor(R / h_z) + 1``
+   slices of a core (``R`` the largest radius: a sphere reaches no further) is painted onto
+   that core, largest first. No distances and no halo are needed.
 
 So the map of every core voxel equals the whole-volume map bit for bit: the same distances, the
 same ridge, and painting takes a maximum, which does not depend on order. Statistics are made
@@ -31,8 +31,8 @@ from scaffold.imaging.morphometry import ValueCounts
 from scaffold.runtime.device import resolve_device, warp
 
 THICKNESS_BYTES_PER_VOXEL = 24
-"""Host memory of the thickness pass per slab voxel: masks, the distances (float32) and their
-ridge, the painter's row links (int32) and the radius map."""
+"""Host memory of the one-go thickness of a whole volume per voxel: masks, the distances
+(float32) and their ridge, the radius map and the thickness."""
 
 PAINT_ON_DEVICE = True
 """On CUDA, paint the spheres on the GPU (one launch per distinct radius, largest first, the
@@ -78,33 +78,176 @@ def _phase_slab(inp, a: int, b: int, phase: str) -> PhaseSlab:
     return PhaseSlab(bone, pores) if phase == "bone" else PhaseSlab(pores, bone)
 
 
-def max_radius_brick(
-    brick, *, inp, phase: str, first_halo: int = FIRST_HALO
-) -> tuple[float, int, bool, bool]:
-    """(largest exact distance over the core's phase voxels [mm], halo used, any target,
-    any other-phase voxel) for one brick: pass 1, starting from ``first_halo`` slices."""
-    nz = inp.volume.shape[0]
-    hz = inp.volume.voxel_size_mm[0]
+RIDGE_BYTES_PER_VOXEL = 20
+"""Host memory of the ridge pass per slab voxel: segmentation, ROI and the two phase masks,
+the distances (float32) with the transform's own buffers, and the ridge flags."""
+
+PAINT_BYTES_PER_VOXEL = 10
+"""Host memory of the paint pass per core voxel: the target mask, the radius map (float32),
+the thickness (float32) and the painter's block masks."""
+
+CENTRE_BYTES = 8
+"""Host memory of one ridge sphere between the passes: its in-slice index (uint32) and its
+radius (float32); the slice is implied by the per-slice counts."""
+
+
+@dataclass
+class RidgePart:
+    """Pass 1 of a brick (:func:`ridge_brick`): the ridge spheres centred in its core."""
+
+    z0: int
+    counts: np.ndarray  # (core slices,) int64: spheres centred in each core slice
+    yx: np.ndarray  # (n,) uint32: y * X + x of each centre, by slice then row
+    radii: np.ndarray  # (n,) float32 [mm]
+    max_radius_mm: float  # largest distance over the core's phase voxels (0 when none)
+    halo: int  # slices of halo that made the core's distances exact
+    any_target: bool
+    any_other: bool
+
+
+def ridge_brick(brick, *, inp, phase: str, first_halo: int = FIRST_HALO) -> RidgePart:
+    """Exact distances and the distance ridge of the core's ``phase`` voxels (pass 1).
+
+    The distance of a slab can only be too large where the nearest other-phase voxel lies
+    beyond its cut ends, so the ridge test of a core voxel, which reads distances up to
+    :data:`~scaffold.imaging.morphometry.RIDGE_HOOD` slices away, is the whole volume's once
+    those rows are exact (:func:`exact_rows`). The slab starts with ``first_halo`` slices each
+    side; where a row is not exact, the halo doubles, or grows at once to what the slab's own
+    (too large) distances show is enough when that is less.
+    """
+    from scaffold.imaging import morphometry as morph
+
+    wp = warp()
+    dev = resolve_device(inp.device)
+    vol = inp.volume
+    nz, ny, nx = vol.shape
+    vox = vol.voxel_size_mm
+    hood = morph.RIDGE_HOOD
     halo = max(1, int(first_halo))
+    n_core = brick.z1 - brick.z0
     while True:
-        a, b = brick.reach(halo, nz)
+        a, b = brick.reach(halo + hood, nz)
         s = _phase_slab(inp, a, b, phase)
-        core = slice(brick.z0 - a, brick.z1 - a)
-        target = s.target[core]
-        if not target.any():
-            return 0.0, halo, False, bool(s.other.any())
-        dist = distance_to_other(s.other, inp.volume.voxel_size_mm, device=inp.device)
-        exact = exact_rows(dist, a, b, nz, hz)[core]
-        if (exact | ~target).all() or (a == 0 and b == nz):
-            d = dist[core][target]
-            return float(d.max()), halo, True, bool(s.other.any())
-        halo *= 2
+        c0, c1 = brick.z0 - a, brick.z1 - a
+        r0, r1 = max(0, c0 - hood), min(b - a, c1 + hood)  # rows the ridge test reads
+        any_other = bool(s.other.any())
+        if not s.target[c0:c1].any():
+            empty = np.zeros(0, np.uint32)
+            return RidgePart(brick.z0, np.zeros(n_core, np.int64), empty,
+                             np.zeros(0, np.float32), 0.0, halo, False, any_other)  # fmt: skip
+        dist = distance_to_other(s.other, vox, device=dev)
+        rows = dist[r0:r1]
+        want = s.target[r0:r1]
+        exact = exact_rows(dist, a, b, nz, vox[0])[r0:r1]
+        if (a == 0 and b == nz) or (exact | ~want).all():
+            break
+        # slab distances only overestimate, so the largest one bounds the halo needed
+        bound = float(rows[want].max())
+        need = int(math.ceil(bound / vox[0])) + 1 if math.isfinite(bound) else 2 * halo
+        halo = min(2 * halo, need) if need > halo else 2 * halo
+    sub = np.ascontiguousarray(rows)
+    sub[~want] = 0.0  # spheres are centred in the phase, inside the ROI
+    del dist, rows, exact
+    radius_mm = float(sub[c0 - r0 : c1 - r0].max())
+    dist_w = wp.array(sub, dtype=float, device=dev)
+    ridge = morph.distance_ridge_flags(dist_w, max(radius_mm, float(sub.max())), vox).numpy()
+    del dist_w
+    core = ridge[c0 - r0 : c1 - r0]
+    flat = np.flatnonzero(core)
+    radii = sub[c0 - r0 : c1 - r0].reshape(-1)[flat].astype(np.float32)
+    plane = ny * nx
+    counts = np.bincount(flat // plane, minlength=n_core).astype(np.int64)
+    return RidgePart(brick.z0, counts, (flat % plane).astype(np.uint32), radii, radius_mm,
+                     halo, True, any_other)  # fmt: skip
 
 
-def paint_halo(radius_mm: float, hz: float, hood: int) -> tuple[int, int]:
-    """(centre reach P, slab halo) in slices for spheres up to ``radius_mm`` (module doc)."""
-    p = int(math.floor(radius_mm / hz)) + 1
-    return p, p + hood + int(math.ceil(radius_mm / hz)) + 1
+class RidgeSpheres:
+    """The ridge spheres of a whole volume, from its bricks' :class:`RidgePart` (in z order).
+
+    Centres are kept by slice (``starts[z]`` .. ``starts[z + 1]``), 8 bytes each
+    (:data:`CENTRE_BYTES`); :meth:`between` gives those of a run of slices.
+    """
+
+    def __init__(self, parts, shape: tuple[int, int, int]):
+        parts = sorted(parts, key=lambda p: p.z0)
+        self.shape = tuple(shape)
+        counts = np.zeros(shape[0], np.int64)
+        for p in parts:
+            counts[p.z0 : p.z0 + len(p.counts)] = p.counts
+        self.starts = np.r_[0, np.cumsum(counts)]
+        self.yx = np.concatenate([p.yx for p in parts]) if parts else np.zeros(0, np.uint32)
+        self.radii = np.concatenate([p.radii for p in parts]) if parts else np.zeros(0, np.float32)
+        self.max_radius_mm = max((p.max_radius_mm for p in parts), default=0.0)
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.yx.nbytes + self.radii.nbytes + self.starts.nbytes)
+
+    def between(self, za: int, zb: int, z_origin: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Centres ``(n, 3)`` int32 (slice relative to ``z_origin``) and radii [mm] of the
+        spheres centred in slices ``[za, zb)``."""
+        za, zb = max(0, za), min(self.shape[0], zb)
+        if zb <= za:
+            return np.zeros((0, 3), np.int32), np.zeros(0, np.float32)
+        i, j = int(self.starts[za]), int(self.starts[zb])
+        nx = self.shape[2]
+        yx = self.yx[i:j].astype(np.int64)
+        z = np.repeat(np.arange(za, zb, dtype=np.int64), np.diff(self.starts[za : zb + 1]))
+        centres = np.stack([z - z_origin, yx // nx, yx % nx], axis=1).astype(np.int32)
+        return centres, self.radii[i:j]
+
+
+def paint_brick(
+    brick, *, inp, phase: str, spheres: RidgeSpheres, shown: int | None = None,
+    keep: bool = False,
+) -> BrickThickness:  # fmt: skip
+    """Local thickness [mm] of the core's ``phase`` voxels from the ridge spheres (pass 2).
+
+    Every sphere that can reach the core (centred within ``floor(R / h_z) + 1`` slices, ``R``
+    the largest radius) is painted onto it, largest first; the spheres come from every
+    brick's pass 1, so the core's map is the whole volume's bit for bit. No distances and no
+    halo are needed here.
+    """
+    dev = resolve_device(inp.device)
+    vox = inp.volume.voxel_size_mm
+    s = _phase_slab(inp, brick.z0, brick.z1, phase)
+    target_core = s.target
+    del s
+    if not target_core.any():
+        zero = np.zeros(target_core.shape, np.float32)
+        inside = shown is not None and brick.z0 <= shown < brick.z1
+        view = zero[shown - brick.z0] if inside else None
+        return BrickThickness(ValueCounts.of(zero[:0]), view, 0, zero if keep else None)
+    reach = int(math.floor(spheres.max_radius_mm / vox[0])) + 1
+    centres, radii = spheres.between(brick.z0 - reach, brick.z1 + reach, z_origin=brick.z0)
+    return _painted(centres, radii, target_core, brick, vox, dev, shown, keep,
+                    spheres.max_radius_mm)  # fmt: skip
+
+
+def _painted(centres, radii, target_core, brick, vox, dev, shown, keep, radius_mm):
+    """Paint ``centres`` (core coordinates) onto ``target_core``: the brick's thickness part."""
+    from scaffold.imaging import morphometry as morph
+
+    wp = warp()
+    on_device = PAINT_ON_DEVICE and not wp.get_device(dev).is_cpu
+    radius = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
+    morph.paint_ridge_spheres(centres, radii, target_core, vox, radius)
+    thick = 2.0 * radius.numpy()
+    del radius
+    thick[~target_core] = 0.0
+    view = None
+    if shown is not None and brick.z0 <= shown < brick.z1:
+        view = thick[shown - brick.z0].copy()
+    return BrickThickness(
+        ValueCounts.of(thick[target_core]),
+        view,
+        len(centres),
+        thick if keep else None,
+        radius_mm=float(radius_mm),
+    )
 
 
 @dataclass
@@ -119,12 +262,13 @@ class BrickThickness:
 
 
 def thickness_brick(
-    brick, *, inp, phase: str, radius_mm: float, shown: int | None = None, keep: bool = False
+    brick, *, inp, phase: str, shown: int | None = None, keep: bool = False
 ) -> BrickThickness:
-    """Local thickness [mm] of the core's ``phase`` voxels (pass 2, see the module doc).
+    """Local thickness [mm] of the ``phase`` voxels of a brick that is the whole volume.
 
-    ``keep`` returns the core's whole map too (``core_map``). ``radius_mm=None`` takes a brick
-    that is the whole volume and finds the largest sphere itself (no first pass needed).
+    Distances, ridge and painting in one go (a volume that fits); bigger volumes take the
+    two passes :func:`ridge_brick` and :func:`paint_brick`. ``keep`` returns the whole map
+    too (``core_map``).
     """
     from scaffold.imaging import morphometry as morph
 
@@ -133,54 +277,25 @@ def thickness_brick(
     vol = inp.volume
     nz = vol.shape[0]
     vox = vol.voxel_size_mm
-    whole = radius_mm is None
-    if whole and (brick.z0, brick.z1) != (0, nz):
-        raise ValueError("radius_mm=None (found here) needs the brick to be the whole volume")
-    reach, halo = (nz, nz) if whole else paint_halo(radius_mm, vox[0], morph.RIDGE_HOOD)
-    a, b = brick.reach(halo, nz)
-    s = _phase_slab(inp, a, b, phase)
-    c0, c1 = brick.z0 - a, brick.z1 - a
-    target_core = s.target[c0:c1]
-    if not target_core.any():
-        zero = np.zeros(target_core.shape, np.float32)
-        inside = shown is not None and brick.z0 <= shown < brick.z1
-        view = zero[shown - brick.z0] if inside else None
+    if (brick.z0, brick.z1) != (0, nz):
+        raise ValueError("thickness_brick needs the brick to be the whole volume")
+    s = _phase_slab(inp, 0, nz, phase)
+    target = s.target
+    if not target.any():
+        zero = np.zeros(target.shape, np.float32)
+        view = zero[shown] if shown is not None else None
         return BrickThickness(ValueCounts.of(zero[:0]), view, 0, zero if keep else None)
-    if whole and not s.other.any():
+    if not s.other.any():
         raise ValueError("the region holds only one phase; local thickness needs both")
     dist = distance_to_other(s.other, vox, device=dev)
-    dist[~s.target] = 0.0
-    if whole:  # the whole volume: every distance is exact, the largest is the reach
-        radius_mm = float(dist.max())
-    # centres that can reach the core, and the ridge test on them
-    p0, p1 = max(0, c0 - reach), min(b - a, c1 + reach)
-    h0, h1 = max(0, p0 - morph.RIDGE_HOOD), min(b - a, p1 + morph.RIDGE_HOOD)
-    sub = np.ascontiguousarray(dist[h0:h1])
-    sub[~np.isfinite(sub)] = 0.0  # cannot happen for a phase voxel with an other phase
-    del dist
-    dist_w = wp.array(sub, dtype=float, device=dev)
-    ridge_w = morph.distance_ridge_flags(dist_w, float(radius_mm), vox)
-    ridge = ridge_w.numpy()
-    del ridge_w, dist_w
-    ridge[: p0 - h0] = 0
-    ridge[p1 - h0 :] = 0
+    del s
+    dist[~target] = 0.0
+    radius_mm = float(dist.max())  # every distance is exact; the largest is the reach
+    dist_w = wp.array(dist, dtype=float, device=dev)
+    ridge = morph.distance_ridge_flags(dist_w, radius_mm, vox).numpy()
+    del dist_w
     centres = np.argwhere(ridge).astype(np.int32)
     del ridge
-    radii = sub[tuple(centres.T)].astype(np.float32)
-    del sub
-    centres[:, 0] += h0 - c0  # into core coordinates
-    on_device = PAINT_ON_DEVICE and not wp.get_device(dev).is_cpu
-    radius = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
-    morph.paint_ridge_spheres(centres, radii, target_core, vox, radius)
-    thick = 2.0 * radius.numpy()
-    thick[~target_core] = 0.0
-    view = None
-    if shown is not None and brick.z0 <= shown < brick.z1:
-        view = thick[shown - brick.z0].copy()
-    return BrickThickness(
-        ValueCounts.of(thick[target_core]),
-        view,
-        len(centres),
-        thick if keep else None,
-        radius_mm=float(radius_mm),
-    )
+    radii = dist[tuple(centres.T)].astype(np.float32)
+    del dist
+    return _painted(centres, radii, target, brick, vox, dev, shown, keep, radius_mm)

@@ -41,7 +41,7 @@ def close_against(f: float, d: float, sdf_scale: float, h: float) -> float:
 
 
 @functools.cache
-def solid_field_kernel(surface: str, kind: str, domain: str):
+def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False):
     """Kernel writing the solid function ``max(kind(phi(q), level), sdf * sdf_scale)``.
 
     Parameters (in order): ``origin: vec3 [mm]``, ``spacing: vec3 [mm]``, ``z0: int`` (grid z
@@ -51,10 +51,41 @@ def solid_field_kernel(surface: str, kind: str, domain: str):
     uint64``, ``sdf_scale: float [1/mm]``; output ``field: array3d float32 [z, y, x]``.
     Values within ``1e-3 * sdf_scale * h`` of zero are set to that (void), so no mesh vertex
     lands on a node and no two vertices coincide.
+
+    One thread per node, launched over ``field.shape``; with ``rows``, one thread per (z, y)
+    row sweeping x, launched over ``field.shape[:2]`` (the CPU's form: the same values, and
+    the compiler keeps a row's y and z terms out of the sweep, several times fewer sines).
     """
     surf = SURFACES[surface]
     solid = KINDS[kind]
     sdf = DOMAINS[domain]
+
+    if rows:
+
+        @wp.kernel(module="unique")
+        def solid_field_rows(
+            origin: wp.vec3,
+            spacing: wp.vec3,
+            z0: int,
+            zw: int,
+            inv_cell: wp.vec3,
+            level: float,
+            terms: wp.array2d(dtype=float),
+            size: wp.vec3,
+            mesh: wp.uint64,
+            sdf_scale: float,
+            field: wp.array3d(dtype=float),
+        ):
+            t, j = wp.tid()
+            for k in range(field.shape[2]):
+                p = node_position(t + z0, j, k, origin, spacing)
+                q = wp.cw_mul(p, inv_cell) * TWO_PI
+                f = wp.static(solid)(wp.static(surf)(q, terms), level)
+                field[t + zw, j, k] = close_against(
+                    f, wp.static(sdf)(p, size, mesh), sdf_scale, spacing[0]
+                )
+
+        return solid_field_rows
 
     @wp.kernel(module="unique")
     def solid_field(
@@ -179,18 +210,43 @@ def porosity_counts_kernel(domain: str):
 
 
 @functools.cache
-def lattice_terms_kernel(surface: str, kind: str, domain: str):
+def lattice_terms_kernel(surface: str, kind: str, domain: str, rows: bool = False):
     """Kernel writing the two terms of the solid function apart: ``kind(phi(q), 0)`` and the
     domain's signed distance (mm), so the solid function at any level can be formed from them.
 
     Parameters: as :func:`solid_field_kernel` without ``level`` and ``sdf_scale`` (``origin``,
     ``spacing``, ``z0``, ``zw``, ``inv_cell``, ``terms``, ``size``, ``mesh``); outputs
     ``lattice: array3d float32`` and ``distance: array3d float32 [mm]``. ``lattice - level``
-    is bitwise the solid kind's value at ``level``.
+    is bitwise the solid kind's value at ``level``. ``rows``: one thread per (z, y) row, as
+    :func:`solid_field_kernel`'s.
     """
     surf = SURFACES[surface]
     solid = KINDS[kind]
     sdf = DOMAINS[domain]
+
+    if rows:
+
+        @wp.kernel(module="unique")
+        def lattice_terms_rows(
+            origin: wp.vec3,
+            spacing: wp.vec3,
+            z0: int,
+            zw: int,
+            inv_cell: wp.vec3,
+            terms: wp.array2d(dtype=float),
+            size: wp.vec3,
+            mesh: wp.uint64,
+            lattice: wp.array3d(dtype=float),
+            distance: wp.array3d(dtype=float),
+        ):
+            t, j = wp.tid()
+            for k in range(lattice.shape[2]):
+                p = node_position(t + z0, j, k, origin, spacing)
+                q = wp.cw_mul(p, inv_cell) * TWO_PI
+                lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
+                distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
+
+        return lattice_terms_rows
 
     @wp.kernel(module="unique")
     def lattice_terms(
@@ -246,6 +302,25 @@ def field_from_terms_kernel(
     t, j, k = wp.tid()
     i = t + zw
     field[i, j, k] = field_at_level(lattice, distance, i, j, k, level, sdf_scale, h)
+
+
+@wp.kernel
+def field_from_terms_rows_kernel(
+    lattice: wp.array3d(dtype=float),
+    distance: wp.array3d(dtype=float),
+    z0: int,
+    zw: int,
+    level: float,
+    sdf_scale: float,
+    h: float,
+    field: wp.array3d(dtype=float),
+):
+    """:func:`field_from_terms_kernel` with one thread per (z, y) row, launched over
+    ``field.shape[:2]`` (the CPU's form: a thread per node costs more than its work)."""
+    t, j = wp.tid()
+    i = t + zw
+    for k in range(field.shape[2]):
+        field[i, j, k] = field_at_level(lattice, distance, i, j, k, level, sdf_scale, h)
 
 
 @wp.func

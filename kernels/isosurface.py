@@ -273,3 +273,181 @@ def emit_kernel(
                     k + edge_node[e, 0],
                     edge_node[e, 3],
                 )
+
+
+# ------------------------------------------------------------------ row-wise kernels (CPU)
+# One thread per (z, y) row of nodes, sweeping x: a node's vertices and a cell's triangles are
+# numbered by a running count along the row from the row's first id (an exclusive prefix sum
+# over rows), so scratch is one byte per node and two ints per row instead of four ints per
+# node. The numbering is the per-node kernels' exactly: nodes in [z, y, x] order, then the
+# edge axis; cells in the same order, then the case's triangles.
+
+
+@wp.func
+def _void(v: float, bit: int) -> int:
+    return wp.where(v > 0.0, bit, 0)
+
+
+@wp.func
+def _column_signs(f: wp.array3d(dtype=float), i: int, i1: int, j: int, j1: int, k: int) -> int:
+    """Void bits of nodes (i, j, k), (i, j1, k), (i1, j, k), (i1, j1, k) at bits 0, 2, 4, 6: a
+    cell's corners with ``c & 1 == 0`` when ``i1 = i + 1`` and ``j1 = j + 1`` (at the grid's
+    edge ``i1 = i`` or ``j1 = j``: the row itself, so that edge shows no crossing)."""
+    return (
+        _void(f[i, j, k], 1)
+        | _void(f[i, j1, k], 4)
+        | _void(f[i1, j, k], 16)
+        | _void(f[i1, j1, k], 64)
+    )
+
+
+@wp.kernel
+def count_rows_kernel(
+    f: wp.array3d(dtype=float),
+    tri_start: wp.array(dtype=int),
+    z0: int,
+    row0: int,
+    codes: wp.array3d(dtype=wp.uint8),
+    vrow: wp.array2d(dtype=int),
+    trow: wp.array2d(dtype=int),
+):
+    """Per row ``(row0 + t, j)``: each node's code as :func:`count_kernel` writes it (crossing
+    edges in bits 0-2, its cell's triangle count in bits 3-5) and the row's vertex and
+    triangle totals. ``z0`` is unused (the parameters of a launch over z slabs).
+
+    Each node's sign is read once per row that needs it, without branches: the sweep keeps the
+    void bits of the four rows a cell spans at columns k and k + 1, and the edges' crossings
+    are their differences."""
+    t, j = wp.tid()
+    i = t + row0
+    nz, ny, nx = f.shape[0], f.shape[1], f.shape[2]
+    i1 = wp.min(i + 1, nz - 1)
+    j1 = wp.min(j + 1, ny - 1)
+    cells = wp.where(i1 > i and j1 > j, 1, 0)
+    nv = int(0)  # noqa: UP018
+    nt = int(0)  # noqa: UP018
+    low = _column_signs(f, i, i1, j, j1, 0)
+    for k in range(nx):
+        k1 = wp.min(k + 1, nx - 1)  # the last column: itself, no x crossing and no cell
+        high = _column_signs(f, i, i1, j, j1, k1)
+        b = ((low ^ high) & 1) | ((((low >> 2) ^ low) & 1) << 1) | ((((low >> 4) ^ low) & 1) << 2)
+        code = low | (high << 1)
+        n = (tri_start[code + 1] - tri_start[code]) * cells * wp.where(k1 > k, 1, 0)
+        codes[i, j, k] = wp.uint8(b | (n << 3))
+        nv += _bits_count(b)
+        nt += n
+        low = high
+    vrow[i, j] = nv
+    trow[i, j] = nt
+
+
+@wp.func
+def _advance(codes: wp.array3d(dtype=wp.uint8), i: int, j: int, pos: int, count: int, k: int):
+    """(k, count + vertices of nodes ``pos .. k - 1`` of row (i, j)): a lazy running count."""
+    c = int(count)
+    for m in range(pos, k):
+        c += _bits_count(int(codes[i, j, m]) & 7)
+    return k, c
+
+
+@wp.kernel
+def emit_rows_kernel(
+    f: wp.array3d(dtype=float),
+    codes: wp.array3d(dtype=wp.uint8),
+    vbase: wp.array2d(dtype=int),
+    tbase: wp.array2d(dtype=int),
+    tri_start: wp.array(dtype=int),
+    tri_edges: wp.array(dtype=int),
+    edge_node: wp.array2d(dtype=int),
+    origin: wp.vec3d,
+    h: float,
+    z0: int,
+    row0: int,
+    points: wp.array(dtype=wp.vec3),
+    faces: wp.array2d(dtype=wp.int32),
+):
+    """Per row ``(row0 + t, j)``: its nodes' vertices (mm, at grid row ``z0 + t``) and its
+    cells' triangles, at the row's first ids ``vbase`` / ``tbase`` plus running counts;
+    bitwise :func:`emit_kernel`'s output.
+
+    Nodes with code 0 (no crossing edge, no triangle: most of them) cost one byte read. The
+    four rows a cell touches (this one, y + 1, z + 1, both: slots ``2 dz + dy``) each keep a
+    running vertex count, the other three advanced lazily to the cell's column when it has
+    triangles; a triangle corner on node (i + dz, j + dy, k + dx) is its row's first id + the
+    count before column k + dx + the rank of its edge's axis among the node's crossings."""
+    t, j = wp.tid()
+    i = t + row0
+    nz, ny, nx = f.shape[0], f.shape[1], f.shape[2]
+    i1 = wp.min(i + 1, nz - 1)
+    j1 = wp.min(j + 1, ny - 1)
+    cells = i1 > i and j1 > j
+    base00 = vbase[i, j]
+    base01 = vbase[i, j1]
+    base10 = vbase[i1, j]
+    base11 = vbase[i1, j1]
+    n00 = int(0)  # noqa: UP018 -- vertices of this row before column k
+    pos01 = int(0)  # noqa: UP018 -- the other rows' lazy counts: column, vertices before it
+    n01 = int(0)  # noqa: UP018
+    pos10 = int(0)  # noqa: UP018
+    n10 = int(0)  # noqa: UP018
+    pos11 = int(0)  # noqa: UP018
+    n11 = int(0)  # noqa: UP018
+    tri = int(tbase[i, j])
+    y = float(j)
+    z = float(t + z0)
+    for k in range(nx):
+        c = int(codes[i, j, k])
+        if c != 0:
+            b = c & 7
+            if b != 0:
+                out = int(base00 + n00)
+                f0 = f[i, j, k]
+                x = float(k)
+                if b & 1:
+                    points[out] = _to_mm(origin, h, x + _fraction(f0, f[i, j, k + 1]), y, z)
+                    out += 1
+                if b & 2:
+                    points[out] = _to_mm(origin, h, x, y + _fraction(f0, f[i, j + 1, k]), z)
+                    out += 1
+                if b & 4:
+                    points[out] = _to_mm(origin, h, x, y, z + _fraction(f0, f[i + 1, j, k]))
+            nt = c >> 3
+            if cells and nt > 0:
+                pos01, n01 = _advance(codes, i, j1, pos01, n01, k)
+                pos10, n10 = _advance(codes, i1, j, pos10, n10, k)
+                pos11, n11 = _advance(codes, i1, j1, pos11, n11, k)
+                # crossing bits of the cell's x-low and x-high nodes in the four rows
+                lo01 = int(codes[i, j1, k]) & 7
+                lo10 = int(codes[i1, j, k]) & 7
+                lo11 = int(codes[i1, j1, k]) & 7
+                start = tri_start[_case(f, i, j, k)]
+                for q in range(nt):
+                    for s in range(3):
+                        e = tri_edges[3 * (start + q) + s]
+                        dx = edge_node[e, 0]
+                        slot = 2 * edge_node[e, 2] + edge_node[e, 1]
+                        first = base00 + n00
+                        node = b
+                        if slot == 1:
+                            first = base01 + n01
+                            node = lo01
+                        elif slot == 2:
+                            first = base10 + n10
+                            node = lo10
+                        elif slot == 3:
+                            first = base11 + n11
+                            node = lo11
+                        if dx != 0:  # the next column: past this node's vertices
+                            first += _bits_count(node)
+                            if slot == 0:
+                                node = int(codes[i, j, k + 1]) & 7
+                            elif slot == 1:
+                                node = int(codes[i, j1, k + 1]) & 7
+                            elif slot == 2:
+                                node = int(codes[i1, j, k + 1]) & 7
+                            else:
+                                node = int(codes[i1, j1, k + 1]) & 7
+                        rank = _bits_count(node & ((1 << edge_node[e, 3]) - 1))
+                        faces[tri + q, s] = first + rank
+                tri += nt
+            n00 += _bits_count(b)

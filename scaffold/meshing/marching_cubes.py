@@ -111,8 +111,14 @@ def _fused_tables(device: str):
     )
 
 
-def fused_extract(field, origin=(0.0, 0.0, 0.0), voxel: float = 1.0, z0: int = 0):
+def fused_extract(
+    field, origin=(0.0, 0.0, 0.0), voxel: float = 1.0, z0: int = 0, *, threads: int | None = None
+):
     """Marching cubes in two kernels on the field's device; the mesh stays there.
+
+    On CUDA one thread per node, with prefix sums over the nodes; on the CPU one thread per
+    (z, y) row (:func:`_fused_extract_rows`), the grid's z slabs in parallel threads. Both give
+    bitwise the same vertices and faces, in the same order.
 
     Parameters
     ----------
@@ -121,6 +127,9 @@ def fused_extract(field, origin=(0.0, 0.0, 0.0), voxel: float = 1.0, z0: int = 0
     origin : (3,) float [mm]
         Position of node (x, y, z) = (0, 0, 0) of the *grid*; the field starts at grid row ``z0``.
     voxel : float [mm]
+    threads : int, optional
+        CPU only: z slabs launched in parallel (default one per core; each slab gives the
+        same ids and values as one launch over the grid).
 
     Returns
     -------
@@ -134,7 +143,6 @@ def fused_extract(field, origin=(0.0, 0.0, 0.0), voxel: float = 1.0, z0: int = 0
         If the field has 2^31 nodes or more, or the mesh would (int32 indices): mesh it in
         bricks (``--max-memory``).
     """
-    from kernels import isosurface as iso
     from scaffold.runtime.device import warp
 
     wp = warp()
@@ -146,7 +154,22 @@ def fused_extract(field, origin=(0.0, 0.0, 0.0), voxel: float = 1.0, z0: int = 0
             "mesh in bricks (--max-memory)"
         )
     if isinstance(field, np.ndarray):
-        field = wp.array(np.ascontiguousarray(field, dtype=np.float32), dtype=float, device="cpu")
+        data = np.ascontiguousarray(field, dtype=np.float32)
+        field = wp.array(data, dtype=float, device="cpu", copy=False)  # shared, not copied
+    dev = field.device
+    if str(dev).startswith("cpu"):
+        return _fused_extract_rows(field, origin, voxel, z0, threads=threads)
+    return _fused_extract_nodes(field, origin, voxel, z0)
+
+
+def _fused_extract_nodes(field, origin, voxel: float, z0: int):
+    """:func:`fused_extract` with one thread per node and per-node prefix sums (CUDA)."""
+    from kernels import isosurface as iso
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nz, ny, nx = field.shape
+    nodes = nz * ny * nx
     dev = field.device
     tri_start, tri_edges, edge_node = _fused_tables(str(dev))
     codes = wp.empty(field.shape, dtype=wp.uint8, device=dev)
@@ -194,6 +217,64 @@ def fused_extract(field, origin=(0.0, 0.0, 0.0), voxel: float = 1.0, z0: int = 0
     return points, faces
 
 
+def _fused_extract_rows(field, origin, voxel: float, z0: int, *, threads: int | None = None):
+    """:func:`fused_extract` on the CPU: one thread per (z, y) row of nodes, z slabs of rows in
+    parallel threads (:func:`scaffold.fields.solid.launch_z`).
+
+    A counting pass writes each node's code (one byte) and each row's vertex and triangle
+    totals; their exclusive prefix sums over the rows (NumPy, one int per row) give each row's
+    first ids; an emitting pass sweeps each row with running counts. Ids are global, so a cell
+    on a slab's top reads the next slab's first row with the ids that slab writes there: the
+    slabs join without a seam and the mesh is bitwise one launch's.
+    """
+    from kernels import isosurface as iso
+    from scaffold.fields.solid import launch_z
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nz, ny, nx = field.shape
+    dev = field.device
+    tri_start, tri_edges, edge_node = _fused_tables(str(dev))
+    codes = wp.empty(field.shape, dtype=wp.uint8, device=dev)
+    vrow = wp.empty((nz, ny), dtype=int, device=dev)
+    trow = wp.empty((nz, ny), dtype=int, device=dev)
+    launch_z(
+        iso.count_rows_kernel, (nz, ny), [field, tri_start], [], [codes, vrow, trow], dev,
+        threads=threads,
+    )  # fmt: skip
+    bases = []
+    for counts in (vrow.numpy(), trow.numpy()):
+        first = np.cumsum(counts.ravel(), dtype=np.int64)
+        total = int(first[-1]) if len(first) else 0
+        first -= counts.ravel()
+        bases.append((first, total))
+    (vfirst, nv), (tfirst, nt) = bases
+    del vrow, trow
+    if nv >= 2**31 or nt >= 2**31:
+        raise ValueError(
+            f"the mesh has {nv:,} vertices and {nt:,} triangles, over int32 indices: "
+            "mesh in bricks (--max-memory)"
+        )
+    points = wp.empty(nv, dtype=wp.vec3, device=dev)
+    faces = wp.empty((nt, 3), dtype=wp.int32, device=dev)
+    if nt:
+        as_rows = lambda a: wp.array(a.astype(np.int32).reshape(nz, ny), dtype=int, device=dev)  # noqa: E731
+        launch_z(
+            iso.emit_rows_kernel,
+            (nz, ny),
+            [
+                field, codes, as_rows(vfirst), as_rows(tfirst), tri_start, tri_edges, edge_node,
+                wp.vec3d(*map(float, origin)), float(voxel),
+            ],
+            [],
+            [points, faces],
+            dev,
+            threads=threads,
+            z0=int(z0),
+        )  # fmt: skip
+    return points, faces
+
+
 def to_host(array) -> np.ndarray:
     """A Warp array's contents as a NumPy array in host memory (a view on the CPU)."""
     return array.numpy()
@@ -225,11 +306,10 @@ def vtk_available() -> bool:
 
 
 def default_mesher(device: str) -> str:
-    """``'fused'`` on CUDA; on the CPU ``'vtk'`` (flying edges, several times faster) when the
-    ``fast`` extra is installed, else ``'skimage'``."""
-    if str(device).startswith("cuda"):
-        return "fused"
-    return "vtk" if vtk_available() else "skimage"
+    """``'fused'`` on every device: this package's kernels, on CUDA one thread per node, on the
+    CPU one thread per row in z slabs over all cores (faster there than VTK's flying edges,
+    and no extra to install); the same mesh everywhere."""
+    return "fused"
 
 
 def index_to_mm(index_xyz: np.ndarray, grid: Grid, z0: int = 0) -> np.ndarray:

@@ -414,3 +414,167 @@ def level_counts_kernel(
     wp.atomic_add(counts, 1, s0)
     wp.atomic_add(counts, 2, s1)
     wp.atomic_add(counts, 3, s2)
+
+
+# --------------------------------------------- runs of one phase, and their connected pieces
+# A phase (solid ``f <= 0`` or void ``f > 0``) is stored as runs along x of each (z, y) row;
+# 6-connected pieces are runs joined by union-find where runs of the same phase in the rows
+# below (y - 1) and behind (z - 1) share a column. Runs are numbered in raster order, and a
+# union keeps the smaller number as the root, so each piece's root is its first run in raster
+# order (the order SciPy's ``ndimage.label`` numbers pieces in).
+
+
+@wp.func
+def in_phase(v: float, phase: int) -> bool:
+    """Whether a node of value ``v`` is in ``phase``: 1 solid (``v <= 0``), 0 void."""
+    return (v <= 0.0) == (phase == 1)
+
+
+@wp.kernel
+def phase_runs_kernel(
+    field: wp.array3d(dtype=float),
+    phase: int,
+    z0: int,
+    zw: int,
+    first: wp.array2d(dtype=int),
+    emit: int,
+    counts: wp.array2d(dtype=int),
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+):
+    """Runs of ``phase`` along each (z, y) row: with ``emit`` 0, their number per row into
+    ``counts``; with ``emit`` 1, each run's first and one-past-last x into ``starts`` /
+    ``ends`` from the row's ``first`` index. ``z0`` is unused (slab launch parameters)."""
+    t, j = wp.tid()
+    i = t + zw
+    nx = field.shape[2]
+    n = int(0)  # noqa: UP018
+    out = int(0)  # noqa: UP018
+    if emit != 0:
+        out = first[i, j]
+    inside = bool(False)
+    for k in range(nx):
+        now = in_phase(field[i, j, k], phase)
+        if now and not inside:
+            if emit != 0:
+                starts[out + n] = k
+            n += 1
+        if inside and not now and emit != 0:
+            ends[out + n - 1] = k
+        inside = now
+    if inside and emit != 0:
+        ends[out + n - 1] = nx
+    if emit == 0:
+        counts[i, j] = n
+
+
+@wp.func
+def find_root(parent: wp.array(dtype=int), r: int) -> int:
+    """Root of run ``r``, halving the path (each visited run then points to its grandparent)."""
+    x = int(r)
+    while parent[x] != x:
+        g = parent[parent[x]]
+        parent[x] = g
+        x = g
+    return x
+
+
+@wp.func
+def unite(parent: wp.array(dtype=int), a: int, b: int):
+    """Join the pieces of runs ``a`` and ``b``; the smaller root stays the root."""
+    ra = find_root(parent, a)
+    rb = find_root(parent, b)
+    if ra < rb:
+        parent[rb] = ra
+    elif rb < ra:
+        parent[ra] = rb
+
+
+@wp.func
+def unite_rows(
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+    parent: wp.array(dtype=int),
+    a0: int,
+    a1: int,
+    b0: int,
+    b1: int,
+):
+    """Join runs ``a0 .. a1 - 1`` of one row with the runs ``b0 .. b1 - 1`` of a neighbouring
+    row that share a column with them (one sweep of both sorted lists)."""
+    p = int(a0)
+    q = int(b0)
+    while p < a1 and q < b1:
+        if starts[p] < ends[q] and starts[q] < ends[p]:
+            unite(parent, p, q)
+        if ends[p] < ends[q]:
+            p += 1
+        else:
+            q += 1
+
+
+@wp.kernel
+def unite_runs_kernel(
+    first: wp.array2d(dtype=int),
+    counts: wp.array2d(dtype=int),
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+    z0: int,
+    zw: int,
+    parent: wp.array(dtype=int),
+):
+    """One thread per z plane ``zw + t``: its rows' runs joined to the row below (y - 1) and,
+    except on the launch's first plane, to the plane behind (z - 1). A launch touches only
+    the runs of its own planes, so z slabs run in parallel; the slabs' first planes are
+    joined afterwards (:func:`unite_planes_kernel`). ``z0`` is unused."""
+    t = wp.tid()
+    i = t + zw
+    for j in range(first.shape[1]):
+        a0 = first[i, j]
+        a1 = a0 + counts[i, j]
+        if a1 > a0:
+            if j > 0:
+                unite_rows(starts, ends, parent, a0, a1, first[i, j - 1], a0)
+            if t > 0:
+                b0 = first[i - 1, j]
+                unite_rows(starts, ends, parent, a0, a1, b0, b0 + counts[i - 1, j])
+
+
+@wp.kernel
+def unite_planes_kernel(
+    first: wp.array2d(dtype=int),
+    counts: wp.array2d(dtype=int),
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+    planes: wp.array(dtype=int),
+    parent: wp.array(dtype=int),
+):
+    """Join the runs of each plane in ``planes`` to the plane behind it (z - 1)."""
+    i = planes[wp.tid()]
+    for j in range(first.shape[1]):
+        a0 = first[i, j]
+        b0 = first[i - 1, j]
+        unite_rows(starts, ends, parent, a0, a0 + counts[i, j], b0, b0 + counts[i - 1, j])
+
+
+@wp.kernel
+def set_runs_kernel(
+    first: wp.array2d(dtype=int),
+    counts: wp.array2d(dtype=int),
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+    z0: int,
+    zw: int,
+    flagged: wp.array(dtype=wp.uint8),
+    sign: float,
+    field: wp.array3d(dtype=float),
+):
+    """Per (z, y) row: the nodes of its ``flagged`` runs set to ``sign * max(|f|, 1e-6)``
+    (void for ``sign`` 1, solid for -1). ``z0`` is unused."""
+    t, j = wp.tid()
+    i = t + zw
+    r0 = first[i, j]
+    for r in range(r0, r0 + counts[i, j]):
+        if flagged[r] != wp.uint8(0):
+            for k in range(starts[r], ends[r]):
+                field[i, j, k] = sign * wp.max(wp.abs(field[i, j, k]), 1.0e-6)

@@ -125,3 +125,67 @@ def stl_rows(
         rows[t, 3 + i] = a[i]
         rows[t, 6 + i] = b[i]
         rows[t, 9 + i] = c[i]
+
+
+@wp.kernel
+def out_degrees(faces: wp.array2d(dtype=wp.int32), degree: wp.array(dtype=int)):
+    """Directed edges leaving each vertex (``a -> b`` for each side of each face)."""
+    t, s = wp.tid()
+    wp.atomic_add(degree, faces[t, s], 1)
+
+
+@wp.kernel
+def out_neighbours(
+    faces: wp.array2d(dtype=wp.int32),
+    offsets: wp.array(dtype=int),
+    fill: wp.array(dtype=int),
+    targets: wp.array(dtype=int),
+):
+    """Each directed edge ``a -> b`` stored as ``b`` in ``a``'s slice of ``targets``
+    (from ``offsets[a]``; ``fill`` counts the slots taken)."""
+    t, s = wp.tid()
+    a = faces[t, s]
+    b = faces[t, (s + 1) % 3]
+    slot = wp.atomic_add(fill, a, 1)
+    targets[offsets[a] + slot] = b
+
+
+@wp.func
+def _occurrences(targets: wp.array(dtype=int), lo: int, hi: int, v: int) -> int:
+    n = int(0)  # noqa: UP018
+    for m in range(lo, hi):
+        if targets[m] == v:
+            n += 1
+    return n
+
+
+@wp.kernel
+def edge_pairing(
+    offsets: wp.array(dtype=int),
+    targets: wp.array(dtype=int),
+    z0: int,
+    zw: int,
+    counts: wp.array(dtype=int),
+):
+    """Per vertex ``a = zw + t`` (``z0`` unused: slab launch parameters): adds to ``counts``
+    [directed edges ``a -> b`` that are repeated or whose reverse ``b -> a`` does not occur
+    exactly once, undirected edges ``{a, b}`` first seen at ``a``]. A mesh is closed and
+    consistently wound exactly when the first count is 0."""
+    a = zw + wp.tid()
+    lo = offsets[a]
+    hi = offsets[a + 1]
+    bad = int(0)  # noqa: UP018
+    edges = int(0)  # noqa: UP018
+    for m in range(lo, hi):
+        b = targets[m]
+        same = _occurrences(targets, lo, hi, b)
+        back = _occurrences(targets, offsets[b], offsets[b + 1], a)
+        if same != 1 or back != 1:
+            bad += 1
+        first = True  # no earlier a -> b (that one counts the edge)
+        if same != 1:
+            first = _occurrences(targets, lo, m, b) == 0
+        if first and (a < b or back == 0):
+            edges += 1
+    wp.atomic_add(counts, 0, bad)
+    wp.atomic_add(counts, 1, edges)

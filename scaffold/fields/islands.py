@@ -1,5 +1,6 @@
 """Loose solid pieces and closed pores of a solid function, found and removed on its
-grid (6-connected labels: SciPy on the host, Warp union-find where the field lives).
+grid (6-connected pieces: runs along x joined by union-find on the host's CPU cores, Warp
+union-find over the nodes where the field lives on a GPU).
 """
 
 from __future__ import annotations
@@ -50,15 +51,21 @@ def remove_islands(field, grid: Grid, *, keep: bool = False) -> Islands:
     Parameters
     ----------
     field : (nz, ny, nx) float32 ndarray, or wp.array3d
-        Solid function (modified in place unless ``keep``). An ndarray is labelled by SciPy; a
-        Warp array where it is, by union-find (:mod:`kernels.components`; the same pieces as
-        SciPy's on Warp's CPU and on CUDA, tested on an H100).
+        Solid function (modified in place unless ``keep``). An ndarray is labelled as runs
+        along x joined by union-find, z slabs in parallel on the CPU (:func:`phase_pieces`);
+        a Warp array where it is, by union-find over the nodes (:mod:`kernels.components`).
+        Both give the same pieces as SciPy's labels (tested; on CUDA on an H100).
     grid : Grid
     keep : bool
         Only count them.
     """
     if not isinstance(field, np.ndarray):
         return _remove_islands_device(field, grid, keep)
+    return _remove_islands_runs(field, grid, keep)
+
+
+def _remove_islands_scipy(field: np.ndarray, grid: Grid, keep: bool) -> Islands:
+    """:func:`remove_islands` by SciPy's labels of the nodes (the reference of the tests)."""
     from scipy import ndimage
 
     cell = grid.voxel**3
@@ -83,6 +90,157 @@ def remove_islands(field, grid: Grid, *, keep: bool = False) -> Islands:
         cavities, cavity_nodes = int(enclosed.sum()), int(mask.sum())
         if cavities and not keep:
             field[mask] = -np.maximum(np.abs(field[mask]), 1e-6)
+    return Islands(
+        count=count,
+        volume_mm3=loose * cell,
+        removed=not keep,
+        cavities=cavities,
+        cavity_volume_mm3=cavity_nodes * cell,
+    )
+
+
+@dataclass(frozen=True)
+class PhasePieces:
+    """The 6-connected pieces of one phase of a field, as runs along x.
+
+    Attributes
+    ----------
+    first, counts : (nz, ny) int32
+        Each row's first run and its number of runs (runs in raster order).
+    starts, ends : (R,) int32
+        Each run's first x and one past its last.
+    root : (R,) int32
+        Each run's piece, named by its first run in raster order.
+    """
+
+    first: np.ndarray
+    counts: np.ndarray
+    starts: np.ndarray
+    ends: np.ndarray
+    root: np.ndarray
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return self.ends - self.starts
+
+    def sizes(self) -> np.ndarray:
+        """(R,) nodes of the piece each run names (0 for runs that are not roots)."""
+        return np.bincount(self.root, weights=self.lengths, minlength=len(self.root)).astype(
+            np.int64
+        )
+
+
+def phase_pieces(field: np.ndarray, phase: int, *, threads: int | None = None) -> PhasePieces:
+    """Pieces of ``phase`` (1 solid ``f <= 0``, 0 void) of a field on the host, 6-connected.
+
+    Runs along x are found per row and joined by union-find to the runs of the rows below and
+    behind that share a column (:mod:`kernels.fields`), z slabs in parallel threads, then the
+    slabs' first planes to the slab before. Each piece is named by its first run in raster
+    order, so pieces come in the order SciPy's ``ndimage.label`` numbers them.
+    """
+    from kernels import fields as kf
+    from scaffold.fields.solid import launch_z, z_slabs
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nz, ny, _ = field.shape
+    data = np.ascontiguousarray(field, dtype=np.float32)
+    f = wp.array(data, dtype=float, device="cpu", copy=False)
+    counts = wp.zeros((nz, ny), dtype=int, device="cpu")
+    none = wp.empty(0, dtype=int, device="cpu")
+    launch_z(
+        kf.phase_runs_kernel, (nz, ny), [f, phase], [counts, 0], [counts, none, none], "cpu",
+        threads=threads,
+    )  # fmt: skip
+    c = counts.numpy()
+    first = np.zeros(nz * ny, np.int64)
+    np.cumsum(c.ravel()[:-1], out=first[1:])
+    runs = int(first[-1] + c.ravel()[-1]) if len(first) else 0
+    if runs >= 2**31:
+        raise ValueError(f"{runs:,} runs of one phase are over int32 indices: use --max-memory")
+    first = wp.array(first.astype(np.int32).reshape(nz, ny), dtype=int, device="cpu")
+    starts = wp.empty(max(runs, 1), dtype=int, device="cpu")
+    ends = wp.empty(max(runs, 1), dtype=int, device="cpu")
+    launch_z(
+        kf.phase_runs_kernel, (nz, ny), [f, phase], [first, 1], [counts, starts, ends], "cpu",
+        threads=threads,
+    )  # fmt: skip
+    parent = wp.array(np.arange(max(runs, 1), dtype=np.int32), dtype=int, device="cpu")
+    head = [first, counts, starts, ends]
+    launch_z(kf.unite_runs_kernel, (nz,), head, [], [parent], "cpu", threads=threads)
+    seams = [a for a, _ in z_slabs(nz, "cpu", threads=threads)[1:]]
+    if seams:
+        planes = wp.array(seams, dtype=int, device="cpu")
+        wp.launch(
+            kf.unite_planes_kernel, dim=len(seams), inputs=[*head, planes], outputs=[parent],
+            device="cpu",
+        )  # fmt: skip
+    root = parent.numpy()[:runs]
+    while True:  # pointer jumping to the roots (parents never point past their run)
+        up = root[root]
+        if np.array_equal(up, root):
+            break
+        root = up
+    return PhasePieces(
+        first=first.numpy(), counts=c, starts=starts.numpy()[:runs], ends=ends.numpy()[:runs],
+        root=root,
+    )  # fmt: skip
+
+
+def _set_runs(field: np.ndarray, pieces: PhasePieces, flagged: np.ndarray, sign: float, threads):
+    """Nodes of the runs ``flagged`` set to ``sign * max(|f|, 1e-6)``, in place."""
+    from kernels import fields as kf
+    from scaffold.fields.solid import launch_z
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nz, ny, _ = field.shape
+    f = wp.array(field, dtype=float, device="cpu", copy=False)
+    arrays = [
+        wp.array(a, dtype=int, device="cpu")
+        for a in (pieces.first, pieces.counts, pieces.starts, pieces.ends)
+    ]
+    launch_z(
+        kf.set_runs_kernel, (nz, ny), arrays,
+        [wp.array(flagged.view(np.uint8), dtype=wp.uint8, device="cpu"), float(sign)], [f],
+        "cpu", threads=threads,
+    )  # fmt: skip
+
+
+def _remove_islands_runs(field: np.ndarray, grid: Grid, keep: bool, threads=None) -> Islands:
+    """:func:`remove_islands` on the host, by runs (:func:`phase_pieces`): the same pieces and
+    the same changed values as :func:`_remove_islands_scipy`, in the same order (loose solid
+    first, then the void, loose pieces included, is labelled)."""
+    if field.dtype != np.float32 or not field.flags.c_contiguous:
+        raise TypeError(f"remove_islands takes a C-contiguous float32 field, got {field.dtype}")
+    cell = grid.voxel**3
+    nz, ny, nx = field.shape
+    solid = phase_pieces(field, 1, threads=threads)
+    roots = solid.root == np.arange(len(solid.root))
+    loose, count = 0, 0
+    if roots.sum() > 1:
+        sizes = solid.sizes()
+        main = int(np.argmax(sizes))  # ties: the first in raster order, as SciPy's labels
+        loose, count = int(sizes.sum() - sizes[main]), int(roots.sum()) - 1
+        if not keep:
+            _set_runs(field, solid, solid.root != main, 1.0, threads)
+    del solid
+    void = phase_pieces(field, 0, threads=threads)
+    roots = void.root == np.arange(len(void.root))
+    cavities, cavity_nodes = 0, 0
+    if roots.sum() > 1:
+        rows = np.repeat(np.arange(nz * ny), void.counts.ravel())
+        i, j = rows // ny, rows % ny
+        edge = (i == 0) | (i == nz - 1) | (j == 0) | (j == ny - 1)
+        edge |= (void.starts == 0) | (void.ends == nx)
+        outside = np.zeros(len(void.root), bool)
+        outside[void.root[edge]] = True
+        enclosed = roots & ~outside
+        cavities = int(enclosed.sum())
+        if cavities:
+            cavity_nodes = int(void.sizes()[enclosed].sum())
+            if not keep:
+                _set_runs(field, void, enclosed[void.root], -1.0, threads)
     return Islands(
         count=count,
         volume_mm3=loose * cell,

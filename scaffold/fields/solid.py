@@ -54,6 +54,17 @@ def cpu_threads() -> int:
     )
 
 
+def z_slabs(nz: int, device, *, threads: int | None = None) -> list[tuple[int, int]]:
+    """The z slabs ``[(first row, end row), ...]`` :func:`launch_z` splits ``nz`` rows into:
+    one per thread on the CPU (``threads``, default one per core) when there are at least two
+    rows a thread, else (and on CUDA) one."""
+    n = threads or cpu_threads()
+    if not str(device).startswith("cpu") or n == 1 or nz < 2 * n:
+        return [(0, nz)]
+    bounds = np.linspace(0, nz, n + 1).astype(int)
+    return [(int(bounds[t]), int(bounds[t + 1])) for t in range(n)]
+
+
 def launch_z(
     kernel,
     dim,
@@ -80,17 +91,16 @@ def launch_z(
     from concurrent.futures import ThreadPoolExecutor
 
     wp = warp()
-    n = threads or cpu_threads()
-    nz = int(dim[0])
-    if not str(device).startswith("cpu") or n == 1 or nz < 2 * n:
+    slabs = z_slabs(int(dim[0]), device, threads=threads)
+    if len(slabs) == 1:
         wp.launch(kernel, dim=dim, inputs=[*head, z0, row0, *tail], outputs=outputs, device=device)
         return
     wp.load_module(kernel.module, device=device)
-    bounds = np.linspace(0, nz, n + 1).astype(int)
+    n = len(slabs)
     parts = [[wp.zeros_like(o) for o in outputs] if private else outputs for _ in range(n)]
 
     def run(t):
-        a, b = int(bounds[t]), int(bounds[t + 1])
+        a, b = slabs[t]
         wp.launch(
             kernel,
             dim=(b - a, *dim[1:]),

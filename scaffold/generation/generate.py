@@ -647,9 +647,10 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
             wp.synchronize_device(field_arr.device)
             host = None
         else:
-            host = field_arr.numpy()
+            host = field_arr.numpy()  # on the CPU a view: cleaned in place
             islands = remove_islands(host, builder.grid, keep=keep_islands)
-            if (islands.count or islands.cavities) and islands.removed:
+            moved = not str(field_arr.device).startswith("cpu")
+            if moved and (islands.count or islands.cavities) and islands.removed:
                 field_arr = wp.array(host, dtype=float, device=device)
         builder.islands_time += time.perf_counter() - t_islands
         achieved = builder.measure(field_arr)

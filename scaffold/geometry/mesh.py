@@ -145,6 +145,18 @@ def check_mesh(mesh: Mesh) -> MeshCheck:
     """
     if mesh.on_device is not None:
         return _check_mesh_device(*mesh.on_device)
+    if 0 < len(mesh.vertices) < 2**31 and 3 * len(mesh.faces) < 2**31:
+        return _check_mesh_host_warp(mesh)
+    return _check_mesh_sorted(mesh)
+
+
+MAX_PAIRING_DEGREE = 64
+"""Most edges from one vertex for the linear check (its cost grows with the degree squared);
+meshes with more (wide fans) are checked by sorting."""
+
+
+def _check_mesh_sorted(mesh: Mesh) -> MeshCheck:
+    """:func:`check_mesh` by one NumPy sort of the directed edge keys."""
     from concurrent.futures import ThreadPoolExecutor
 
     from scipy.sparse import coo_matrix
@@ -209,6 +221,54 @@ def check_mesh(mesh: Mesh) -> MeshCheck:
     return MeshCheck(watertight=watertight, euler_number=euler, bodies=int(n_components))
 
 
+def _check_mesh_host_warp(mesh: Mesh) -> MeshCheck:
+    """:func:`check_mesh` on the host in Warp CPU passes, linear in the faces (no sort): each
+    vertex's outgoing edges are gathered (a count, a prefix sum, a fill), then every directed
+    edge ``a -> b`` must be the only one from ``a`` to ``b`` and ``b -> a`` must occur exactly
+    once (vertices in z slabs over the cores); the undirected edges are counted on the way.
+    Bodies by union-find, beside it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from kernels.meshes import edge_pairing, out_degrees, out_neighbours
+    from scaffold.fields.solid import launch_z
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    faces = mesh._host_warp[1]
+    nf, nv = faces.shape[0], len(mesh.vertices)
+    if nf == 0:
+        return MeshCheck(False, 0, 0)
+    degree = wp.zeros(nv, dtype=int, device="cpu")
+    wp.launch(out_degrees, dim=(nf, 3), inputs=[faces], outputs=[degree], device="cpu")
+    deg = degree.numpy()
+    if deg.max() > MAX_PAIRING_DEGREE:
+        return _check_mesh_sorted(mesh)
+    used = deg > 0  # each corner of a face starts one of its directed edges
+
+    def components():
+        flags = wp.array(used.view(np.uint8), dtype=wp.uint8, device="cpu")
+        return _bodies_union_find(faces, flags)
+
+    with ThreadPoolExecutor(1) as pool:
+        bodies = pool.submit(components)
+        offsets = np.zeros(nv + 1, np.int32)
+        np.cumsum(deg, out=offsets[1:])
+        offsets = wp.array(offsets, dtype=int, device="cpu")
+        targets = wp.empty(3 * nf, dtype=int, device="cpu")
+        degree.zero_()
+        wp.launch(
+            out_neighbours, dim=(nf, 3), inputs=[faces, offsets, degree], outputs=[targets],
+            device="cpu",
+        )  # fmt: skip
+        counts = wp.zeros(2, dtype=int, device="cpu")
+        launch_z(edge_pairing, (nv,), [offsets, targets], [], [counts], "cpu", private=True)
+        bad, edges = (int(v) for v in counts.numpy())
+        used_vertices, n_bodies = bodies.result()
+    return MeshCheck(
+        watertight=bad == 0, euler_number=used_vertices - edges + nf, bodies=int(n_bodies)
+    )
+
+
 def _check_mesh_device(points, faces) -> MeshCheck:
     """:func:`check_mesh` where the mesh is: Warp radix sorts of the directed edge keys,
     compared, and union-find over the edges (:mod:`kernels.components`)."""
@@ -261,7 +321,9 @@ def host_warp_arrays(vertices: np.ndarray, faces: np.ndarray):
     points = np.ascontiguousarray(vertices, dtype=np.float32)
     return (
         wp.array(points, dtype=wp.vec3, device="cpu", copy=False),
-        wp.array(np.ascontiguousarray(faces, dtype=np.int32), dtype=wp.int32, device="cpu"),
+        wp.array(
+            np.ascontiguousarray(faces, dtype=np.int32), dtype=wp.int32, device="cpu", copy=False
+        ),
     )
 
 

@@ -101,7 +101,7 @@ def write_stl(mesh: Mesh, fh) -> None:
     step = 1 << 20
     for start in range(0, len(mesh.faces), step):
         part = Mesh(mesh.vertices, mesh.faces[start : start + step])
-        fh.write(stl_records(part).tobytes())
+        fh.write(memoryview(stl_records(part)).cast("B"))  # the records' bytes, not a copy
 
 
 def write_stl_ascii(mesh: Mesh, fh) -> None:

@@ -10,6 +10,11 @@ area / volume checks. Warp's module cache is warmed first; each timing is the be
 
     python bench/bench_generate.py --nodes 128 200 --repeat 2
     python bench/bench_generate.py --domain-cost --nodes 256 --repeat 1   # issue 21: STL domain
+    python bench/bench_generate.py --fresh --hide-vtk --nodes 128 320 512  # issue 21: plain install
+
+``--fresh`` runs every case in a fresh interpreter (wall time with imports and start-up, CPU
+time, peak RSS); ``--hide-vtk`` makes VTK unimportable in the runs, as on a plain ``pip install``
+without the ``fast`` extra; ``--mesher`` times another marching-cubes backend for ours.
 """
 
 from __future__ import annotations
@@ -73,16 +78,26 @@ def baseline(
     return len(faces)
 
 
-def ours(nodes: int, out: Path, size: float = 10.0, cell: float = 2.5, porosity: float = 0.7):
+def ours(
+    nodes: int,
+    out: Path,
+    size: float = 10.0,
+    cell: float = 2.5,
+    porosity: float = 0.7,
+    mesher: str | None = None,
+):
     from scaffold.design.specs import Domain, Grid, Lattice
     from scaffold.generation.generate import generate
     from scaffold.io.mesh import export_mesh
 
     domain = Domain.box(size, size, size)
     grid = Grid.covering(domain, voxel=size / (nodes - 3))
-    result = generate(Lattice(surface="gyroid", porosity=porosity, cell_size=cell), domain, grid)
+    lattice = Lattice(surface="gyroid", porosity=porosity, cell_size=cell)
+    result = generate(lattice, domain, grid, mesher=mesher)
+    t = time.perf_counter()
     export_mesh(result.mesh, out)
-    return len(result.mesh.faces), result.report["timings_s"]
+    stages = {**result.report["timings_s"], "write": time.perf_counter() - t}
+    return len(result.mesh.faces), stages, result.report
 
 
 def best(fn, repeat):
@@ -96,24 +111,28 @@ def best(fn, repeat):
 
 _CHILD = """
 import json, sys, time
-t = time.perf_counter()
+{hide}t = time.perf_counter()
+c = time.process_time()
 {body}
 wall = time.perf_counter() - t
+cpu = time.process_time() - c
 peak = next(int(l.split()[1]) * 1024 for l in open('/proc/self/status') if l.startswith('VmHWM'))
-print(json.dumps({{"wall_s": wall, "peak_rss_bytes": peak, "extra": extra}}))
+print(json.dumps({{"wall_s": wall, "cpu_s": cpu, "peak_rss_bytes": peak, "extra": extra}}))
 """
 
+HIDE_VTK = "sys.modules['vtkmodules'] = None\nsys.modules['vtk'] = None\n"
+"""Makes VTK unimportable in a run (``import vtkmodules`` raises, ``find_spec`` gives None)."""
 
-def _child(body: str) -> dict:
-    """Run ``body`` in a fresh interpreter; its wall time (imports included), peak RSS and
-    ``extra`` (a dict it sets)."""
+
+def _child(body: str, hide_vtk: bool = False) -> dict:
+    """Run ``body`` in a fresh interpreter; its wall time (imports included), CPU time, peak
+    RSS and ``extra`` (a dict it sets)."""
     import json
     import subprocess
     import sys
 
-    proc = subprocess.run(
-        [sys.executable, "-c", _CHILD.format(body=body)], capture_output=True, text=True
-    )
+    code = _CHILD.format(body=body, hide=HIDE_VTK if hide_vtk else "")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if proc.returncode:
         raise RuntimeError(proc.stderr[-2000:])
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -171,6 +190,50 @@ def domain_cost(nodes: list[int], repeat: int) -> None:
             )
 
 
+def fresh(nodes: list[int], repeat: int, *, hide_vtk: bool, mesher: str | None) -> None:
+    """Ours and the naive script, each case in a fresh process (best of ``repeat`` by wall
+    time), with CPU time, peak RSS and our stages."""
+    import os
+
+    tmp = Path(tempfile.mkdtemp())
+    src = str(Path(__file__).resolve().parent)
+    head = f"sys.path.insert(0, {src!r})\nfrom pathlib import Path\nfrom bench_generate import "
+
+    def body(n: int, naive: bool) -> str:
+        if naive:
+            out = str(tmp / "b.stl")
+            return head + f"baseline\nextra = {{'triangles': baseline({n}, Path({out!r}))}}"
+        return head + (
+            f"ours\nf, st, rep = ours({n}, Path({str(tmp / 'o.stl')!r}), mesher={mesher!r})\n"
+            "extra = {'triangles': f, 'stages': st, 'mesher': rep['mesher'], "
+            "'watertight': rep['watertight'], 'volume': rep['solid_volume_mm3'], "
+            "'porosity': rep['porosity_voxel']}"
+        )
+
+    _child(body(48, False), hide_vtk)  # warm Warp's kernel cache
+    print("| nodes | run | wall s | CPU s | peak RSS GB | ratio (naive / ours, wall) | triangles "
+          "| our stages s | load avg |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for n in nodes:
+        rows = {}
+        for naive in (True, False):
+            runs = [_child(body(n, naive), hide_vtk) for _ in range(repeat)]
+            rows[naive] = min(runs, key=lambda r: r["wall_s"])
+        for naive in (True, False):
+            r = rows[naive]
+            x = r["extra"]
+            name = "naive script" if naive else f"generate ({x['mesher']})"
+            ratio = "" if naive else f"{rows[True]['wall_s'] / r['wall_s']:.2f}x"
+            st = ", ".join(f"{k} {v:.2f}" for k, v in x.get("stages", {}).items())
+            if not naive:
+                st += f"; watertight {x['watertight']}, volume {x['volume']:.4f} mm3"
+            print(
+                f"| {n}^3 | {name} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | "
+                f"{r['peak_rss_bytes'] / 1e9:.2f} | {ratio} | {x['triangles']:,} | {st} | "
+                f"{os.getloadavg()[0]:.2f} |"
+            )
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--nodes", type=int, nargs="+", default=[128, 200])
@@ -185,13 +248,34 @@ def main():
         action="store_true",
         help="also time a baseline doing our whole job: SciPy cleanup and trimesh's checks",
     )
+    ap.add_argument(
+        "--fresh",
+        action="store_true",
+        help="each case in a fresh process: wall (imports included), CPU time, peak RSS",
+    )
+    ap.add_argument(
+        "--hide-vtk", action="store_true", help="VTK unimportable, as on a plain install"
+    )
+    ap.add_argument("--mesher", default=None, help="marching-cubes backend for ours")
     args = ap.parse_args()
+    if args.hide_vtk:
+        import sys
+
+        sys.modules["vtkmodules"] = sys.modules["vtk"] = None
 
     import warp as wp
 
     import scaffold
 
-    ours(48, Path(tempfile.mkdtemp()) / "warm.stl")  # warm Warp's kernel cache
+    if args.fresh:
+        print(
+            f"# generate vs naive, fresh processes — {platform.processor() or platform.machine()}"
+            f", warp {wp.__version__}, warp-scaffold {scaffold.__version__}, "
+            f"{'VTK hidden, ' if args.hide_vtk else ''}{time.strftime('%Y-%m-%d')}"
+        )
+        fresh(args.nodes, args.repeat, hide_vtk=args.hide_vtk, mesher=args.mesher)
+        return
+    ours(48, Path(tempfile.mkdtemp()) / "warm.stl", mesher=args.mesher)  # warm Warp's cache
     if args.domain_cost:
         print(
             "# STL domain vs analytic domain vs naive — "
@@ -213,7 +297,9 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.nodes:
             tb, fb = best(lambda n=n: baseline(n, Path(tmp) / "b.stl"), args.repeat)
-            to, (fo, stages) = best(lambda n=n: ours(n, Path(tmp) / "o.stl"), args.repeat)
+            to, (fo, stages, _) = best(
+                lambda n=n: ours(n, Path(tmp) / "o.stl", mesher=args.mesher), args.repeat
+            )
             st = ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
             print(f"| {n}^3 | {tb:.2f} | {to:.2f} | {tb / to:.2f}x | {fo:,} / {fb:,} | {st} |")
             if args.checked:

@@ -452,7 +452,7 @@ def phase_runs_kernel(
     out = int(0)  # noqa: UP018
     if emit != 0:
         out = first[i, j]
-    inside = bool(False)
+    inside = bool(False)  # noqa: UP018 -- a Warp bool the loop reassigns
     for k in range(nx):
         now = in_phase(field[i, j, k], phase)
         if now and not inside:

@@ -203,11 +203,13 @@ def _vertex_id(
 
 
 @wp.func
-def _to_mm(origin: wp.vec3d, h: float, x: float, y: float, z: float) -> wp.vec3:
+def _to_mm(origin: wp.vec3d, h: wp.float64, x: float, y: float, z: float) -> wp.vec3:
+    """Index units to mm, in float64 then rounded once: bitwise
+    :func:`scaffold.meshing.marching_cubes.index_to_mm` and a brick seam's plane height."""
     return wp.vec3(
-        wp.float32(origin[0] + wp.float64(x) * wp.float64(h)),
-        wp.float32(origin[1] + wp.float64(y) * wp.float64(h)),
-        wp.float32(origin[2] + wp.float64(z) * wp.float64(h)),
+        wp.float32(origin[0] + wp.float64(x) * h),
+        wp.float32(origin[1] + wp.float64(y) * h),
+        wp.float32(origin[2] + wp.float64(z) * h),
     )
 
 
@@ -229,7 +231,7 @@ def emit_kernel(
     tri_edges: wp.array(dtype=int),
     edge_node: wp.array2d(dtype=int),
     origin: wp.vec3d,
-    h: float,
+    h: wp.float64,
     z0: int,
     points: wp.array(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.int32),
@@ -360,7 +362,7 @@ def emit_rows_kernel(
     tri_edges: wp.array(dtype=int),
     edge_node: wp.array2d(dtype=int),
     origin: wp.vec3d,
-    h: float,
+    h: wp.float64,
     z0: int,
     row0: int,
     points: wp.array(dtype=wp.vec3),

@@ -86,15 +86,49 @@ def test_exact_zeros_give_no_zero_area_triangle():
     assert got.euler_number == trimesh.Trimesh(mesh.vertices, mesh.faces).euler_number
 
 
+def _fused_nodes(f):
+    """The per-node kernels (CUDA's form), run on Warp's CPU."""
+    from scaffold.meshing.marching_cubes import _fused_extract_nodes
+    from scaffold.runtime.device import warp
+
+    points, faces = _fused_extract_nodes(
+        warp().array(f, dtype=float, device="cpu"), (0.0, 0.0, 0.0), 1.0, 0
+    )
+    return Mesh(points.numpy(), faces.numpy())
+
+
 def test_slabs_of_the_prefix_sums_give_bitwise_the_same_mesh(monkeypatch):
     import scaffold.meshing.marching_cubes as meshing
 
     f = _closed_gyroid(40)
-    whole = _fused(f)
+    whole = _fused_nodes(f)
     monkeypatch.setattr(meshing, "FUSED_SLAB_NODES", 3 * 40 * 40 + 7)  # 3 rows a slab
-    sliced = _fused(f)
+    sliced = _fused_nodes(f)
     np.testing.assert_array_equal(sliced.vertices, whole.vertices)
     np.testing.assert_array_equal(sliced.faces, whole.faces)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3, 7, 19])
+@pytest.mark.parametrize("case", ["gyroid", "noise", "zeros", "open"])
+def test_cpu_rows_in_slabs_give_the_whole_grid_mesh(case, threads):
+    """The CPU's row kernels in z slabs of any size (down to two planes a slab, 19 threads on
+    40 planes) give bitwise the per-node kernels' mesh of the whole grid: the same vertices
+    in the same order and the same faces, so slab seams are welded and nothing is lost."""
+    if case == "gyroid":
+        f = _closed_gyroid(40)
+    elif case == "noise":
+        f = _noise(3, shape=(40, 23, 31))
+    elif case == "zeros":  # nodes exactly on the level
+        f = np.round(_closed_gyroid(40) * 2.0)
+    else:  # a brick's field: solid on its faces, so the surface is cut open there
+        f = _closed_gyroid(40)[1:-1, 1:-1, 1:-1].copy()
+    whole = _fused_nodes(f)
+    assert len(whole.faces) > 1000
+    points, faces = fused_extract(f, threads=threads)
+    np.testing.assert_array_equal(points.numpy(), whole.vertices)
+    np.testing.assert_array_equal(faces.numpy(), whole.faces)
+    if case != "open":
+        assert check_mesh(Mesh(points.numpy(), faces.numpy())).watertight
 
 
 def test_bricks_sharing_a_plane_give_the_whole_grid_triangles():
@@ -166,7 +200,7 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not _cuda(), rea
 @pytest.mark.parametrize("keep", [True, False])
 def test_device_cleanup_is_scipys(case, keep, device):
     """Union-find labelling on a Warp array finds SciPy's pieces and changes the same nodes."""
-    from scaffold.fields.islands import remove_islands
+    from scaffold.fields.islands import _remove_islands_scipy, remove_islands
     from scaffold.runtime.device import warp
 
     wp = warp()
@@ -177,12 +211,79 @@ def test_device_cleanup_is_scipys(case, keep, device):
         f = _noise(seed, shift=0.05 * seed)
     grid = Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape)
     host = f.copy()
-    ref = remove_islands(host, grid, keep=keep)
+    ref = _remove_islands_scipy(host, grid, keep)
     dev = wp.array(f, dtype=float, device=device)
     got = remove_islands(dev, grid, keep=keep)
     assert got == ref
     assert ref.count >= 1 and (case != "hollow" or ref.cavities == 1)
     np.testing.assert_array_equal(dev.numpy(), host)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 5])
+@pytest.mark.parametrize("case", ["noise-0", "noise-1", "noise-2", "hollow", "thin", "solid"])
+@pytest.mark.parametrize("keep", [True, False])
+def test_host_cleanup_by_runs_is_scipys(case, keep, threads):
+    """The host's cleanup (runs along x joined by union-find, z slabs in parallel, forced down
+    to a few planes a slab) finds SciPy's pieces, keeps the same largest one (ties: the first
+    in raster order) and changes the same nodes to the same values."""
+    from scaffold.fields.islands import _remove_islands_runs, _remove_islands_scipy
+
+    if case == "hollow":
+        f = _hollow_balls()
+    elif case == "thin":  # pieces one node wide and equal in size, open to every face
+        f = _noise(4, shape=(11, 3, 29), shift=0.3)
+        f[:, :, ::4] = -1.0
+    elif case == "solid":  # one piece, nothing to do
+        f = np.full((6, 5, 4), -1.0, np.float32)
+    else:
+        seed = int(case[-1])
+        f = _noise(seed, shape=(30, 17, 41), shift=0.05 * seed)
+        if seed == 1:
+            f[[0, -1]] = -0.5  # solid on the border: void pieces enclosed by it
+    grid = Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape)
+    ref_field, got_field = f.copy(), f.copy()
+    ref = _remove_islands_scipy(ref_field, grid, keep)
+    got = _remove_islands_runs(got_field, grid, keep, threads=threads)
+    assert got == ref
+    np.testing.assert_array_equal(got_field, ref_field)
+    if case.startswith("noise") or case == "hollow":
+        assert ref.count >= 1 and (case != "hollow" or ref.cavities == 1)
+
+
+@pytest.mark.parametrize("case", ["closed", "opened", "flipped", "doubled", "fan", "pieces"])
+def test_host_mesh_check_agrees_with_the_sorted_check_and_trimesh(case):
+    """The linear host check (out-edge lists, pairing in z slabs) and the sorted one agree,
+    and agree with trimesh, on closed, open, mis-wound, doubled, wide-fan and many-piece
+    meshes."""
+    from scaffold.geometry.mesh import _check_mesh_sorted
+
+    mesh = marching_cubes(
+        _closed_gyroid(40), Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=(40,) * 3),
+        backend="fused",
+    )  # fmt: skip
+    vertices, faces = mesh.vertices, mesh.faces.copy()
+    if case == "opened":
+        faces = faces[:-5]
+    elif case == "flipped":
+        faces[::97] = faces[::97, ::-1]
+    elif case == "doubled":
+        faces = np.concatenate([faces, faces[:4]])
+    elif case == "fan":  # a cone of 300 sides: one vertex with 300 edges (the sorted path)
+        cone = trimesh.creation.cone(1.0, 2.0, sections=300)
+        vertices, faces = cone.vertices.astype(np.float32), cone.faces
+    elif case == "pieces":
+        balls = marching_cubes(
+            _hollow_balls(), Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=(40, 40, 60))
+        )
+        vertices, faces = balls.vertices, balls.faces
+    m = Mesh(vertices, faces)
+    got, ref = check_mesh(m), _check_mesh_sorted(m)
+    assert got == ref
+    tm = trimesh.Trimesh(vertices, faces, process=False)
+    assert got.watertight == (tm.is_watertight and tm.is_winding_consistent)
+    assert got.euler_number == tm.euler_number
+    assert got.bodies == tm.body_count
+    assert got.watertight == (case in ("closed", "fan", "pieces"))
 
 
 @pytest.mark.parametrize("device", DEVICES)

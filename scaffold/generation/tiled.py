@@ -492,8 +492,10 @@ def mesh_brick(
         z0=brick.z0,
         host=core,
     )
-    # host arrays only: a brick's result may cross processes (Dask) and frees the GPU's copy
-    return BrickResult(brick, Mesh(mesh.vertices, mesh.faces), regions, labels)
+    # host arrays only: a brick's result may cross processes (Dask) and frees the GPU's copy;
+    # int64 faces, as the stitching's edge keys and offsets need (the fused mesher's are int32)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    return BrickResult(brick, Mesh(mesh.vertices, faces), regions, labels)
 
 
 def iter_tiled(

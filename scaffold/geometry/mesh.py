@@ -230,8 +230,7 @@ def _check_mesh_host_warp(mesh: Mesh) -> MeshCheck:
     from concurrent.futures import ThreadPoolExecutor
 
     from kernels.meshes import edge_pairing, out_degrees, out_neighbours
-    from scaffold.fields.solid import launch_z
-    from scaffold.runtime.device import warp
+    from scaffold.runtime.device import usable_cores, warp
 
     wp = warp()
     faces = mesh._host_warp[1]
@@ -260,9 +259,21 @@ def _check_mesh_host_warp(mesh: Mesh) -> MeshCheck:
             out_neighbours, dim=(nf, 3), inputs=[faces, offsets, degree], outputs=[targets],
             device="cpu",
         )  # fmt: skip
-        counts = wp.zeros(2, dtype=int, device="cpu")
-        launch_z(edge_pairing, (nv,), [offsets, targets], [], [counts], "cpu", private=True)
-        bad, edges = (int(v) for v in counts.numpy())
+        # vertices in ranges over the cores, each with its own counts (read-only lists)
+        bounds = np.linspace(0, nv, min(usable_cores(), max(1, nv // 4096)) + 1).astype(int)
+        parts = [wp.zeros(2, dtype=int, device="cpu") for _ in bounds[1:]]
+        wp.load_module(edge_pairing.module, device="cpu")
+
+        def pair(t):
+            a, b = int(bounds[t]), int(bounds[t + 1])
+            wp.launch(
+                edge_pairing, dim=b - a, inputs=[offsets, targets, a, a], outputs=[parts[t]],
+                device="cpu",
+            )  # fmt: skip
+
+        with ThreadPoolExecutor(len(parts)) as workers:
+            list(workers.map(pair, range(len(parts))))
+        bad, edges = (int(v) for v in sum(p.numpy() for p in parts))
         used_vertices, n_bodies = bodies.result()
     return MeshCheck(
         watertight=bad == 0, euler_number=used_vertices - edges + nf, bodies=int(n_bodies)

@@ -54,6 +54,17 @@ def cpu_threads() -> int:
     )
 
 
+def z_slabs(nz: int, device, *, threads: int | None = None) -> list[tuple[int, int]]:
+    """The z slabs ``[(first row, end row), ...]`` :func:`launch_z` splits ``nz`` rows into:
+    one per thread on the CPU (``threads``, default one per core) when there are at least two
+    rows a thread, else (and on CUDA) one."""
+    n = threads or cpu_threads()
+    if not str(device).startswith("cpu") or n == 1 or nz < 2 * n:
+        return [(0, nz)]
+    bounds = np.linspace(0, nz, n + 1).astype(int)
+    return [(int(bounds[t]), int(bounds[t + 1])) for t in range(n)]
+
+
 def launch_z(
     kernel,
     dim,
@@ -80,17 +91,16 @@ def launch_z(
     from concurrent.futures import ThreadPoolExecutor
 
     wp = warp()
-    n = threads or cpu_threads()
-    nz = int(dim[0])
-    if not str(device).startswith("cpu") or n == 1 or nz < 2 * n:
+    slabs = z_slabs(int(dim[0]), device, threads=threads)
+    if len(slabs) == 1:
         wp.launch(kernel, dim=dim, inputs=[*head, z0, row0, *tail], outputs=outputs, device=device)
         return
     wp.load_module(kernel.module, device=device)
-    bounds = np.linspace(0, nz, n + 1).astype(int)
+    n = len(slabs)
     parts = [[wp.zeros_like(o) for o in outputs] if private else outputs for _ in range(n)]
 
     def run(t):
-        a, b = int(bounds[t]), int(bounds[t + 1])
+        a, b = slabs[t]
         wp.launch(
             kernel,
             dim=(b - a, *dim[1:]),
@@ -104,6 +114,12 @@ def launch_z(
     if private:
         for k, o in enumerate(outputs):
             o.assign(sum(p[k].numpy() for p in parts))
+
+
+def _by_rows(device) -> bool:
+    """Whether grid kernels run one thread per (z, y) row (the CPU: each thread's sweep along
+    x keeps the row's terms and saves a call per node) rather than one per node (CUDA)."""
+    return str(device).startswith("cpu")
 
 
 MESH_BAND_VOXELS = 6
@@ -293,9 +309,10 @@ def solid_field(
         raise ValueError(f"out has shape {tuple(out.shape)}, the grid is {grid.shape}")
     size, mesh = _domain_args(domain, out.device, grid, (z0, z0 + out.shape[0] - 1), lattice)
     inv_cell = _vec3([1.0 / a for a in lattice.cell_size])
+    rows = _by_rows(out.device)
     launch_z(
-        solid_field_kernel(lattice.surface, lattice.kind, _domain_name(domain)),
-        out.shape,
+        solid_field_kernel(lattice.surface, lattice.kind, _domain_name(domain), rows),
+        out.shape[:2] if rows else out.shape,
         [_vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [
             inv_cell,
@@ -334,9 +351,10 @@ def lattice_terms(
     a = wp.empty(shape, dtype=float, device=dev)
     d = wp.empty(shape, dtype=float, device=dev)
     size, mesh = _domain_args(domain, dev, grid, (z0, z0 + shape[0] - 1), lattice)
+    rows = _by_rows(dev)
     launch_z(
-        lattice_terms_kernel(lattice.surface, lattice.kind, _domain_name(domain)),
-        shape,
+        lattice_terms_kernel(lattice.surface, lattice.kind, _domain_name(domain), rows),
+        shape[:2] if rows else shape,
         [_vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [
             _vec3([1.0 / a for a in lattice.cell_size]),
@@ -392,14 +410,15 @@ def level_counts(
 def field_from_terms(terms, lattice: Lattice, grid: Grid, *, level: float, out=None):
     """The solid function at ``level`` from :func:`lattice_terms` (bitwise :func:`solid_field`'s;
     no surface is evaluated again), into ``out`` (a new array by default)."""
-    from kernels.fields import field_from_terms_kernel
+    from kernels.fields import field_from_terms_kernel, field_from_terms_rows_kernel
 
     a, d = terms
     if out is None:
         out = warp().empty_like(a)
+    rows = _by_rows(a.device)
     launch_z(
-        field_from_terms_kernel,
-        a.shape,
+        field_from_terms_rows_kernel if rows else field_from_terms_kernel,
+        a.shape[:2] if rows else a.shape,
         [a, d],
         [float(level), 2.0 * math.pi / min(lattice.cell_size), grid.voxel],
         [out],

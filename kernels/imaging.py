@@ -301,6 +301,19 @@ def block_row_span(c: wp.vec3i, bz: int, by: int, r2: float, spacing: wp.vec3, n
 
 
 @wp.func
+def row_reach(rem: float, h: float) -> int:
+    """A sphere row's half-width in voxels: ``floor(sqrt(rem) / h)``, less one where that
+    voxel is not strictly inside (float32, as :func:`paint_spheres` computes it); -1 when
+    ``rem <= 0``."""
+    if rem <= 0.0:
+        return -1
+    m = int(wp.floor(wp.sqrt(rem) / h))
+    if float(m) * h * float(m) * h >= rem:
+        m = m - 1
+    return m
+
+
+@wp.func
 def paint_block(
     m: wp.uint64,
     bz: int,
@@ -315,30 +328,37 @@ def paint_block(
     """Paint ``radius`` on the voxels of block ``(bz, by, bx)`` whose bit is set in ``m`` and
     that lie in the sphere at ``c`` (``|x - c|^2 < r2``, mm^2); returns their bits.
 
-    Rows of the block with no bit set cost a shift; a voxel is tested only while its bit is set.
+    Layers and rows of the block with no bit set cost a shift; in a row with bits the
+    sphere's x-range is one mask (:func:`row_reach`), so only painted voxels are touched.
     Bits of voxels beyond the volume's edge are never set, so no index leaves the volume.
     """
     one = wp.uint64(1)
     none = wp.uint64(0)
+    nib = wp.uint64(15)
+    z0 = bz * PAINT_BLOCK
+    y0 = by * PAINT_BLOCK
+    x0 = bx * PAINT_BLOCK
     done = none
     for lz in range(PAINT_BLOCK):
-        a = bz * PAINT_BLOCK + lz
-        rz = float(a - c[0]) * spacing[0]
-        for ly in range(PAINT_BLOCK):
-            shift = wp.uint64((lz * PAINT_BLOCK + ly) * PAINT_BLOCK)
-            row = (m >> shift) & wp.uint64(15)
-            if row != none:
-                b = by * PAINT_BLOCK + ly
-                ry = float(b - c[1]) * spacing[1]
-                rr = r2 - rz * rz - ry * ry
-                if rr > 0.0:
-                    for lx in range(PAINT_BLOCK):
-                        if (row >> wp.uint64(lx)) & one != none:
-                            k = bx * PAINT_BLOCK + lx
-                            rx = float(k - c[2]) * spacing[2]
-                            if rx * rx < rr:
-                                radius_map[a, b, k] = radius
-                                done = done | (one << (shift + wp.uint64(lx)))
+        layer = (m >> wp.uint64(lz * 16)) & wp.uint64(0xFFFF)
+        rz = float(z0 + lz - c[0]) * spacing[0]
+        rem_z = r2 - rz * rz
+        if layer != none and rem_z > 0.0:
+            for ly in range(PAINT_BLOCK):
+                row = (layer >> wp.uint64(ly * 4)) & nib
+                if row != none:
+                    ry = float(y0 + ly - c[1]) * spacing[1]
+                    half = row_reach(rem_z - ry * ry, spacing[2])
+                    lo = wp.max(c[2] - half - x0, 0)
+                    hi = wp.min(c[2] + half - x0, 3)
+                    if half >= 0 and lo <= hi:
+                        span = ((one << wp.uint64(hi + 1)) - one) & ~((one << wp.uint64(lo)) - one)
+                        hits = row & span
+                        if hits != none:
+                            for lx in range(lo, hi + 1):
+                                if (hits >> wp.uint64(lx)) & one != none:
+                                    radius_map[z0 + lz, y0 + ly, x0 + lx] = radius
+                            done = done | (hits << wp.uint64((lz * 4 + ly) * 4))
     return done
 
 

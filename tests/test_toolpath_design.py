@@ -132,6 +132,62 @@ def test_grey_mapping_fit_is_the_constrained_least_squares():
     assert (a2, b2) == pytest.approx((0.8, 0.4)) and active2 == ()
 
 
+def test_grey_mapping_sums_are_the_exact_sums_to_rounding():
+    from scaffold.printer.toolpath import _line_sums
+
+    rng = np.random.default_rng(5)
+    t = rng.uniform(0, 1, 185_001)
+    p = np.clip(0.9 - 0.6 * t + rng.normal(0, 0.05, t.size), 0, 1)
+    exact = [t.size, math.fsum(t), math.fsum(t * t), math.fsum(p), math.fsum(t * p),
+             math.fsum(p * p)]  # fmt: skip
+    np.testing.assert_allclose(_line_sums(t, p), exact, rtol=1e-13)
+
+
+_GREY_FIT_SCRIPT = """
+import numpy as np
+from scaffold.imaging.profiles import fit_bezier
+from scaffold.printer.toolpath import fit_grey_mapping
+
+rng = np.random.default_rng(19)
+ny, nx = 300, 400
+yy, xx = np.mgrid[:ny, :nx]
+fits, regions, maps = [], [], []
+for layer in range(3):
+    walk = [np.cumsum(rng.normal(0, 0.3, n)) for n in (nx, ny)]
+    px, py = (7 * (w - w.min()) / np.ptp(w) for w in walk)
+    fits.append(tuple(fit_bezier(v, initial_points=4, mse_threshold=0.05) for v in (px, py)))
+    regions.append((yy - ny / 2) ** 2 + (xx - nx / 2) ** 2 < (0.45 * ny) ** 2 + layer)
+    noise = rng.normal(0, 0.05, (ny, nx))
+    maps.append(np.clip(0.9 - 0.04 * (px[None, :] + py[:, None]) + noise, 0, 1))
+mapping, _ = fit_grey_mapping(fits, regions, maps, levels=8, theta=90.0)
+print(float(mapping.porosity_min).hex(), float(mapping.porosity_max).hex())
+"""
+
+
+def test_grey_mapping_is_the_same_whatever_the_blas_thread_count():
+    # 3 x ~110,000 pixels: long enough for OpenBLAS to split a dot product over its threads
+    # (which rounds differently with 1 and 2); the fit must not depend on the machine
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import scaffold
+
+    root = Path(scaffold.__file__).resolve().parent.parent  # this checkout's package
+    got = {}
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}
+        env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+        out = subprocess.run(
+            [sys.executable, "-c", _GREY_FIT_SCRIPT],
+            capture_output=True, text=True, check=True, cwd=root, env=env,
+        )  # fmt: skip
+        got[threads] = out.stdout.split()
+    assert len(got["1"]) == 2
+    assert got["1"] == got["2"], f"porosity_min, porosity_max (hex) by thread count: {got}"
+
+
 def test_bernstein_basis_is_the_textbook_formula():
     u = np.linspace(0, 1, 11)
     for n in (0, 1, 3, 7, 20):

@@ -1170,10 +1170,31 @@ def _profile_porosity(fit, origin: float, pitch: float, count: int, chosen: list
 
 
 def _line_sums(t: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """``(n, sum t, sum t^2, sum p, sum t p, sum p^2)``: all a least-squares line needs."""
-    t = np.asarray(t, dtype=np.float64)
-    p = np.asarray(p, dtype=np.float64)
-    return np.array([t.size, t.sum(), t @ t, p.sum(), t @ p, p @ p], dtype=np.float64)
+    """``(n, sum t, sum t^2, sum p, sum t p, sum p^2)``: all a least-squares line needs.
+
+    Every sum is NumPy's own pairwise summation (``np.add.reduce``) of exactly rounded
+    elementwise products, in a fixed order set by the length alone. A dot product (``t @ p``)
+    would go through BLAS, whose rounding depends on its thread count and CPU kernel: the same
+    image could give a mapping, and a G-code file, that differs in its last digits from one
+    machine to the next.
+    """
+    t = np.ascontiguousarray(t, dtype=np.float64).ravel()
+    p = np.ascontiguousarray(p, dtype=np.float64).ravel()
+    if t.shape != p.shape:
+        raise ValueError(f"t {t.shape} and p {p.shape} must be one value per sample")
+    buf = np.empty_like(t)
+    add = np.add.reduce
+    return np.array(
+        [
+            t.size,
+            add(t),
+            add(np.multiply(t, t, out=buf)),
+            add(p),
+            add(np.multiply(t, p, out=buf)),
+            add(np.multiply(p, p, out=buf)),
+        ],
+        dtype=np.float64,
+    )
 
 
 def _box_line_fit(t: np.ndarray, p: np.ndarray, lo: float, hi: float):

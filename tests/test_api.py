@@ -176,7 +176,9 @@ def test_toolpath_as_in_the_issue(scan_dir, monkeypatch):
     monkeypatch.chdir(scan_dir)
     p = scaffold.toolpath("scan.tif", nozzle=0.25, layers=2, scale=40)
     assert isinstance(p.gcode, str) and read_header(p.gcode)["profile"] == "marlin-pneumatic"
+    assert "plan" not in vars(p)  # the JSON plan is built when first asked for, then kept
     assert p.report["layers"] == 2 and len(p.plan["layers"]) == 2
+    assert p.plan is p.plan and p.plan["meta"]["profile"] == "marlin-pneumatic"
     check = p.verify()
     assert check["ok"], check["errors"]
     assert p.save("part.gcode").read_text() == p.gcode
@@ -187,8 +189,9 @@ def test_toolpath_as_in_the_issue(scan_dir, monkeypatch):
     from scaffold.cli import main
 
     assert main(["toolpath", "scan.tif", "--nozzle", "0.25", "--layers", "2", "--scale", "40",
-                 "-o", "cli.gcode", "-q"]) == 0  # fmt: skip
+                 "-o", "cli.gcode", "--plan", "cli-plan.json", "-q"]) == 0  # fmt: skip
     assert (scan_dir / "cli.gcode").read_text() == p.gcode
+    assert (scan_dir / "cli-plan.json").read_bytes() == (scan_dir / "part-plan.json").read_bytes()
     # and a virtual printer runs every line of it
     job = scaffold.stream(p, "virtual")
     assert job["finished"] and job["printer"] == "marlin-pneumatic"

@@ -694,7 +694,6 @@ def toolpath(
     import shapely
 
     from scaffold.api.progress import StageBar
-    from scaffold.io.toolpath import toolpath_document
     from scaffold.printer.contours import OutlineOptions, slice_outline
     from scaffold.printer.gcode import read_header, to_gcode
     from scaffold.printer.profiles import load_profile
@@ -867,16 +866,15 @@ def toolpath(
         "crosslinker": {"mode": profile.crosslinker.mode, "dwell_s": profile.crosslinker.dwell_s},
         "time_s": time.perf_counter() - t0,
     }
-    plan = toolpath_document(tp, meta={**meta, "profile": profile.name})
     return PrintProgram(
         gcode=text,
-        plan=plan,
         report=report,
         toolpath=tp,
         design=design,
         profile=profile,
         origin_mm=origin,
         pixel_mm=pixel,
+        _plan_meta={**meta, "profile": profile.name},  # the plan is built when asked for
     )
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -317,13 +318,21 @@ class PrintProgram:
     """
 
     gcode: str = field(repr=False)
-    plan: dict = field(repr=False)
     report: dict = field(repr=False)
     toolpath: object = field(repr=False)
     design: object = field(repr=False)
     profile: object = field(repr=False)
     origin_mm: tuple[float, float] = (0.0, 0.0)
     pixel_mm: tuple[float, float] = (1.0, 1.0)
+    _plan_meta: dict = field(default_factory=dict, repr=False)  # the JSON plan's ``meta``
+
+    @cached_property
+    def plan(self) -> dict:
+        """The hierarchical JSON toolpath, built from :attr:`toolpath` when first asked for
+        (then kept): a print that is only written as G-code never spends the time on it."""
+        from scaffold.io.toolpath import toolpath_document
+
+        return toolpath_document(self.toolpath, meta=self._plan_meta)
 
     def __repr__(self) -> str:
         r = self.report

@@ -231,9 +231,15 @@ class _Rings:
             np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
             for xy in self.xy
         ]
-        # the same values as Python lists: an arc is cut per link, a few thousand per layer
-        self._cum_list = [cum.tolist() for cum in self.cum]
-        self._xy_list = [xy.tolist() for xy in self.xy]
+        self._lists: dict[int, tuple[list, list]] = {}
+
+    def lists(self, r: int) -> tuple[list, list]:
+        """Ring ``r``'s ``cum`` and ``xy`` as Python lists (the same values), made when first
+        asked for: an arc is cut per link, a few thousand per layer."""
+        got = self._lists.get(r)
+        if got is None:
+            got = self._lists[r] = (self.cum[r].tolist(), self.xy[r].tolist())
+        return got
 
     def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ring index and distance along it of each point (points on the boundary)."""
@@ -258,9 +264,28 @@ class _Rings:
         pos = cum_of_edge[nearest] + np.clip(along, 0.0, length)
         return ring_of_edge[nearest], pos
 
+    def places(self, rings: np.ndarray, s: np.ndarray) -> tuple[list, list, list]:
+        """For points at distances ``s`` along rings ``rings``, all at once: ``_at(r, s)``,
+        ``bisect_right(cum, s)`` and ``bisect_left(cum, s)`` of each (Python lists; the same
+        float operations, elementwise)."""
+        at = np.empty((len(s), 2))
+        right = np.empty(len(s), dtype=np.intp)
+        left = np.empty(len(s), dtype=np.intp)
+        for r in np.unique(rings).tolist():
+            sel = np.flatnonzero(rings == r)
+            cum, xy, v = self.cum[r], self.xy[r], s[sel]
+            right[sel] = np.searchsorted(cum, v, side="right")
+            left[sel] = np.searchsorted(cum, v, side="left")
+            j = np.minimum(np.maximum(right[sel] - 1, 0), len(cum) - 2)
+            seg = cum[j + 1] - cum[j]
+            f = np.where(seg <= 0, 0.0, (v - cum[j]) / np.where(seg <= 0, 1.0, seg))
+            x0, x1 = xy[j], xy[j + 1]
+            at[sel] = x0 + f[:, None] * (x1 - x0)
+        return at.tolist(), right.tolist(), left.tolist()
+
     def _at(self, r: int, s: float) -> tuple[float, float]:
         """The point at distance ``s`` along ring ``r``."""
-        cum, xy = self._cum_list[r], self._xy_list[r]
+        cum, xy = self.lists(r)
         j = min(max(bisect.bisect_right(cum, s) - 1, 0), len(cum) - 2)
         seg = cum[j + 1] - cum[j]
         f = 0.0 if seg <= 0 else (s - cum[j]) / seg
@@ -269,9 +294,9 @@ class _Rings:
 
     def _span(self, r: int, a: float, b: float) -> list:
         """Ring ``r`` from ``a`` to ``b >= a`` (no wrap): end points and the vertices between."""
-        cum = self._cum_list[r]
+        cum, xy = self.lists(r)
         i0, i1 = bisect.bisect_right(cum, a), bisect.bisect_left(cum, b)
-        return [self._at(r, a), *self._xy_list[r][i0:i1], self._at(r, b)]
+        return [self._at(r, a), *xy[i0:i1], self._at(r, b)]
 
     def arc(self, r: int, s0: float, s1: float, forward: bool) -> list:
         """Points ``[x, y]`` of ring ``r`` from ``s0`` to ``s1``, going forward or backward."""
@@ -338,27 +363,49 @@ def join_strands(
     """
     if not strands:
         return []
-    spacings = np.asarray(spacings, dtype=np.float64)
-    rings = _Rings(region)
-    ends = np.array([[s[1], s[2]] for s in strands]).reshape(-1, 2)  # 2i = p0, 2i+1 = p1
-    ring_of, pos_of = rings.locate(ends)
-    by_ring: dict[int, np.ndarray] = {}
-    for r in np.unique(ring_of):
-        idx = np.flatnonzero(ring_of == r)
-        by_ring[int(r)] = idx[np.argsort(pos_of[idx])]
-    rank = np.empty(len(ends), dtype=np.intp)  # place of each end along its ring
-    for order in by_ring.values():
-        rank[order] = np.arange(len(order))
-    strand_k = np.array([s[0] for s in strands])
-    used = np.zeros(len(strands), dtype=bool)
-    # the per-end values the links read one at a time, as Python lists (the same floats)
-    ring_list, pos_list, rank_list = ring_of.tolist(), pos_of.tolist(), rank.tolist()
-    order_list = {r: order.tolist() for r, order in by_ring.items()}
-    k_list, spacing_list = strand_k.tolist(), spacings.tolist()
-    used_list = [False] * len(strands)
     import shapely
 
-    tree = shapely.STRtree(shapely.linestrings([[s[1], s[2]] for s in strands]))
+    spacings = np.asarray(spacings, dtype=np.float64)
+    rings = _Rings(region)
+    n_strands = len(strands)
+    ends = np.empty((n_strands, 2, 2))  # end 2i = strand i's p0, 2i + 1 its p1
+    for i, (_, p0, p1) in enumerate(strands):
+        ends[i, 0], ends[i, 1] = p0, p1
+    tree = shapely.STRtree(shapely.linestrings(ends))
+    ends = ends.reshape(-1, 2)
+    ring_of, pos_of = rings.locate(ends)
+    strand_k = np.fromiter((s[0] for s in strands), dtype=np.intp, count=n_strands)
+    # each end's two neighbours along its ring (the only ends a link from it can reach), in
+    # arrays for all ends at once: the end just after it (a forward link) and just before it
+    after = np.empty(len(ends), dtype=np.intp)
+    before = np.empty(len(ends), dtype=np.intp)
+    for r in np.unique(ring_of):
+        idx = np.flatnonzero(ring_of == r)
+        order = idx[np.argsort(pos_of[idx])]
+        after[order] = np.roll(order, -1)
+        before[order] = np.roll(order, 1)
+    # a link's length along the ring and the longest it may be (the same float operations as
+    # one link at a time); a neighbour is a candidate if it lies on strand index k + 1
+    total = np.asarray(rings.length, dtype=np.float64)[ring_of]
+    k_end = np.repeat(strand_k, 2)
+    limit = link_factor * spacings[np.minimum(k_end, len(spacings) - 1)]
+    gap_after = np.remainder(pos_of[after] - pos_of, total)
+    gap_before = total - np.remainder(pos_of[before] - pos_of, total)
+    # (not longer than the limit, written as the walk compares them: a NaN is no bar)
+    self_ = np.arange(len(ends))
+    ok_after = (k_end[after] == k_end + 1) & (after != self_) & ~(gap_after > limit)
+    ok_before = (k_end[before] == k_end + 1) & (before != self_) & ~(gap_before > limit)
+    # where each end lies on its ring, for the arcs: its point (``_Rings._at``) and the ring
+    # vertices after and before it (``bisect_right`` / ``bisect_left`` of its distance), the
+    # same values as cutting each arc afresh
+    at_xy, v_after, v_before = rings.places(ring_of, pos_of)
+    # the per-end values the walk reads one at a time, as Python lists (the same floats)
+    ring_list, pos_list = ring_of.tolist(), pos_of.tolist()
+    after_list, before_list = after.tolist(), before.tolist()
+    ok_after_list, ok_before_list = ok_after.tolist(), ok_before.tolist()
+    gap_after_list, gap_before_list = gap_after.tolist(), gap_before.tolist()
+    k_list, spacing_list = strand_k.tolist(), spacings.tolist()
+    used_list = [False] * n_strands
     end_list = ends.tolist()
     discs: dict[int, object] = {}  # the 2 D disc around a strand end, buffered when needed
     inside = 0.0
@@ -407,60 +454,62 @@ def join_strands(
         hits = tree.query(rest, predicate="dwithin", distance=clearance * (1 - 1e-3))
         return len(hits) == 0
 
-    def neighbours_on_ring(e: int) -> tuple[int, int]:
-        """End points just before and after end ``e`` along its ring."""
-        order = order_list[ring_list[e]]
-        j = rank_list[e]
-        return order[(j - 1) % len(order)], order[(j + 1) % len(order)]
-
     def link(e: int):
         """The best (next end, arc points) from end ``e`` to an unused strand on k + 1."""
-        k = k_list[e // 2]
-        best = None
-        limit = link_factor * spacing_list[min(k, len(spacing_list) - 1)]
-        before, after = neighbours_on_ring(e)
-        r = ring_list[e]
-        total = rings.length[r]
-        for f, forward in ((after, True), (before, False)):
-            i = f // 2
-            if used_list[i] or k_list[i] != k + 1 or f == e:
-                continue
-            gap = (pos_list[f] - pos_list[e]) % total
-            length = gap if forward else total - gap
-            if length > limit or (best is not None and length >= best[0]):
-                continue
-            best = (length, f, forward)
-        if best is None:
+        f, forward = -1, True
+        if ok_after_list[e] and not used_list[after_list[e] // 2]:
+            f = after_list[e]
+        g = before_list[e]
+        if ok_before_list[e] and not used_list[g // 2]:
+            if f < 0 or not gap_before_list[e] >= gap_after_list[e]:
+                f, forward = g, False
+        if f < 0:
             return None
-        _, f, forward = best
-        arc = rings.arc(r, pos_list[e], pos_list[f], forward)
+        r, s0, s1 = ring_list[e], pos_list[e], pos_list[f]
+        if forward and s1 >= s0:  # rings.arc(r, s0, s1, forward) without a wrap past 0
+            arc = [at_xy[e], *rings.lists(r)[1][v_after[e] : v_before[f]], at_xy[f]]
+        elif not forward and s1 <= s0:
+            arc = [at_xy[f], *rings.lists(r)[1][v_after[f] : v_before[e]], at_xy[e]][::-1]
+        else:
+            arc = rings.arc(r, s0, s1, forward)
         return (f, arc) if clear(arc, e, f) else None
 
+    # the next path starts at the free end nearest the last path's end, on the lowest strand
+    # index left: ends by strand index, the used ones skipped
+    by_k: dict[int, list[int]] = {}
+    for i, k in enumerate(k_list):
+        by_k.setdefault(k, []).append(i)
+    levels = sorted(by_k)
+    level = 0
     paths = []
-    here = ends[0]
-    while not used.all():
-        free = np.flatnonzero(~used)
-        kmin = strand_k[free].min()
-        cand = free[strand_k[free] == kmin]
-        cand_ends = np.concatenate([2 * cand, 2 * cand + 1])
-        start = int(cand_ends[np.argmin(np.linalg.norm(ends[cand_ends] - here, axis=1))])
-        pts, spc = [], []
+    here = end_list[0]
+    left = n_strands
+    while left:
+        while all(used_list[i] for i in by_k[levels[level]]):
+            level += 1
+        cand = [i for i in by_k[levels[level]] if not used_list[i]]
+        cand_ends = [2 * i for i in cand] + [2 * i + 1 for i in cand]
+        hx, hy = here
+        dist = []
+        for c in cand_ends:  # np.linalg.norm's float operations, one end at a time
+            dx, dy = end_list[c][0] - hx, end_list[c][1] - hy
+            dist.append(math.sqrt(dx * dx + dy * dy))
+        start = cand_ends[dist.index(min(dist))]
+        pts, spc = [end_list[start]], []
         e = start
         while True:
             i = e // 2
-            used[i] = used_list[i] = True
+            used_list[i] = True
+            left -= 1
             other = e ^ 1
-            if not pts:
-                pts.append(ends[e])
-            pts.append(ends[other])
+            pts.append(end_list[other])
             spc.append(spacing_list[k_list[i]])
             nxt = link(other)
             if nxt is None:
-                e = other
                 break
             f, arc = nxt
             arc = arc[1:] if len(arc) > 1 else arc
-            arc[-1] = ends[f]
+            arc[-1] = end_list[f]
             pts.extend(arc)
             spc.extend([math.nan] * len(arc))
             e = f

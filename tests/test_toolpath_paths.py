@@ -58,6 +58,25 @@ def test_join_rectangle_is_one_continuous_zigzag():
     assert shapely.contains_xy(region.buffer(1e-9), pts[:, 0], pts[:, 1]).all()
 
 
+def test_join_links_take_the_short_way_round_also_across_the_ring_start():
+    # the ring starts mid-way along the top edge, at (5, 4): the top link between the
+    # strands at x = 4.5 and 5.5 runs across it (the arc wraps past distance 0), the others
+    # go forward or backward along the ring, whichever is shorter (1 mm each, never 27 mm)
+    from shapely.geometry import Polygon
+
+    region = Polygon([(5, 4), (0, 4), (0, 0), (10, 0), (10, 4)])
+    offsets = np.arange(0.5, 10.0, 1.0)
+    strands = clip_strands(region, walk_deg=0.0, offsets=offsets)
+    paths = join_strands(region, strands, np.ones(len(offsets)))
+    assert len(paths) == 1
+    pts, spc = paths[0].points, paths[0].spacing_mm
+    assert paths[0].length_mm == pytest.approx(10 * 4 + 9 * 1.0)
+    assert np.isnan(spc).sum() == 10  # 9 links, the one across (5, 4) in two pieces
+    np.testing.assert_allclose(np.sort(pts[1:][np.isnan(spc)][:, 0]), np.sort(
+        [1.5, 2.5, 3.5, 4.5, 5.0, 5.5, 6.5, 7.5, 8.5, 9.5]), atol=1e-12)  # fmt: skip
+    assert [5.0, 4.0] in pts.tolist()  # the ring's start vertex is on the wrapped link
+
+
 def test_join_with_hole_covers_every_strand_once_and_links_on_boundary():
     region = box(0, 0, 10, 10).difference(Point(5, 5).buffer(2.0))
     offsets = np.arange(0.5, 10.0, 0.8)

@@ -23,6 +23,7 @@ Algorithm 1 on the stack's layers against the code they replace (in one process)
 
 from __future__ import annotations
 
+import math
 import platform
 import time
 import warnings
@@ -254,15 +255,37 @@ def stack_case(layers: int, tree: Path, stack: Path, out: Path) -> tuple[float, 
     return wall, cpu, r
 
 
-def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str]]:
-    """Whether two runs wrote the same G-code bytes, and the report keys that differ."""
+def gcode_difference(a: str, b: str) -> tuple[int, int, float]:
+    """Lines of two G-code texts that differ (same line count assumed), how many of those
+    differ only in their numbers, and the largest difference of such a number (mm, s, ...)."""
+    import re
+
+    num = re.compile(r"-?\d+\.?\d*")
+    la, lb = a.splitlines(), b.splitlines()
+    if len(la) != len(lb):
+        return max(len(la), len(lb)), 0, math.inf
+    lines, numeric, worst = 0, 0, 0.0
+    for x, y in zip(la, lb, strict=True):
+        if x == y:
+            continue
+        lines += 1
+        if num.sub("#", x) == num.sub("#", y):
+            va, vb = (np.array([float(v) for v in num.findall(t)]) for t in (x, y))
+            numeric += 1
+            worst = max(worst, float(np.abs(va - vb).max()))
+    return lines, numeric, worst
+
+
+def same_outputs(a: Path, b: Path, layers: int) -> tuple[bool, list[str], tuple]:
+    """Whether two runs wrote the same G-code bytes, the report keys that differ and
+    :func:`gcode_difference` of the two programs."""
     import json
 
-    same_gcode = (a / f"o-{layers}.gcode").read_bytes() == (b / f"o-{layers}.gcode").read_bytes()
+    ga, gb = ((d / f"o-{layers}.gcode").read_text() for d in (a, b))
     ra, rb = (json.loads((d / f"report-{layers}.json").read_text()) for d in (a, b))
     skip = {"time_s", "output", "plan", "previews"}
     keys = sorted(k for k in ra.keys() | rb.keys() if k not in skip and ra.get(k) != rb.get(k))
-    return same_gcode, keys
+    return ga == gb, keys, gcode_difference(ga, gb)
 
 
 def main_components(layers: int, repeat: int) -> None:
@@ -367,11 +390,20 @@ def main_stack(layers: int, baseline: Path | None, baseline_layers: int, repeat:
                     flush=True,
                 )
         if baseline is not None and baseline_layers == layers:
-            same, keys = same_outputs(tmp / "this-tree", tmp / "baseline", layers)
+            same, keys, (lines, numeric, worst) = same_outputs(
+                tmp / "this-tree", tmp / "baseline", layers
+            )
             print()
             print(
-                f"G-code byte-equal to the baseline's: {'yes' if same else 'NO'}; report keys "
-                f"that differ (run time and paths aside): {', '.join(keys) or 'none'}"
+                f"G-code byte-equal to the baseline's: {'yes' if same else 'NO'}"
+                + (
+                    ""
+                    if same
+                    else f" ({lines} lines differ, {numeric} of them only in their numbers, "
+                    f"by at most {worst:g})"
+                )
+                + f"; report keys that differ (run time and paths aside): "
+                f"{', '.join(keys) or 'none'}"
             )
 
 

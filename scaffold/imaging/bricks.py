@@ -213,7 +213,16 @@ class SlabInput:
         return img > self.threshold if self.bone_above else img <= self.threshold
 
     def bone(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """(segmentation, ROI) of slices ``[a, b)``; the segmentation is not cut to the ROI."""
+        """(segmentation, ROI) of slices ``[a, b)``; the segmentation is not cut to the ROI.
+
+        An unsmoothed scan of integers of 16 bits or less is compared as read: its values are
+        exact in float32, and NumPy compares them with the float32 threshold, as it compares
+        the float32 grey values (no float copy of the slab)."""
+        dt = np.dtype(self.volume.dtype)
+        if self.smooth_sigma == 0 and dt.kind in "ui" and dt.itemsize <= 2:
+            raw = self.volume.slab(a, b)
+            t = np.float32(self.threshold)
+            return (raw > t if self.bone_above else raw <= t), self.roi_slab(a, b)
         img, _ = self.grey(a, b)
         return self.segment(img), self.roi_slab(a, b)
 

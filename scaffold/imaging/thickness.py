@@ -78,13 +78,14 @@ def _phase_slab(inp, a: int, b: int, phase: str) -> PhaseSlab:
     return PhaseSlab(bone, pores) if phase == "bone" else PhaseSlab(pores, bone)
 
 
-RIDGE_BYTES_PER_VOXEL = 20
-"""Host memory of the ridge pass per slab voxel: segmentation, ROI and the two phase masks,
-the distances (float32) with the transform's own buffers, and the ridge flags."""
+RIDGE_BYTES_PER_VOXEL = 24
+"""Host memory of the ridge pass per slab voxel: the slab as read, segmentation, ROI and the
+two phase masks, the distances (float32) with the transform's own buffers, their ridge rows
+(a float32 copy) and flags."""
 
-PAINT_BYTES_PER_VOXEL = 10
-"""Host memory of the paint pass per core voxel: the target mask, the radius map (float32),
-the thickness (float32) and the painter's block masks."""
+PAINT_BYTES_PER_VOXEL = 16
+"""Host memory of the paint pass per core voxel: the slab as read, its segmentation and target
+mask, the radius map and the thickness (float32), and the thickness values' sorted table."""
 
 CENTRE_BYTES = 8
 """Host memory of one ridge sphere between the passes: its in-slice index (uint32) and its
@@ -213,9 +214,9 @@ def paint_brick(
     """
     dev = resolve_device(inp.device)
     vox = inp.volume.voxel_size_mm
-    s = _phase_slab(inp, brick.z0, brick.z1, phase)
-    target_core = s.target
-    del s
+    mask, roi = inp.bone(brick.z0, brick.z1)
+    target_core = (mask if phase == "bone" else ~mask) & roi
+    del mask, roi
     if not target_core.any():
         zero = np.zeros(target_core.shape, np.float32)
         inside = shown is not None and brick.z0 <= shown < brick.z1

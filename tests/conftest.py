@@ -4,10 +4,13 @@ On a machine without CUDA the CUDA case is collected and skipped with a visible 
 """
 
 import os
+import tempfile
 
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# calibrations are kept on disk between runs; the tests keep theirs apart from the user's
+os.environ.setdefault("WARP_SCAFFOLD_CACHE", tempfile.mkdtemp(prefix="warp-scaffold-tests-"))
 
 
 def _cuda_params():

@@ -4,7 +4,9 @@ The level ``c`` of a network solid (solid where ``phi <= c``) or the half-thickn
 (solid where ``|phi| <= t``) that gives porosity ``p`` is a quantile of ``phi`` (or ``|phi|``) over
 one unit cell: ``c = Q_phi(1 - p)``. The unit cell is sampled at ``CALIBRATION_SAMPLES^3``
 cell-centred points with the same Warp function that generates the part, so calibration and
-generation agree; tables are cached per (surface, kind, terms).
+generation agree; tables are cached per (surface, kind, terms) in the process, and on disk
+between runs (:func:`cache_folder`), keyed by the inputs and by the code and library versions
+that compute them, so a fresh process does not sample the unit cell again.
 
 The *reachable* porosity range is where the design is a scaffold: the solid is one body (its
 largest face-connected piece holds >= 95 % of the solid in a 2x2x2-cell sample) and the pore space
@@ -14,12 +16,20 @@ is open (>= 95 % of the void connects to the sample's outside). Both ends are fo
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from scaffold.fields.solid import terms_array
 from scaffold.runtime.device import warp
+
+CACHE_ENV = "WARP_SCAFFOLD_CACHE"
+"""Environment variable: the folder for cached calibrations, or ``off`` to keep none on disk
+(default ``$XDG_CACHE_HOME/warp-scaffold``, else ``~/.cache/warp-scaffold``)."""
 
 CALIBRATION_SAMPLES = 96
 CONNECTIVITY_SAMPLES = 40
@@ -178,13 +188,97 @@ def _connected(solid: np.ndarray) -> tuple[bool, bool]:
     return largest_fraction(solid) >= 0.95, open_fraction(~solid) >= 0.95
 
 
+def cache_folder() -> Path | None:
+    """Where calibrations are kept between runs (see :data:`CACHE_ENV`); None when off."""
+    chosen = os.environ.get(CACHE_ENV, "").strip()
+    if chosen.lower() in ("off", "0", "no", "false"):
+        return None
+    if chosen:
+        return Path(chosen).expanduser() / "calibration"
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "warp-scaffold" / "calibration"
+
+
+@functools.cache
+def _code_digest() -> str:
+    """Digest of what computes a calibration: this module, the field and surface code, and
+    the versions of Warp, NumPy and SciPy."""
+    import scipy
+    import warp as wp
+
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    sources = ("scaffold/fields/calibration.py", "scaffold/fields/solid.py", "kernels/fields.py",
+               "kernels/surfaces.py", "scaffold/design/grading.py")  # fmt: skip
+    for rel in sources:
+        path = root / rel
+        h.update(rel.encode() + (path.read_bytes() if path.exists() else b"?"))
+    h.update(f"{wp.config.version} {np.__version__} {scipy.__version__}".encode())
+    return h.hexdigest()
+
+
+def _cache_path(surface: str, kind: str, terms: tuple, fractal) -> Path | None:
+    folder = cache_folder()
+    if folder is None:
+        return None
+    key = repr((surface, kind, tuple(terms), fractal, CALIBRATION_SAMPLES, CONNECTIVITY_SAMPLES,
+                TABLE_SIZE, _code_digest()))  # fmt: skip
+    return folder / f"{surface}-{kind}-{hashlib.sha256(key.encode()).hexdigest()[:24]}.npz"
+
+
+def _load(path: Path | None, surface: str, kind: str) -> Calibration | None:
+    """The cached calibration at ``path``; None when absent or unreadable (then recomputed)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            porosity, level = np.array(z["porosity"]), np.array(z["level"])
+            lo, hi = (float(v) for v in z["reachable"])
+            scale = float(z["scale"])
+    except (OSError, ValueError, KeyError):
+        return None
+    if porosity.shape != (TABLE_SIZE,) or level.shape != (TABLE_SIZE,):
+        return None
+    return Calibration(surface, kind, porosity, level, (lo, hi), scale)
+
+
+def _store(path: Path | None, cal: Calibration) -> None:
+    """Write ``cal`` to ``path`` whole (a temporary file, then a rename); a folder that cannot
+    be written only costs the next run the sampling."""
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".cal-", suffix=".npz")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, porosity=cal.porosity, level=cal.level,
+                     reachable=np.asarray(cal.reachable, np.float64), scale=cal.scale)  # fmt: skip
+        os.replace(tmp, path)
+    except OSError:
+        try:
+            os.unlink(tmp)
+        except (OSError, UnboundLocalError):
+            pass
+
+
 @functools.cache
 def calibrate(surface: str, kind: str, terms: tuple = (), fractal=None) -> Calibration:
-    """Calibration table and reachable range of ``surface``/``kind`` (cached).
+    """Calibration table and reachable range of ``surface``/``kind`` (cached in the process
+    and on disk, see :func:`cache_folder`).
 
     ``fractal`` (:class:`scaffold.design.grading.Fractal`, hashable) calibrates the hierarchical
     form.
     """
+    path = _cache_path(surface, kind, terms, fractal)
+    cal = _load(path, surface, kind)
+    if cal is None:
+        cal = _calibrate(surface, kind, terms, fractal)
+        _store(path, cal)
+    return cal
+
+
+def _calibrate(surface: str, kind: str, terms: tuple, fractal) -> Calibration:
+    """:func:`calibrate` computed: the unit cell sampled, the levels and the reachable range."""
     raw = sample_unit_cell(surface, terms, fractal=fractal)
     values = np.sort(_kind_values(raw, kind).ravel())
     porosity = np.linspace(0.0, 1.0, TABLE_SIZE)

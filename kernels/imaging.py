@@ -119,10 +119,14 @@ def clipped_width(i: int, half: int, n: int) -> int:
 def window_fraction_box(
     hits: wp.array3d(dtype=wp.int32),
     half: wp.vec3i,
+    z0: int,
     fraction: wp.array3d(dtype=float),
 ):
-    """``fraction = hits / (voxels of the clipped window)``, for a volume without an ROI."""
+    """``fraction = hits / (voxels of the clipped window)``, for a volume without an ROI.
+
+    Launched over ``(planes, Y, X)`` from plane ``z0``, so z-slabs can run concurrently."""
     i, j, k = wp.tid()
+    i = i + z0
     v = (
         clipped_width(i, half[0], hits.shape[0])
         * clipped_width(j, half[1], hits.shape[1])

@@ -182,3 +182,27 @@ def test_slab_threads_paint_the_same_map(monkeypatch):
     np.testing.assert_array_equal(two, one)
     sub = phase[:, :12, :12]
     np.testing.assert_allclose(local_thickness(sub, vox), _brute_thickness(sub, vox), rtol=1e-5)
+
+
+def test_porosity_window_splits_give_one_launchs_fractions(monkeypatch):
+    """The porosity map's box sums and fractions, split over 1, 2 or 5 CPU threads (z- and
+    y-ranges), equal a brute-force window count (NaN outside the ROI)."""
+    import scaffold.runtime.device as D
+    from scaffold.imaging.porosity_map import window_fraction
+
+    rng = np.random.default_rng(11)
+    m = rng.random((7, 13, 9)) > 0.45
+    roi = rng.random(m.shape) > 0.15
+    half = (1, 2, 3)
+    want = np.full(m.shape, np.nan, np.float32)
+    for z, y, x in zip(*np.nonzero(roi), strict=True):
+        box = tuple(slice(max(c - h, 0), c + h + 1) for c, h in zip((z, y, x), half, strict=True))
+        want[z, y, x] = np.float32(np.count_nonzero(m[box] & roi[box])) / np.float32(
+            np.count_nonzero(roi[box])
+        )
+    for threads in (1, 2, 5):
+        monkeypatch.setattr(D, "usable_cores", lambda threads=threads: threads)
+        got = window_fraction(m, half, roi=roi)
+        np.testing.assert_array_equal(got, want)
+        plain = window_fraction(m, half)
+        np.testing.assert_allclose(plain[roi], window_fraction(m, half, roi=np.ones_like(m))[roi])

@@ -106,44 +106,73 @@ def window_fraction(
             raise ValueError(f"ROI shape {roi.shape} does not match the mask {phase.shape}")
 
     host = dev == "cpu"  # Warp's CPU arrays can be the NumPy temporaries themselves (no copy)
+    nz, ny, nx = phase.shape
 
     def box_sum(mask: np.ndarray):
         a = wp.array(mask.astype(np.int32), dtype=wp.int32, device=dev, copy=not host)
         b = None
-        nz, ny, nx = a.shape
         # x: one thread per line; z and y: row recurrences (memory walked along x). An axis
         # without extent (h = 0, e.g. a planar map's z) is skipped: its sums are the values.
-        passes = (
-            (box_count_kernel(2), (nz, ny), half[2]),
-            (box_sweep_kernel(1), nz, half[1]),
-            (box_sweep_kernel(0), ny, half[0]),
+        # The x and y passes split over z, the z pass over y (the lines are independent).
+        passes = (  # kernel, half-width, axis split, launched over lines (z, y) or planes
+            (box_count_kernel(2), half[2], 0, True),
+            (box_sweep_kernel(1), half[1], 0, False),
+            (box_sweep_kernel(0), half[0], 1, False),
         )
-        for kernel, dim, h in passes:
+        for kernel, h, axis, lines in passes:
             if h == 0:
                 continue
             b = wp.empty_like(a) if b is None else b
-            wp.launch(kernel, dim=dim, inputs=[a, h], outputs=[b], device=dev)
+            x, y = a, b
+
+            def part(lo, hi, kernel=kernel, h=h, axis=axis, lines=lines, x=x, y=y):
+                cut = (slice(lo, hi),) if axis == 0 else (slice(None), slice(lo, hi))
+                dim = (hi - lo, ny) if lines else hi - lo
+                wp.launch(kernel, dim=dim, inputs=[x[cut], h], outputs=[y[cut]], device=dev)
+
+            _split(part, (nz, ny)[axis], kernel, dev)
             a, b = b, a
         return a
 
     out = wp.empty(phase.shape, dtype=float, device=dev)
     if roi is None:
         hits = box_sum(phase)
-        wp.launch(
-            window_fraction_box,
-            dim=phase.shape,
-            inputs=[hits, wp.vec3i(*half)],
-            outputs=[out],
-            device=dev,
-        )
+
+        def fraction(lo, hi):
+            wp.launch(window_fraction_box, dim=(hi - lo, ny, nx),
+                      inputs=[hits, wp.vec3i(*half), lo], outputs=[out], device=dev)  # fmt: skip
+
+        _split(fraction, nz, window_fraction_box, dev)
         return out.numpy()
     hits = box_sum(phase & roi)
     valid = box_sum(roi)
     inside_w = wp.array(roi.astype(np.uint8), dtype=wp.uint8, device=dev, copy=not host)
-    wp.launch(
-        fraction_kernel, dim=phase.shape, inputs=[hits, valid, inside_w], outputs=[out], device=dev
-    )
+
+    def fraction(lo, hi):
+        wp.launch(fraction_kernel, dim=(hi - lo, ny, nx),
+                  inputs=[hits[lo:hi], valid[lo:hi], inside_w[lo:hi]], outputs=[out[lo:hi]],
+                  device=dev)  # fmt: skip
+
+    _split(fraction, nz, fraction_kernel, dev)
     return out.numpy()
+
+
+def _split(launch, n: int, kernel, device) -> None:
+    """``launch(lo, hi)`` over ``0 .. n``: on the CPU one range per core in threads (a Warp
+    CPU launch runs on one core and releases the GIL), elsewhere once. Each range writes its
+    own voxels, so every split gives the same result."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scaffold.runtime.device import usable_cores
+
+    threads = min(usable_cores(), n) if device == "cpu" else 1
+    if threads <= 1:
+        launch(0, n)
+        return
+    warp().load_module(kernel.module, device=device)
+    bounds = [n * t // threads for t in range(threads + 1)]
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(lambda t: launch(bounds[t], bounds[t + 1]), range(threads)))
 
 
 def porosity_map(

@@ -758,18 +758,22 @@ def _thickness_in_bricks(stage, name, shape, *, inp, phase, budget, core_slices,
 
     hood = morph.RIDGE_HOOD
 
-    def ridge_plan(z0, halo):  # bricks over slices z0.. with this halo
-        rest = bk.plan_bricks((shape[0] - z0, *shape[1:]), budget_bytes=budget,
+    def ridge_plan(z0, halo, room):  # bricks over slices z0.. with this halo, in ``room`` bytes
+        rest = bk.plan_bricks((shape[0] - z0, *shape[1:]), budget_bytes=room,
                               bytes_per_voxel=th.RIDGE_BYTES_PER_VOXEL,
                               halo=halo + hood + inp.smooth_reach,
                               core_slices=core_slices)  # fmt: skip
         return [bk.Brick(i, z0 + r.z0, z0 + r.z1) for i, r in enumerate(rest)]
 
-    # the first brick finds the halo; the rest of the volume is planned with it
-    r_bricks = ridge_plan(0, th.FIRST_HALO)
+    # The first brick finds the halo and how many ridge spheres a slice holds; the rest of the
+    # volume is planned with that halo, in the budget less the spheres kept (with a margin).
+    r_bricks = ridge_plan(0, th.FIRST_HALO, budget)
     found = stage(f"{name}: ridge", th.ridge_brick, r_bricks[:1], inp=inp, phase=phase)
-    if found[0].halo > th.FIRST_HALO and len(r_bricks) > 1:
-        r_bricks = r_bricks[:1] + ridge_plan(r_bricks[0].z1, found[0].halo)
+    if len(r_bricks) > 1:
+        per_slice = len(found[0].radii) / (r_bricks[0].z1 - r_bricks[0].z0)
+        kept = 1.25 * th.CENTRE_BYTES * per_slice * shape[0]
+        room = max(budget - kept, 0.25 * budget)
+        r_bricks = r_bricks[:1] + ridge_plan(r_bricks[0].z1, found[0].halo, room)
     found += stage(f"{name}: ridge", th.ridge_brick, r_bricks[1:], inp=inp, phase=phase,
                    first_halo=found[0].halo)  # fmt: skip
     halo = max(f.halo for f in found) + hood

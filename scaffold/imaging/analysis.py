@@ -781,10 +781,14 @@ def _thickness_in_bricks(stage, name, shape, *, inp, phase, budget, core_slices,
         raise ValueError("the region holds only one phase; local thickness needs both")
     spheres = th.RidgeSpheres(found, shape)
     del found
-    free = budget - spheres.nbytes
-    p_bricks = bk.plan_bricks(shape, budget_bytes=max(free, 0.25 * budget),
-                              bytes_per_voxel=th.PAINT_BYTES_PER_VOXEL, halo=inp.smooth_reach,
-                              core_slices=core_slices)  # fmt: skip
+    # a paint brick holds its voxels and the spheres centred within the largest radius of it
+    per_slice = th.PAINT_BYTES_PER_SPHERE * len(spheres) / shape[0]  # bytes, on average
+    reach = int(spheres.max_radius_mm / inp.volume.voxel_size_mm[0]) + 1
+    room = max(budget - spheres.nbytes - 2 * reach * per_slice, 0.25 * budget)
+    p_bricks = bk.plan_bricks(shape, budget_bytes=room,
+                              bytes_per_voxel=th.PAINT_BYTES_PER_VOXEL
+                              + per_slice / (shape[1] * shape[2]),
+                              halo=inp.smooth_reach, core_slices=core_slices)  # fmt: skip
     parts = stage(name, th.paint_brick, p_bricks, inp=inp, phase=phase, spheres=spheres,
                   shown=shown)  # fmt: skip
     return parts, {

@@ -312,6 +312,7 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     wp = warp()
     order = np.argsort(-radii, kind="stable")
     centres, radii = centres[order], radii[order]
+    del order
     nz = target.shape[0]
     free_w, links_w = paint_free_blocks(target)
     b = PAINT_BLOCK
@@ -319,12 +320,13 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     slabs = max(1, min(os.cpu_count() or 1, PAINT_THREADS, -(-nz // (4 * b))))
     per_slab = -(-nz // slabs)  # ceil
     step = -(-per_slab // b) * b  # slab height, rounded up to a multiple of the block
-    reach = np.floor(radii / vox[0]).astype(np.int64)
+    reach = np.floor(radii / vox[0]).astype(np.int32)
     jobs = []
     for z_lo in range(0, nz, step):
         z_hi = min(z_lo + step, nz) - 1
         sel = (centres[:, 0] + reach >= z_lo) & (centres[:, 0] - reach <= z_hi)
         jobs.append((z_lo, z_hi, centres[sel], radii[sel]))
+    del reach, centres, radii, sel
 
     def paint(job):
         z_lo, z_hi, c, r = job
@@ -333,8 +335,8 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
                 paint_spheres_sorted,
                 dim=1,
                 inputs=[
-                    wp.array(c, dtype=wp.vec3i, device="cpu"),
-                    wp.array(r, dtype=float, device="cpu"),
+                    wp.array(c, dtype=wp.vec3i, device="cpu", copy=False),
+                    wp.array(r, dtype=float, device="cpu", copy=False),
                     spacing,
                     z_lo,
                     z_hi,

@@ -91,6 +91,10 @@ CENTRE_BYTES = 8
 """Host memory of one ridge sphere between the passes: its in-slice index (uint32) and its
 radius (float32); the slice is implied by the per-slice counts."""
 
+PAINT_BYTES_PER_SPHERE = 48
+"""Host memory of one sphere a paint brick paints: its centre (3 int32) and radius, sorted by
+radius, the sort's order, and the per-slab copies the painter's threads take."""
+
 
 @dataclass
 class RidgePart:
@@ -194,10 +198,13 @@ class RidgeSpheres:
         if zb <= za:
             return np.zeros((0, 3), np.int32), np.zeros(0, np.float32)
         i, j = int(self.starts[za]), int(self.starts[zb])
-        nx = self.shape[2]
-        yx = self.yx[i:j].astype(np.int64)
-        z = np.repeat(np.arange(za, zb, dtype=np.int64), np.diff(self.starts[za : zb + 1]))
-        centres = np.stack([z - z_origin, yx // nx, yx % nx], axis=1).astype(np.int32)
+        nx = np.uint32(self.shape[2])
+        yx = self.yx[i:j]
+        centres = np.empty((j - i, 3), np.int32)  # filled column by column: no int64 copies
+        slices = np.arange(za - z_origin, zb - z_origin, dtype=np.int32)
+        centres[:, 0] = np.repeat(slices, np.diff(self.starts[za : zb + 1]))
+        centres[:, 1] = yx // nx
+        centres[:, 2] = yx % nx
         return centres, self.radii[i:j]
 
 

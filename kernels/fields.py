@@ -40,6 +40,24 @@ def close_against(f: float, d: float, sdf_scale: float, h: float) -> float:
     return g
 
 
+@wp.func
+def _row_end(k: int, nx: int) -> int:
+    return nx
+
+
+@wp.func
+def _node_end(k: int, nx: int) -> int:
+    return k + 1
+
+
+def sweep_end(rows: bool):
+    """Where a grid kernel's thread at column ``k`` of a row of ``nx`` stops its sweep along x:
+    with ``rows``, the row's end (one thread per (z, y) row, launched over ``(nz, ny, 1)``:
+    the CPU's form, the compiler keeps a row's y and z terms out of the sweep), else ``k + 1``
+    (one thread per node, launched over ``(nz, ny, nx)``). For ``wp.static`` in a kernel."""
+    return _row_end if rows else _node_end
+
+
 @functools.cache
 def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False):
     """Kernel writing the solid function ``max(kind(phi(q), level), sdf * sdf_scale)``.
@@ -53,39 +71,13 @@ def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False)
     lands on a node and no two vertices coincide.
 
     One thread per node, launched over ``field.shape``; with ``rows``, one thread per (z, y)
-    row sweeping x, launched over ``field.shape[:2]`` (the CPU's form: the same values, and
-    the compiler keeps a row's y and z terms out of the sweep, several times fewer sines).
+    row sweeping x, launched over ``(nz, ny, 1)`` (:func:`sweep_end`; the CPU's form: the same
+    values, and the compiler keeps a row's y and z terms out of the sweep, several times fewer
+    sines).
     """
     surf = SURFACES[surface]
     solid = KINDS[kind]
     sdf = DOMAINS[domain]
-
-    if rows:
-
-        @wp.kernel(module="unique")
-        def solid_field_rows(
-            origin: wp.vec3,
-            spacing: wp.vec3,
-            z0: int,
-            zw: int,
-            inv_cell: wp.vec3,
-            level: float,
-            terms: wp.array2d(dtype=float),
-            size: wp.vec3,
-            mesh: wp.uint64,
-            sdf_scale: float,
-            field: wp.array3d(dtype=float),
-        ):
-            t, j = wp.tid()
-            for k in range(field.shape[2]):
-                p = node_position(t + z0, j, k, origin, spacing)
-                q = wp.cw_mul(p, inv_cell) * TWO_PI
-                f = wp.static(solid)(wp.static(surf)(q, terms), level)
-                field[t + zw, j, k] = close_against(
-                    f, wp.static(sdf)(p, size, mesh), sdf_scale, spacing[0]
-                )
-
-        return solid_field_rows
 
     @wp.kernel(module="unique")
     def solid_field(
@@ -101,11 +93,14 @@ def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False)
         sdf_scale: float,
         field: wp.array3d(dtype=float),
     ):
-        t, j, k = wp.tid()
-        p = node_position(t + z0, j, k, origin, spacing)
-        q = wp.cw_mul(p, inv_cell) * TWO_PI
-        f = wp.static(solid)(wp.static(surf)(q, terms), level)
-        field[t + zw, j, k] = close_against(f, wp.static(sdf)(p, size, mesh), sdf_scale, spacing[0])
+        t, j, k0 = wp.tid()
+        for k in range(k0, wp.static(sweep_end(rows))(k0, field.shape[2])):
+            p = node_position(t + z0, j, k, origin, spacing)
+            q = wp.cw_mul(p, inv_cell) * TWO_PI
+            f = wp.static(solid)(wp.static(surf)(q, terms), level)
+            field[t + zw, j, k] = close_against(
+                f, wp.static(sdf)(p, size, mesh), sdf_scale, spacing[0]
+            )
 
     return solid_field
 
@@ -224,30 +219,6 @@ def lattice_terms_kernel(surface: str, kind: str, domain: str, rows: bool = Fals
     solid = KINDS[kind]
     sdf = DOMAINS[domain]
 
-    if rows:
-
-        @wp.kernel(module="unique")
-        def lattice_terms_rows(
-            origin: wp.vec3,
-            spacing: wp.vec3,
-            z0: int,
-            zw: int,
-            inv_cell: wp.vec3,
-            terms: wp.array2d(dtype=float),
-            size: wp.vec3,
-            mesh: wp.uint64,
-            lattice: wp.array3d(dtype=float),
-            distance: wp.array3d(dtype=float),
-        ):
-            t, j = wp.tid()
-            for k in range(lattice.shape[2]):
-                p = node_position(t + z0, j, k, origin, spacing)
-                q = wp.cw_mul(p, inv_cell) * TWO_PI
-                lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
-                distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
-
-        return lattice_terms_rows
-
     @wp.kernel(module="unique")
     def lattice_terms(
         origin: wp.vec3,
@@ -261,11 +232,12 @@ def lattice_terms_kernel(surface: str, kind: str, domain: str, rows: bool = Fals
         lattice: wp.array3d(dtype=float),
         distance: wp.array3d(dtype=float),
     ):
-        t, j, k = wp.tid()
-        p = node_position(t + z0, j, k, origin, spacing)
-        q = wp.cw_mul(p, inv_cell) * TWO_PI
-        lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
-        distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
+        t, j, k0 = wp.tid()
+        for k in range(k0, wp.static(sweep_end(rows))(k0, lattice.shape[2])):
+            p = node_position(t + z0, j, k, origin, spacing)
+            q = wp.cw_mul(p, inv_cell) * TWO_PI
+            lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
+            distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
 
     return lattice_terms
 
@@ -285,42 +257,36 @@ def field_at_level(
     return close_against(lattice[i, j, k] - level, distance[i, j, k], sdf_scale, h)
 
 
-@wp.kernel
-def field_from_terms_kernel(
-    lattice: wp.array3d(dtype=float),
-    distance: wp.array3d(dtype=float),
-    z0: int,
-    zw: int,
-    level: float,
-    sdf_scale: float,
-    h: float,
-    field: wp.array3d(dtype=float),
-):
-    """The solid function at ``level`` from its two terms, bitwise ``solid_field_kernel``'s
-    (``field`` may be ``lattice`` itself: each node reads and writes only its own values).
-    ``z0, zw`` as the other launches over z slabs (``z0`` unused)."""
-    t, j, k = wp.tid()
-    i = t + zw
-    field[i, j, k] = field_at_level(lattice, distance, i, j, k, level, sdf_scale, h)
+@functools.cache
+def field_from_terms_kernel(rows: bool = False):
+    """Kernel writing the solid function at ``level`` from its two terms, bitwise
+    ``solid_field_kernel``'s (``field`` may be ``lattice`` itself: each node reads and writes
+    only its own values).
 
+    Parameters: ``lattice, distance: array3d float32`` (:func:`lattice_terms_kernel`), ``z0,
+    zw: int`` as the other launches over z slabs (``z0`` unused), ``level: float``,
+    ``sdf_scale: float [1/mm]``, ``h: float [mm]``; output ``field: array3d float32``.
+    ``rows``: one thread per (z, y) row, as :func:`solid_field_kernel`'s (the CPU's form: a
+    thread per node costs more than its work).
+    """
 
-@wp.kernel
-def field_from_terms_rows_kernel(
-    lattice: wp.array3d(dtype=float),
-    distance: wp.array3d(dtype=float),
-    z0: int,
-    zw: int,
-    level: float,
-    sdf_scale: float,
-    h: float,
-    field: wp.array3d(dtype=float),
-):
-    """:func:`field_from_terms_kernel` with one thread per (z, y) row, launched over
-    ``field.shape[:2]`` (the CPU's form: a thread per node costs more than its work)."""
-    t, j = wp.tid()
-    i = t + zw
-    for k in range(field.shape[2]):
-        field[i, j, k] = field_at_level(lattice, distance, i, j, k, level, sdf_scale, h)
+    @wp.kernel(module="unique")
+    def field_from_terms(
+        lattice: wp.array3d(dtype=float),
+        distance: wp.array3d(dtype=float),
+        z0: int,
+        zw: int,
+        level: float,
+        sdf_scale: float,
+        h: float,
+        field: wp.array3d(dtype=float),
+    ):
+        t, j, k0 = wp.tid()
+        i = t + zw
+        for k in range(k0, wp.static(sweep_end(rows))(k0, field.shape[2])):
+            field[i, j, k] = field_at_level(lattice, distance, i, j, k, level, sdf_scale, h)
+
+    return field_from_terms
 
 
 @wp.func

@@ -116,10 +116,13 @@ def launch_z(
             o.assign(sum(p[k].numpy() for p in parts))
 
 
-def _by_rows(device) -> bool:
-    """Whether grid kernels run one thread per (z, y) row (the CPU: each thread's sweep along
-    x keeps the row's terms and saves a call per node) rather than one per node (CUDA)."""
-    return str(device).startswith("cpu")
+def _launch_grid(kernel_for, shape, head, tail, outputs, device, *, z0: int = 0):
+    """:func:`launch_z` of a grid kernel ``kernel_for(rows)`` (:func:`kernels.fields.sweep_end`)
+    over a ``shape`` grid: on the CPU with ``rows``, one thread per (z, y) row (each thread's
+    sweep along x keeps the row's terms and saves a call per node), else one per node (CUDA)."""
+    rows = str(device).startswith("cpu")
+    dim = (*shape[:2], 1) if rows else tuple(shape)
+    launch_z(kernel_for(rows), dim, head, tail, outputs, device, z0=z0)
 
 
 MESH_BAND_VOXELS = 6
@@ -309,10 +312,9 @@ def solid_field(
         raise ValueError(f"out has shape {tuple(out.shape)}, the grid is {grid.shape}")
     size, mesh = _domain_args(domain, out.device, grid, (z0, z0 + out.shape[0] - 1), lattice)
     inv_cell = _vec3([1.0 / a for a in lattice.cell_size])
-    rows = _by_rows(out.device)
-    launch_z(
-        solid_field_kernel(lattice.surface, lattice.kind, _domain_name(domain), rows),
-        out.shape[:2] if rows else out.shape,
+    _launch_grid(
+        functools.partial(solid_field_kernel, lattice.surface, lattice.kind, _domain_name(domain)),
+        out.shape,
         [_vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [
             inv_cell,
@@ -351,10 +353,11 @@ def lattice_terms(
     a = wp.empty(shape, dtype=float, device=dev)
     d = wp.empty(shape, dtype=float, device=dev)
     size, mesh = _domain_args(domain, dev, grid, (z0, z0 + shape[0] - 1), lattice)
-    rows = _by_rows(dev)
-    launch_z(
-        lattice_terms_kernel(lattice.surface, lattice.kind, _domain_name(domain), rows),
-        shape[:2] if rows else shape,
+    _launch_grid(
+        functools.partial(
+            lattice_terms_kernel, lattice.surface, lattice.kind, _domain_name(domain)
+        ),
+        shape,
         [_vec3(grid.origin), _vec3((grid.voxel,) * 3)],
         [
             _vec3([1.0 / a for a in lattice.cell_size]),
@@ -410,15 +413,14 @@ def level_counts(
 def field_from_terms(terms, lattice: Lattice, grid: Grid, *, level: float, out=None):
     """The solid function at ``level`` from :func:`lattice_terms` (bitwise :func:`solid_field`'s;
     no surface is evaluated again), into ``out`` (a new array by default)."""
-    from kernels.fields import field_from_terms_kernel, field_from_terms_rows_kernel
+    from kernels.fields import field_from_terms_kernel
 
     a, d = terms
     if out is None:
         out = warp().empty_like(a)
-    rows = _by_rows(a.device)
-    launch_z(
-        field_from_terms_rows_kernel if rows else field_from_terms_kernel,
-        a.shape[:2] if rows else a.shape,
+    _launch_grid(
+        field_from_terms_kernel,
+        a.shape,
         [a, d],
         [float(level), 2.0 * math.pi / min(lattice.cell_size), grid.voxel],
         [out],

@@ -134,6 +134,18 @@ MAX_TRIANGLES = max(b - a for a, b in zip(TRI_START, TRI_START[1:], strict=False
 EDGE_NODE = [_edge_node(e) for e in range(12)]
 
 
+@wp.struct
+class CaseTables:
+    """The case table on a device, for the emitting kernels: ``tri_start`` (257,) each case's
+    first triangle (:data:`TRI_START`), ``tri_edges`` (3 T,) its triangles' corner edges
+    (:data:`TRI_EDGES`), ``edge_node`` (12, 4) each edge's owning node's offset (dx, dy, dz)
+    and axis (:data:`EDGE_NODE`)."""
+
+    tri_start: wp.array(dtype=int)
+    tri_edges: wp.array(dtype=int)
+    edge_node: wp.array2d(dtype=int)
+
+
 @wp.func
 def _crossed(a: float, b: float) -> int:
     if (a > 0.0) != (b > 0.0):
@@ -218,6 +230,36 @@ def _fraction(a: float, b: float) -> float:
     return wp.clamp(a / (a - b), T_MIN, 1.0 - T_MIN)
 
 
+@wp.func
+def _node_vertices(
+    f: wp.array3d(dtype=float),
+    i: int,
+    j: int,
+    k: int,
+    b: int,
+    origin: wp.vec3d,
+    h: wp.float64,
+    y: float,
+    z: float,
+    out: int,
+    points: wp.array(dtype=wp.vec3),
+):
+    """The vertices of node [i, j, k]'s crossing edges ``b`` (bits 0-2: +x, +y, +z), in mm,
+    into ``points[out]`` on; ``y`` and ``z`` are the node's grid indices (z from the grid's
+    first row), as floats."""
+    f0 = f[i, j, k]
+    x = float(k)
+    n = int(out)
+    if b & 1:
+        points[n] = _to_mm(origin, h, x + _fraction(f0, f[i, j, k + 1]), y, z)
+        n += 1
+    if b & 2:
+        points[n] = _to_mm(origin, h, x, y + _fraction(f0, f[i, j + 1, k]), z)
+        n += 1
+    if b & 4:
+        points[n] = _to_mm(origin, h, x, y, z + _fraction(f0, f[i + 1, j, k]))
+
+
 @wp.kernel
 def emit_kernel(
     f: wp.array3d(dtype=float),
@@ -227,9 +269,7 @@ def emit_kernel(
     vbase: wp.array(dtype=int),
     tbase: wp.array(dtype=int),
     slab_rows: int,
-    tri_start: wp.array(dtype=int),
-    tri_edges: wp.array(dtype=int),
-    edge_node: wp.array2d(dtype=int),
+    tables: CaseTables,
     origin: wp.vec3d,
     h: wp.float64,
     z0: int,
@@ -245,35 +285,25 @@ def emit_kernel(
     n = (i * ny + j) * nx + k
     slab = i // slab_rows
     if b != 0:
-        out = voff[n] + vbase[slab]
-        f0 = f[i, j, k]
-        x = float(k)
-        y = float(j)
-        z = float(i + z0)
-        if b & 1:
-            points[out] = _to_mm(origin, h, x + _fraction(f0, f[i, j, k + 1]), y, z)
-            out += 1
-        if b & 2:
-            points[out] = _to_mm(origin, h, x, y + _fraction(f0, f[i, j + 1, k]), z)
-            out += 1
-        if b & 4:
-            points[out] = _to_mm(origin, h, x, y, z + _fraction(f0, f[i + 1, j, k]))
+        _node_vertices(
+            f, i, j, k, b, origin, h, float(j), float(i + z0), voff[n] + vbase[slab], points
+        )
     nt = c >> 3
     if nt > 0:
         out = toff[n] + tbase[slab]
-        first = tri_start[_case(f, i, j, k)]
+        first = tables.tri_start[_case(f, i, j, k)]
         for q in range(nt):
             for s in range(3):
-                e = tri_edges[3 * (first + q) + s]
+                e = tables.tri_edges[3 * (first + q) + s]
                 faces[out + q, s] = _vertex_id(
                     codes,
                     voff,
                     vbase,
                     slab_rows,
-                    i + edge_node[e, 2],
-                    j + edge_node[e, 1],
-                    k + edge_node[e, 0],
-                    edge_node[e, 3],
+                    i + tables.edge_node[e, 2],
+                    j + tables.edge_node[e, 1],
+                    k + tables.edge_node[e, 0],
+                    tables.edge_node[e, 3],
                 )
 
 
@@ -358,9 +388,7 @@ def emit_rows_kernel(
     codes: wp.array3d(dtype=wp.uint8),
     vbase: wp.array2d(dtype=int),
     tbase: wp.array2d(dtype=int),
-    tri_start: wp.array(dtype=int),
-    tri_edges: wp.array(dtype=int),
-    edge_node: wp.array2d(dtype=int),
+    tables: CaseTables,
     origin: wp.vec3d,
     h: wp.float64,
     z0: int,
@@ -402,17 +430,7 @@ def emit_rows_kernel(
         if c != 0:
             b = c & 7
             if b != 0:
-                out = int(base00 + n00)
-                f0 = f[i, j, k]
-                x = float(k)
-                if b & 1:
-                    points[out] = _to_mm(origin, h, x + _fraction(f0, f[i, j, k + 1]), y, z)
-                    out += 1
-                if b & 2:
-                    points[out] = _to_mm(origin, h, x, y + _fraction(f0, f[i, j + 1, k]), z)
-                    out += 1
-                if b & 4:
-                    points[out] = _to_mm(origin, h, x, y, z + _fraction(f0, f[i + 1, j, k]))
+                _node_vertices(f, i, j, k, b, origin, h, y, z, base00 + n00, points)
             nt = c >> 3
             if cells and nt > 0:
                 pos01, n01 = _advance(codes, i, j1, pos01, n01, k)
@@ -422,12 +440,12 @@ def emit_rows_kernel(
                 lo01 = int(codes[i, j1, k]) & 7
                 lo10 = int(codes[i1, j, k]) & 7
                 lo11 = int(codes[i1, j1, k]) & 7
-                start = tri_start[_case(f, i, j, k)]
+                start = tables.tri_start[_case(f, i, j, k)]
                 for q in range(nt):
                     for s in range(3):
-                        e = tri_edges[3 * (start + q) + s]
-                        dx = edge_node[e, 0]
-                        slot = 2 * edge_node[e, 2] + edge_node[e, 1]
+                        e = tables.tri_edges[3 * (start + q) + s]
+                        dx = tables.edge_node[e, 0]
+                        slot = 2 * tables.edge_node[e, 2] + tables.edge_node[e, 1]
                         first = base00 + n00
                         node = b
                         if slot == 1:
@@ -449,7 +467,7 @@ def emit_rows_kernel(
                                 node = int(codes[i1, j, k + 1]) & 7
                             else:
                                 node = int(codes[i1, j1, k + 1]) & 7
-                        rank = _bits_count(node & ((1 << edge_node[e, 3]) - 1))
+                        rank = _bits_count(node & ((1 << tables.edge_node[e, 3]) - 1))
                         faces[tri + q, s] = first + rank
                 tri += nt
             n00 += _bits_count(b)

@@ -104,10 +104,27 @@ def _fused_tables(device: str):
     from scaffold.runtime.device import warp
 
     wp = warp()
-    return (
-        wp.array(iso.TRI_START, dtype=int, device=device),
-        wp.array(iso.TRI_EDGES, dtype=int, device=device),
-        wp.array(iso.EDGE_NODE, dtype=int, device=device),
+    tables = iso.CaseTables()
+    tables.tri_start = wp.array(iso.TRI_START, dtype=int, device=device)
+    tables.tri_edges = wp.array(iso.TRI_EDGES, dtype=int, device=device)
+    tables.edge_node = wp.array(iso.EDGE_NODE, dtype=int, device=device)
+    return tables
+
+
+def _mesh_arrays(nv: int, nt: int, device):
+    """Uninitialised ``(points, faces)`` for ``nv`` vertices and ``nt`` triangles on ``device``.
+
+    Raises ``ValueError`` if either count is over int32 indices."""
+    from scaffold.runtime.device import warp
+
+    if nv >= 2**31 or nt >= 2**31:
+        raise ValueError(
+            f"the mesh has {nv:,} vertices and {nt:,} triangles, over int32 indices: "
+            "mesh in bricks (--max-memory)"
+        )
+    wp = warp()
+    return wp.empty(nv, dtype=wp.vec3, device=device), wp.empty(
+        (nt, 3), dtype=wp.int32, device=device
     )
 
 
@@ -171,12 +188,12 @@ def _fused_extract_nodes(field, origin, voxel: float, z0: int):
     nz, ny, nx = field.shape
     nodes = nz * ny * nx
     dev = field.device
-    tri_start, tri_edges, edge_node = _fused_tables(str(dev))
+    tables = _fused_tables(str(dev))
     codes = wp.empty(field.shape, dtype=wp.uint8, device=dev)
     vcount = wp.empty(nodes, dtype=int, device=dev)
     tcount = wp.empty(nodes, dtype=int, device=dev)
     wp.launch(
-        iso.count_kernel, dim=field.shape, inputs=[field, tri_start],
+        iso.count_kernel, dim=field.shape, inputs=[field, tables.tri_start],
         outputs=[codes, vcount, tcount], device=dev,
     )  # fmt: skip
     voff = wp.empty(nodes, dtype=int, device=dev)
@@ -194,13 +211,7 @@ def _fused_extract_nodes(field, origin, voxel: float, z0: int):
         nv += int(last[0]) + int(last[1])
         nt += int(last[2]) + int(last[3])
     del vcount, tcount
-    if nv >= 2**31 or nt >= 2**31:
-        raise ValueError(
-            f"the mesh has {nv:,} vertices and {nt:,} triangles, over int32 indices: "
-            "mesh in bricks (--max-memory)"
-        )
-    points = wp.empty(nv, dtype=wp.vec3, device=dev)
-    faces = wp.empty((nt, 3), dtype=wp.int32, device=dev)
+    points, faces = _mesh_arrays(nv, nt, dev)
     if nt:
         wp.launch(
             iso.emit_kernel,
@@ -208,7 +219,7 @@ def _fused_extract_nodes(field, origin, voxel: float, z0: int):
             inputs=[
                 field, codes, voff, toff,
                 wp.array(vbase, dtype=int, device=dev), wp.array(tbase, dtype=int, device=dev),
-                slab_rows, tri_start, tri_edges, edge_node,
+                slab_rows, tables,
                 wp.vec3d(*map(float, origin)), float(voxel), int(z0),
             ],
             outputs=[points, faces],
@@ -234,12 +245,12 @@ def _fused_extract_rows(field, origin, voxel: float, z0: int, *, threads: int | 
     wp = warp()
     nz, ny, nx = field.shape
     dev = field.device
-    tri_start, tri_edges, edge_node = _fused_tables(str(dev))
+    tables = _fused_tables(str(dev))
     codes = wp.empty(field.shape, dtype=wp.uint8, device=dev)
     vrow = wp.empty((nz, ny), dtype=int, device=dev)
     trow = wp.empty((nz, ny), dtype=int, device=dev)
     launch_z(
-        iso.count_rows_kernel, (nz, ny), [field, tri_start], [], [codes, vrow, trow], dev,
+        iso.count_rows_kernel, (nz, ny), [field, tables.tri_start], [], [codes, vrow, trow], dev,
         threads=threads,
     )  # fmt: skip
     bases = []
@@ -250,20 +261,14 @@ def _fused_extract_rows(field, origin, voxel: float, z0: int, *, threads: int | 
         bases.append((first, total))
     (vfirst, nv), (tfirst, nt) = bases
     del vrow, trow
-    if nv >= 2**31 or nt >= 2**31:
-        raise ValueError(
-            f"the mesh has {nv:,} vertices and {nt:,} triangles, over int32 indices: "
-            "mesh in bricks (--max-memory)"
-        )
-    points = wp.empty(nv, dtype=wp.vec3, device=dev)
-    faces = wp.empty((nt, 3), dtype=wp.int32, device=dev)
+    points, faces = _mesh_arrays(nv, nt, dev)
     if nt:
         as_rows = lambda a: wp.array(a.astype(np.int32).reshape(nz, ny), dtype=int, device=dev)  # noqa: E731
         launch_z(
             iso.emit_rows_kernel,
             (nz, ny),
             [
-                field, codes, as_rows(vfirst), as_rows(tfirst), tri_start, tri_edges, edge_node,
+                field, codes, as_rows(vfirst), as_rows(tfirst), tables,
                 wp.vec3d(*map(float, origin)), float(voxel),
             ],
             [],

@@ -434,6 +434,18 @@ def phase_runs_kernel(
         counts[i, j] = n
 
 
+@wp.struct
+class PhaseRuns:
+    """A phase's runs along x (:func:`phase_runs_kernel`'s output): ``first``, ``counts``
+    ``(nz, ny) int32`` each row's first run and number of runs, ``starts``, ``ends`` ``(R,)
+    int32`` each run's first x and one past its last."""
+
+    first: wp.array2d(dtype=int)
+    counts: wp.array2d(dtype=int)
+    starts: wp.array(dtype=int)
+    ends: wp.array(dtype=int)
+
+
 @wp.func
 def find_root(parent: wp.array(dtype=int), r: int) -> int:
     """Root of run ``r``, halving the path (each visited run then points to its grandparent)."""
@@ -481,10 +493,7 @@ def unite_rows(
 
 @wp.kernel
 def unite_runs_kernel(
-    first: wp.array2d(dtype=int),
-    counts: wp.array2d(dtype=int),
-    starts: wp.array(dtype=int),
-    ends: wp.array(dtype=int),
+    runs: PhaseRuns,
     z0: int,
     zw: int,
     parent: wp.array(dtype=int),
@@ -495,40 +504,36 @@ def unite_runs_kernel(
     joined afterwards (:func:`unite_planes_kernel`). ``z0`` is unused."""
     t = wp.tid()
     i = t + zw
-    for j in range(first.shape[1]):
-        a0 = first[i, j]
-        a1 = a0 + counts[i, j]
+    for j in range(runs.first.shape[1]):
+        a0 = runs.first[i, j]
+        a1 = a0 + runs.counts[i, j]
         if a1 > a0:
             if j > 0:
-                unite_rows(starts, ends, parent, a0, a1, first[i, j - 1], a0)
+                unite_rows(runs.starts, runs.ends, parent, a0, a1, runs.first[i, j - 1], a0)
             if t > 0:
-                b0 = first[i - 1, j]
-                unite_rows(starts, ends, parent, a0, a1, b0, b0 + counts[i - 1, j])
+                b0 = runs.first[i - 1, j]
+                b1 = b0 + runs.counts[i - 1, j]
+                unite_rows(runs.starts, runs.ends, parent, a0, a1, b0, b1)
 
 
 @wp.kernel
 def unite_planes_kernel(
-    first: wp.array2d(dtype=int),
-    counts: wp.array2d(dtype=int),
-    starts: wp.array(dtype=int),
-    ends: wp.array(dtype=int),
+    runs: PhaseRuns,
     planes: wp.array(dtype=int),
     parent: wp.array(dtype=int),
 ):
     """Join the runs of each plane in ``planes`` to the plane behind it (z - 1)."""
     i = planes[wp.tid()]
-    for j in range(first.shape[1]):
-        a0 = first[i, j]
-        b0 = first[i - 1, j]
-        unite_rows(starts, ends, parent, a0, a0 + counts[i, j], b0, b0 + counts[i - 1, j])
+    for j in range(runs.first.shape[1]):
+        a0 = runs.first[i, j]
+        a1 = a0 + runs.counts[i, j]
+        b0 = runs.first[i - 1, j]
+        unite_rows(runs.starts, runs.ends, parent, a0, a1, b0, b0 + runs.counts[i - 1, j])
 
 
 @wp.kernel
 def set_runs_kernel(
-    first: wp.array2d(dtype=int),
-    counts: wp.array2d(dtype=int),
-    starts: wp.array(dtype=int),
-    ends: wp.array(dtype=int),
+    runs: PhaseRuns,
     z0: int,
     zw: int,
     flagged: wp.array(dtype=wp.uint8),
@@ -539,8 +544,8 @@ def set_runs_kernel(
     (void for ``sign`` 1, solid for -1). ``z0`` is unused."""
     t, j = wp.tid()
     i = t + zw
-    r0 = first[i, j]
-    for r in range(r0, r0 + counts[i, j]):
+    r0 = runs.first[i, j]
+    for r in range(r0, r0 + runs.counts[i, j]):
         if flagged[r] != wp.uint8(0):
-            for k in range(starts[r], ends[r]):
+            for k in range(runs.starts[r], runs.ends[r]):
                 field[i, j, k] = sign * wp.max(wp.abs(field[i, j, k]), 1.0e-6)

@@ -166,7 +166,7 @@ def phase_pieces(field: np.ndarray, phase: int, *, threads: int | None = None) -
         threads=threads,
     )  # fmt: skip
     parent = wp.array(np.arange(max(runs, 1), dtype=np.int32), dtype=int, device="cpu")
-    head = [first, counts, starts, ends]
+    head = [_phase_runs(first, counts, starts, ends)]
     launch_z(kf.unite_runs_kernel, (nz,), head, [], [parent], "cpu", threads=threads)
     seams = [a for a, _ in z_slabs(nz, "cpu", threads=threads)[1:]]
     if seams:
@@ -187,6 +187,15 @@ def phase_pieces(field: np.ndarray, phase: int, *, threads: int | None = None) -
     )  # fmt: skip
 
 
+def _phase_runs(first, counts, starts, ends):
+    """:class:`kernels.fields.PhaseRuns` of four Warp arrays, for the runs' kernels."""
+    from kernels.fields import PhaseRuns
+
+    runs = PhaseRuns()
+    runs.first, runs.counts, runs.starts, runs.ends = first, counts, starts, ends
+    return runs
+
+
 def _set_runs(field: np.ndarray, pieces: PhasePieces, flagged: np.ndarray, sign: float, threads):
     """Nodes of the runs ``flagged`` set to ``sign * max(|f|, 1e-6)``, in place."""
     from kernels import fields as kf
@@ -201,7 +210,7 @@ def _set_runs(field: np.ndarray, pieces: PhasePieces, flagged: np.ndarray, sign:
         for a in (pieces.first, pieces.counts, pieces.starts, pieces.ends)
     ]
     launch_z(
-        kf.set_runs_kernel, (nz, ny), arrays,
+        kf.set_runs_kernel, (nz, ny), [_phase_runs(*arrays)],
         [wp.array(flagged.view(np.uint8), dtype=wp.uint8, device="cpu"), float(sign)], [f],
         "cpu", threads=threads,
     )  # fmt: skip

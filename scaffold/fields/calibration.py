@@ -247,6 +247,7 @@ def _store(path: Path | None, cal: Calibration) -> None:
     be written only costs the next run the sampling."""
     if path is None:
         return
+    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".cal-", suffix=".npz")
@@ -255,10 +256,8 @@ def _store(path: Path | None, cal: Calibration) -> None:
                      reachable=np.asarray(cal.reachable, np.float64), scale=cal.scale)  # fmt: skip
         os.replace(tmp, path)
     except OSError:
-        try:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
-        except (OSError, UnboundLocalError):
-            pass
 
 
 @functools.cache

@@ -783,7 +783,7 @@ def _thickness_in_bricks(stage, name, shape, *, inp, phase, budget, core_slices,
     del found
     # a paint brick holds its voxels and the spheres centred within the largest radius of it
     per_slice = th.PAINT_BYTES_PER_SPHERE * len(spheres) / shape[0]  # bytes, on average
-    reach = int(spheres.max_radius_mm / inp.volume.voxel_size_mm[0]) + 1
+    reach = spheres.reach_slices(inp.volume.voxel_size_mm[0])
     room = max(budget - spheres.nbytes - 2 * reach * per_slice, 0.25 * budget)
     p_bricks = bk.plan_bricks(shape, budget_bytes=room,
                               bytes_per_voxel=th.PAINT_BYTES_PER_VOXEL

@@ -209,20 +209,20 @@ class SlabInput:
         return img[a - ra : b - ra], raw[a - ra : b - ra]
 
     def segment(self, img: np.ndarray) -> np.ndarray:
-        """Bone of (smoothed) grey values: the threshold's side."""
-        return img > self.threshold if self.bone_above else img <= self.threshold
+        """Bone of grey values (float32, or integers of 16 bits or less as read): the
+        threshold's side, compared in float32 (exact for those integers)."""
+        side = np.greater if self.bone_above else np.less_equal
+        return side(img, np.float32(self.threshold), signature=(np.float32, np.float32, np.bool_))
 
     def bone(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         """(segmentation, ROI) of slices ``[a, b)``; the segmentation is not cut to the ROI.
 
-        An unsmoothed scan of integers of 16 bits or less is compared as read: its values are
-        exact in float32, and NumPy compares them with the float32 threshold, as it compares
-        the float32 grey values (no float copy of the slab)."""
+        An unsmoothed scan of integers of 16 bits or less is compared as read (:meth:`segment`
+        casts in its loop): the same answer as its float32 grey values, without a float copy
+        of the slab."""
         dt = np.dtype(self.volume.dtype)
         if self.smooth_sigma == 0 and dt.kind in "ui" and dt.itemsize <= 2:
-            raw = self.volume.slab(a, b)
-            t = np.float32(self.threshold)
-            return (raw > t if self.bone_above else raw <= t), self.roi_slab(a, b)
+            return self.segment(self.volume.slab(a, b)), self.roi_slab(a, b)
         img, _ = self.grey(a, b)
         return self.segment(img), self.roi_slab(a, b)
 

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scaffold.imaging.volume import voxel_triple
-from scaffold.runtime.device import resolve_device, warp
+from scaffold.runtime.device import resolve_device, split_launch, warp
 
 LATTICE_DIRECTIONS = tuple(
     d
@@ -140,9 +140,6 @@ def distance_ridge_flags(dist_w, radius_mm: float, voxel_size_mm, *, hood: int =
     See :func:`kernels.imaging.distance_ridge`; ``radius_mm`` bounds the distances (it sizes
     the lookup table). On the CPU the planes are split into z-slabs, one thread each.
     """
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
     from kernels.imaging import distance_ridge
 
     wp = warp()
@@ -153,20 +150,12 @@ def distance_ridge_flags(dist_w, radius_mm: float, voxel_size_mm, *, hood: int =
     head = [dist_w, wp.vec3(*vox), wp.array(keys, dtype=float, device=dev),
             wp.array(reach, dtype=float, device=dev), hood]  # fmt: skip
     nz, ny, nx = dist_w.shape
-    threads = min(os.cpu_count() or 1, PAINT_THREADS, nz) if dev.is_cpu else 1
-    if threads <= 1:
-        wp.launch(distance_ridge, dim=(nz, ny, nx), inputs=[*head, 0], outputs=[ridge_w],
+
+    def run(z0, z1):
+        wp.launch(distance_ridge, dim=(z1 - z0, ny, nx), inputs=[*head, z0], outputs=[ridge_w],
                   device=dev)  # fmt: skip
-        return ridge_w
-    wp.load_module(distance_ridge.module, device=dev)
-    step = -(-nz // threads)
 
-    def run(z0):
-        wp.launch(distance_ridge, dim=(min(step, nz - z0), ny, nx), inputs=[*head, z0],
-                  outputs=[ridge_w], device=dev)  # fmt: skip
-
-    with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(run, range(0, nz, step)))
+    split_launch(run, nz, distance_ridge, str(dev), most=PAINT_THREADS)
     return ridge_w
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scaffold.imaging.volume import voxel_triple
-from scaffold.runtime.device import resolve_device, warp
+from scaffold.runtime.device import resolve_device, split_launch, warp
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -130,7 +130,7 @@ def window_fraction(
                 dim = (hi - lo, ny) if lines else hi - lo
                 wp.launch(kernel, dim=dim, inputs=[x[cut], h], outputs=[y[cut]], device=dev)
 
-            _split(part, (nz, ny)[axis], kernel, dev)
+            split_launch(part, (nz, ny)[axis], kernel, dev)
             a, b = b, a
         return a
 
@@ -142,7 +142,7 @@ def window_fraction(
             wp.launch(window_fraction_box, dim=(hi - lo, ny, nx),
                       inputs=[hits, wp.vec3i(*half), lo], outputs=[out], device=dev)  # fmt: skip
 
-        _split(fraction, nz, window_fraction_box, dev)
+        split_launch(fraction, nz, window_fraction_box, dev)
         return out.numpy()
     hits = box_sum(phase & roi)
     valid = box_sum(roi)
@@ -153,26 +153,8 @@ def window_fraction(
                   inputs=[hits[lo:hi], valid[lo:hi], inside_w[lo:hi]], outputs=[out[lo:hi]],
                   device=dev)  # fmt: skip
 
-    _split(fraction, nz, fraction_kernel, dev)
+    split_launch(fraction, nz, fraction_kernel, dev)
     return out.numpy()
-
-
-def _split(launch, n: int, kernel, device) -> None:
-    """``launch(lo, hi)`` over ``0 .. n``: on the CPU one range per core in threads (a Warp
-    CPU launch runs on one core and releases the GIL), elsewhere once. Each range writes its
-    own voxels, so every split gives the same result."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from scaffold.runtime.device import usable_cores
-
-    threads = min(usable_cores(), n) if device == "cpu" else 1
-    if threads <= 1:
-        launch(0, n)
-        return
-    warp().load_module(kernel.module, device=device)
-    bounds = [n * t // threads for t in range(threads + 1)]
-    with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(lambda t: launch(bounds[t], bounds[t + 1]), range(threads)))
 
 
 def porosity_map(

@@ -106,7 +106,6 @@ class RidgePart:
     radii: np.ndarray  # (n,) float32 [mm]
     max_radius_mm: float  # largest distance over the core's phase voxels (0 when none)
     halo: int  # slices of halo that made the core's distances exact
-    any_target: bool
     any_other: bool
 
 
@@ -139,7 +138,7 @@ def ridge_brick(brick, *, inp, phase: str, first_halo: int = FIRST_HALO) -> Ridg
         if not s.target[c0:c1].any():
             empty = np.zeros(0, np.uint32)
             return RidgePart(brick.z0, np.zeros(n_core, np.int64), empty,
-                             np.zeros(0, np.float32), 0.0, halo, False, any_other)  # fmt: skip
+                             np.zeros(0, np.float32), 0.0, halo, any_other)  # fmt: skip
         dist = distance_to_other(s.other, vox, device=dev)
         rows = dist[r0:r1]
         want = s.target[r0:r1]
@@ -163,7 +162,7 @@ def ridge_brick(brick, *, inp, phase: str, first_halo: int = FIRST_HALO) -> Ridg
     plane = ny * nx
     counts = np.bincount(flat // plane, minlength=n_core).astype(np.int64)
     return RidgePart(brick.z0, counts, (flat % plane).astype(np.uint32), radii, radius_mm,
-                     halo, True, any_other)  # fmt: skip
+                     halo, any_other)  # fmt: skip
 
 
 class RidgeSpheres:
@@ -186,6 +185,10 @@ class RidgeSpheres:
 
     def __len__(self) -> int:
         return int(self.starts[-1])
+
+    def reach_slices(self, hz: float) -> int:
+        """Slices a sphere's centre can lie from a voxel it reaches: ``floor(R / h_z) + 1``."""
+        return int(math.floor(self.max_radius_mm / hz)) + 1
 
     @property
     def nbytes(self) -> int:
@@ -229,7 +232,7 @@ def paint_brick(
         inside = shown is not None and brick.z0 <= shown < brick.z1
         view = zero[shown - brick.z0] if inside else None
         return BrickThickness(ValueCounts.of(zero[:0]), view, 0, zero if keep else None)
-    reach = int(math.floor(spheres.max_radius_mm / vox[0])) + 1
+    reach = spheres.reach_slices(vox[0])
     centres, radii = spheres.between(brick.z0 - reach, brick.z1 + reach, z_origin=brick.z0)
     return _painted(centres, radii, target_core, brick, vox, dev, shown, keep,
                     spheres.max_radius_mm)  # fmt: skip

@@ -102,6 +102,23 @@ def usable_cores() -> int:
     return os.cpu_count() or 1
 
 
+def split_launch(launch, n: int, kernel, device, *, most: int | None = None) -> None:
+    """Call ``launch(lo, hi)`` over the ranges of ``0 .. n``: on the CPU one range per usable
+    core (at most ``most``), in threads -- a Warp CPU launch runs on one core and releases the
+    GIL -- with ``kernel`` loaded once first; on a GPU once, over all of it. Each range must
+    write its own items, so every split gives the same result."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    threads = min(usable_cores(), most or n, n) if str(device).startswith("cpu") else 1
+    if threads <= 1:
+        launch(0, n)
+        return
+    warp().load_module(kernel.module, device=device)
+    bounds = [n * t // threads for t in range(threads + 1)]
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(lambda t: launch(bounds[t], bounds[t + 1]), range(threads)))
+
+
 @contextlib.contextmanager
 def thread_limit(threads: int | None = None) -> Iterator[dict]:
     """Run a block with ``threads`` CPU threads for Warp's slabs, VTK and NumPy/BLAS.

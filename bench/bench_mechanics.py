@@ -197,20 +197,24 @@ def part_table(device: str, voxels, baseline_voxels, size: float = 10.0) -> list
              "--size", str(size)],
             capture_output=True, text=True, check=True,
         )  # fmt: skip
-        return json.loads(out.stdout.strip().splitlines()[-1])
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        print("ROW " + json.dumps(row), flush=True)  # kept if a later case fails or times out
+        return row
 
+    # the assembled baseline: PyAMG-preconditioned CG on the host, warp.fem's CG on CUDA
+    baseline = "amg-cg" if str(device) == "cpu" else "warp-cg"
     run("mg-cg", 0.4)  # warm Warp's kernel cache (compiles), not reported
     rows = [run("mg-cg", v) for v in voxels]
-    rows += [run("amg-cg", v) for v in baseline_voxels]
+    rows += [run(baseline, v) for v in baseline_voxels]
     return rows
 
 
 def print_part_table(rows) -> None:
     print(
         "| solver | voxel mm | voxels | solid voxels | nodes | CG iters | voxelise s | setup s "
-        "| solve s | stress s | total s | peak RSS MB | E MPa |"
+        "| solve s | stress s | total s | peak RSS MB | peak GPU pool MB | E MPa |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         t = r["timings_s"]
         setup = t.get("setup", 0.0) + t.get("mesh", 0.0) + t.get("assemble", 0.0)
@@ -218,7 +222,7 @@ def print_part_table(rows) -> None:
             f"| {r['solver']} | {r['voxel_mm']:g} | {r['voxels']:,} | {r['solid_voxels']:,} "
             f"| {r['nodes']:,} | {r['iterations']} | {r['voxelise_s']:.2f} | {setup:.2f} "
             f"| {t['solve']:.2f} | {t['stress']:.2f} | {r['total_s']:.2f} "
-            f"| {r['peak_rss_mb']:.0f} | {r['youngs_modulus_mpa']:.4f} |"
+            f"| {r['peak_rss_mb']:.0f} | {r['peak_gpu_pool_mb']:.0f} | {r['youngs_modulus_mpa']:.4f} |"
         )
 
 

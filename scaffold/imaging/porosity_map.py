@@ -87,10 +87,6 @@ def window_fraction(
     fraction : (Z, Y, X) float32
         In [0, 1]; NaN outside ``roi``.
     """
-    from kernels.imaging import box_count_kernel, box_sweep_kernel, window_fraction_box
-    from kernels.imaging import window_fraction as fraction_kernel
-
-    wp = warp()
     phase = np.asarray(phase, dtype=bool)
     if phase.ndim != 3:
         raise ValueError(f"expected a [z, y, x] mask, got shape {phase.shape}")
@@ -99,11 +95,17 @@ def window_fraction(
     half = tuple(int(h) for h in half)
     if len(half) != 3 or min(half) < 0:
         raise ValueError(f"half-widths must be three integers >= 0, got {half}")
-    dev = resolve_device(device)
     if roi is not None:
         roi = np.asarray(roi, dtype=bool)
         if roi.shape != phase.shape:
             raise ValueError(f"ROI shape {roi.shape} does not match the mask {phase.shape}")
+    if half[0] == 0 and str(device).strip().lower() == "cpu":
+        return _planar_fraction(phase, half[1:], roi)
+    from kernels.imaging import box_count_kernel, box_sweep_kernel, window_fraction_box
+    from kernels.imaging import window_fraction as fraction_kernel
+
+    wp = warp()
+    dev = resolve_device(device)
 
     host = dev == "cpu"  # Warp's CPU arrays can be the NumPy temporaries themselves (no copy)
     nz, ny, nx = phase.shape
@@ -155,6 +157,65 @@ def window_fraction(
 
     split_launch(fraction, nz, fraction_kernel, dev)
     return out.numpy()
+
+
+def _window_sums(prefix: np.ndarray, n: int, h: int) -> np.ndarray:
+    """Sums over ``[i - h, i + h]`` (clipped to ``0 .. n - 1``) along the last-but-one axis of
+    ``prefix``, which holds ``h + 1`` zeros, the running sums of the ``n`` values and ``h``
+    copies of the total: the sum at ``i`` is ``prefix[i + 2h + 1] - prefix[i]``."""
+    return prefix[..., 2 * h + 1 : 2 * h + 1 + n, :] - prefix[..., :n, :]
+
+
+def _plane_box_sums(planes: np.ndarray, hy: int, hx: int, dtype) -> np.ndarray:
+    """In-plane box sums of ``(K, Y, X)`` bool planes, each window ``(2 hy + 1) x (2 hx + 1)``
+    clipped at the plane's edge: running sums along x then y, in the unsigned ``dtype``
+    (exact: no partial sum exceeds it). The y sums are a row recurrence, which walks memory
+    along x."""
+    k, ny, nx = planes.shape
+    # x: running sums along each row, padded so that every window is one subtraction
+    px = np.zeros((k, ny, nx + 2 * hx + 1), dtype)
+    np.cumsum(planes, axis=2, dtype=dtype, out=px[:, :, hx + 1 : hx + 1 + nx])
+    px[:, :, hx + 1 + nx :] = px[:, :, hx + nx : hx + 1 + nx]
+    sx = px[:, :, 2 * hx + 1 :] - px[:, :, :nx]
+    py = np.zeros((k, ny + 2 * hy + 1, nx), dtype)
+    for i in range(ny):
+        np.add(py[:, hy + i], sx[:, i], out=py[:, hy + 1 + i])
+    py[:, hy + 1 + ny :] = py[:, hy + ny : hy + 1 + ny]
+    return _window_sums(py, ny, hy)
+
+
+def _planar_fraction(phase: np.ndarray, half: tuple[int, int], roi: np.ndarray | None):
+    """:func:`window_fraction` for an in-plane window (``half = (hy, hx)``) on the CPU, in NumPy.
+
+    The window counts are the same integers the Warp kernels sum, and each fraction is the
+    same float32 division (``float32(hits) / float32(valid)``, NaN outside the ROI or where
+    the window holds no ROI voxel), so the result is bit for bit the kernels'. Prefix sums
+    over a few planes at a time, in the smallest unsigned type that holds them, are cheaper
+    here than the kernels' threads, and need no Warp start-up.
+    """
+    hy, hx = half
+    nz, ny, nx = phase.shape
+    top = max(nx, ny * (2 * hx + 1))  # the largest running sum
+    dtype = np.uint16 if top < 2**16 else np.uint32 if top < 2**32 else np.uint64
+    out = np.empty(phase.shape, np.float32)
+    chunk = max(1, 2**20 // max(1, ny * nx))  # about a million voxels at a time
+    for z0 in range(0, nz, chunk):
+        z1 = min(nz, z0 + chunk)
+        ph = phase[z0:z1]
+        if roi is None:
+            hits = _plane_box_sums(ph, hy, hx, dtype)
+            wy = np.minimum(np.arange(ny) + hy, ny - 1) - np.maximum(np.arange(ny) - hy, 0) + 1
+            wx = np.minimum(np.arange(nx) + hx, nx - 1) - np.maximum(np.arange(nx) - hx, 0) + 1
+            valid = np.broadcast_to((wy[:, None] * wx[None, :]).astype(dtype), hits.shape)
+            np.divide(hits, valid, out=out[z0:z1], dtype=np.float32)
+            continue
+        inside = roi[z0:z1]
+        hits = _plane_box_sums(ph & inside, hy, hx, dtype)
+        valid = _plane_box_sums(inside, hy, hx, dtype)
+        part = out[z0:z1]
+        part.fill(np.nan)
+        np.divide(hits, valid, out=part, where=inside & (valid > 0), dtype=np.float32)
+    return out
 
 
 def porosity_map(

@@ -21,7 +21,12 @@ def _reference(phase, roi, half):
 
 @pytest.mark.parametrize(
     ("shape", "half"),
-    [((3, 17, 11), (0, 2, 3)), ((2, 9, 8), (0, 0, 4)), ((4, 6, 5), (0, 9, 9)), ((1, 1, 7), (0, 1, 1))],
+    [
+        ((3, 17, 11), (0, 2, 3)),
+        ((2, 9, 8), (0, 0, 4)),
+        ((4, 6, 5), (0, 9, 9)),
+        ((1, 1, 7), (0, 1, 1)),
+    ],
 )
 @pytest.mark.parametrize("with_roi", [True, False])
 def test_planar_window_equals_exact_counts(shape, half, with_roi):

@@ -402,3 +402,31 @@ def test_grey_mapping_scalar_matches_call():
     for g in [-1.0, -0.0, 0.0, 1e-300, 3.5, 7.0, 7.0000001, 9.0, math.nan]:
         want, got = float(m(np.asarray([g]))[0]), m.scalar(g)
         assert np.float64(got).tobytes() == np.float64(want).tobytes(), g
+
+
+def test_design_reads_integer_and_float32_layers_as_float64():
+    """Quantised levels as int32 and a float32 porosity map give the design (and its G-code)
+    that the same stacks converted to float64 first give: each layer is read as float64."""
+    from scaffold.printer.gcode import to_gcode
+    from scaffold.printer.profiles import load_profile
+    from scaffold.printer.toolpath import design_from_slices
+
+    rng = np.random.default_rng(5)
+    n = 48
+    yy, xx = np.mgrid[:n, :n]
+    rr = np.hypot(yy - n / 2, xx - n / 2)
+    masks = np.stack([rr < 18, rr < 16, rr < 17])
+    levels = np.stack([np.clip((rr / 3 + rng.integers(0, 2, rr.shape)), 0, 7)] * 3).astype(int)
+    levels = levels.astype(np.int32)
+    pmap = np.where(masks, 0.7 - 0.05 * levels, np.nan).astype(np.float32)
+
+    def design(values, porosity):
+        d = design_from_slices(
+            values, masks, porosity, pixel_mm=(0.1, 0.1), to_porosity="fit", diameter=0.25
+        )
+        return d, to_gcode(d.toolpath, load_profile("marlin-pneumatic"))
+
+    (d32, g32), (d64, g64) = design(levels, pmap), design(levels.astype(float), pmap.astype(float))
+    assert g32 == g64
+    assert d32.porosity_error_fit == d64.porosity_error_fit
+    assert d32.porosity_error_paper == d64.porosity_error_paper

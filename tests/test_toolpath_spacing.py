@@ -101,3 +101,63 @@ def test_algorithm2_clamps_with_warning_or_refuses():
     np.testing.assert_allclose(pos, np.arange(5) * 0.25)
     with pytest.raises(ValueError, match="below 0.2146"):
         variational_spacing(lambda x: 0.1, start=0.0, stop=1.0, diameter=0.25, on_overlap="raise")
+
+
+def _irls_reference(s, w, ia, ib, na, nb, k, lo, hi, u, v, iterations=30, inner=3):
+    """fit_separable_density's IRLS written plainly: every gather and bin sum afresh, in the
+    samples' own order (bincount adds each bin's samples in that order)."""
+    target = s / k
+
+    def objective(u, v):
+        return float(np.sum(w * np.abs(k * (u[ia] + v[ib]) - s)))
+
+    best = (objective(u, v), u.copy(), v.copy())
+    eps = 1e-2 / k
+    for _ in range(iterations):
+        c = w / np.maximum(np.abs(u[ia] + v[ib] - target), eps)
+        den_a, den_b = np.bincount(ia, c, na), np.bincount(ib, c, nb)
+        for _ in range(inner):
+            num = np.bincount(ia, c * (target - v[ib]), na)
+            u[den_a > 0] = np.clip(num[den_a > 0] / den_a[den_a > 0], lo, hi)
+            num = np.bincount(ib, c * (target - u[ia]), nb)
+            v[den_b > 0] = np.clip(num[den_b > 0] / den_b[den_b > 0], lo, hi)
+        obj = objective(u, v)
+        if obj < best[0]:
+            best = (obj, u.copy(), v.copy())
+        if eps <= 1e-6 / k and obj > best[0] * (1 - 1e-9):
+            break
+        eps = max(0.5 * eps, 1e-6 / k)
+    return best
+
+
+@pytest.mark.parametrize("layout", ["rows", "columns", "diagonal", "empty bins"])
+def test_separable_fit_equals_the_plain_irls(layout):
+    """The fit (its bin sums over a second, interleaved order of the samples) returns the
+    plain IRLS's densities and objective, floats equal, for bins along rows (sorted: one bin
+    after another), columns, a diagonal, and with bins no sample falls in."""
+    from scaffold.printer.spacing import fit_separable_density, solid_factor
+
+    rng = np.random.default_rng(len(layout))
+    ny, nx = 23, 31
+    yy, xx = np.mgrid[:ny, :nx]
+    keep = rng.random((ny, nx)) > 0.2
+    a, b = {
+        "rows": (xx, yy),
+        "columns": (yy, xx),
+        "diagonal": (xx + yy, xx - yy + ny),
+        "empty bins": (2 * xx, 3 * yy),
+    }[layout]
+    ia, ib = a[keep].ravel(), b[keep].ravel()
+    na, nb = int(ia.max()) + 2, int(ib.max()) + 1
+    p = np.clip(0.3 + 0.4 * rng.random(ia.size), 0.05, 0.95)
+    s, w = 1.0 - p, 1.0 / p
+    k = solid_factor(diameter=0.25)
+    lo, hi = 1 / 2.0, 1 / 0.25
+    u0, v0 = rng.uniform(lo, hi, na), rng.uniform(lo, hi, nb)
+    got = fit_separable_density(
+        s, w, ia, ib, size=(na, nb), factor=k, density_range=(lo, hi), start=(u0, v0)
+    )
+    want = _irls_reference(s, w, ia, ib, na, nb, k, lo, hi, u0.copy(), v0.copy())
+    assert got[2] == want[0]
+    np.testing.assert_array_equal(got[0], want[1])
+    np.testing.assert_array_equal(got[1], want[2])

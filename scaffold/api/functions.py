@@ -574,13 +574,13 @@ def _toolpath_inputs(source, *, voxel_size, threshold, smooth, invert, layers, l
         from scaffold.imaging.porosity_map import porosity_map
         from scaffold.imaging.profiles import quantize
 
-        values = quantize(grey, levels, mask=regions).astype(np.float64)
+        values = quantize(grey, levels, mask=regions)  # design_from_slices reads float64
         window = window if window is not None else 8 * d
         window = max(window, 3 * max(pixel))
         pm = porosity_map(
             masks, (vox[0], vox[1], vox[2]), window_mm=window / scale, roi=regions, planar=True
         )
-        image_porosity = pm.porosity.astype(np.float64)
+        image_porosity = pm.porosity  # float32, read per layer as float64
         info["window_mm"] = window
         part_masks = regions
     else:

@@ -325,6 +325,16 @@ def solid_factor(*, diameter: float, theta: float = 90.0) -> float:
     return math.pi * _check_diameter(diameter) * _cell_factor(theta) / 16.0
 
 
+def _interleaved(index: np.ndarray, n: int) -> np.ndarray:
+    """An order of the samples in which each bin's samples keep their order and the bins take
+    turns: the first sample of every bin (by bin), then the second of every bin, and so on."""
+    by_bin = np.argsort(index, kind="stable")
+    first = np.concatenate([[0], np.cumsum(np.bincount(index, minlength=n))[:-1]])
+    rank = np.empty_like(by_bin)
+    rank[by_bin] = np.arange(index.size) - first[index[by_bin]]
+    return np.lexsort((index, rank))
+
+
 def fit_separable_density(
     solid,
     weight,
@@ -413,10 +423,19 @@ def fit_separable_density(
 
     # the samples' densities u[ia] and v[ib] are gathered once per update and reused (the same
     # arithmetic on the same floats as gathering them afresh each time); every per-sample
-    # step writes into arrays kept for the whole fit (the same operations, no temporaries)
-    ua, vb = np.take(u, ia), np.take(v, ib)
+    # step writes into arrays kept for the whole fit (the same operations, no temporaries).
+    # Gathers take mode="clip": the indices were checked above, and "raise" buffers its output.
+    ua, vb = np.take(u, ia, mode="clip"), np.take(v, ib, mode="clip")
     total = ua + vb
     buf, c = np.empty_like(s), np.empty_like(s)
+    # v's bin sums in a second order of the samples (``in_b``): each bin's samples keep their
+    # order, so every sum adds the same floats in the same order (bincount adds in sample
+    # order, one bin at a time), but consecutive samples fall in different bins; in raster
+    # order a row-wise walk's samples fill one bin after another, and each addition waits for
+    # the one before it
+    in_b = _interleaved(ib, nb)
+    ia_b, ib_b, target_b = ia[in_b], ib[in_b], target[in_b]
+    ua_b, c_b, buf_b = np.empty_like(s), np.empty_like(s), np.empty_like(s)
 
     def objective(total):
         np.multiply(k, total, out=buf)
@@ -432,21 +451,30 @@ def fit_separable_density(
         np.abs(buf, out=buf)
         np.maximum(buf, eps, out=buf)
         np.divide(w, buf, out=c)
+        np.take(c, in_b, out=c_b, mode="clip")
         den_a = np.bincount(ia, c, na)
-        den_b = np.bincount(ib, c, nb)
+        den_b = np.bincount(ib_b, c_b, nb)
         has_a, has_b = den_a > 0, den_b > 0
+        all_a, all_b = bool(has_a.all()), bool(has_b.all())
         for _ in range(inner):
             np.subtract(target, vb, out=buf)
             np.multiply(c, buf, out=buf)
             num = np.bincount(ia, buf, na)
-            u[has_a] = np.clip(num[has_a] / den_a[has_a], lo, hi)
-            np.take(u, ia, out=ua)
+            if all_a:
+                np.clip(num / den_a, lo, hi, out=u)
+            else:
+                u[has_a] = np.clip(num[has_a] / den_a[has_a], lo, hi)
             if not fixed_b:
-                np.subtract(target, ua, out=buf)
-                np.multiply(c, buf, out=buf)
-                num = np.bincount(ib, buf, nb)
-                v[has_b] = np.clip(num[has_b] / den_b[has_b], lo, hi)
-                np.take(v, ib, out=vb)
+                np.take(u, ia_b, out=ua_b, mode="clip")
+                np.subtract(target_b, ua_b, out=buf_b)
+                np.multiply(c_b, buf_b, out=buf_b)
+                num = np.bincount(ib_b, buf_b, nb)
+                if all_b:
+                    np.clip(num / den_b, lo, hi, out=v)
+                else:
+                    v[has_b] = np.clip(num[has_b] / den_b[has_b], lo, hi)
+                np.take(v, ib, out=vb, mode="clip")
+        np.take(u, ia, out=ua, mode="clip")
         np.add(ua, vb, out=total)
         obj = objective(total)
         if obj < best[0]:

@@ -1653,9 +1653,13 @@ def design_from_slices(
         )
     if spacing not in SPACING_METHODS:
         raise ValueError(f"unknown spacing {spacing!r}; valid: {', '.join(SPACING_METHODS)}")
-    values = np.asarray(values, dtype=np.float64)
+    # each layer is read as float64 when it is used (the same values as converting the whole
+    # stack first, without two stack-sized copies)
+    values, image_porosity = np.asarray(values), np.asarray(image_porosity)
+    for name, a in (("values", values), ("porosity maps", image_porosity)):
+        if a.dtype.kind not in "biuf":
+            raise TypeError(f"{name} must be a numeric array, got dtype {a.dtype}")
     masks = np.asarray(masks, dtype=bool)
-    image_porosity = np.asarray(image_porosity, dtype=np.float64)
     if not (values.shape == masks.shape == image_porosity.shape) or values.ndim != 3:
         raise ValueError(
             f"values {values.shape}, masks {masks.shape} and porosity maps "
@@ -1694,7 +1698,7 @@ def design_from_slices(
                 f"slice of layer {i} has no part left after cleaning the outline (empty "
                 "segmentation, or islands smaller than --min-area)"
             )
-        profiles.extend(_profiles(values[i], region, profile_scope))
+        profiles.extend(_profiles(values[i].astype(np.float64), region, profile_scope))
         traced.append(outline)
         regions.append(region)
     # Algorithm 1 on every layer's two profiles at once (fit_bezier's fits)
@@ -1710,7 +1714,12 @@ def design_from_slices(
     mapping, bounds_active = to_porosity, ()
     if isinstance(to_porosity, str):
         mapping, bounds_active = fit_grey_mapping(
-            fits, regions, image_porosity, levels=levels, theta=theta, kind=to_porosity
+            fits,
+            regions,
+            (m.astype(np.float64) for m in image_porosity),
+            levels=levels,
+            theta=theta,
+            kind=to_porosity,
         )
     chosen[0] = mapping
     walks = [first_walk_deg + (theta if i % 2 else 0.0) for i in range(n_layers)]
@@ -1723,7 +1732,7 @@ def design_from_slices(
     units = []
     for a, b in pairs + ([(n_layers - 1, n_layers - 2)] if n_layers % 2 and n_layers > 1 else []):
         part = regions[a] & regions[b]
-        ia, ib = image_porosity[a], image_porosity[b]
+        ia, ib = image_porosity[a].astype(np.float64), image_porosity[b].astype(np.float64)
         img = np.where(np.isfinite(ia) & np.isfinite(ib), 0.5 * (ia + ib), ia if a == b else np.nan)
         lone = (a, b) not in pairs
         if lone:

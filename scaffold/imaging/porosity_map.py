@@ -86,6 +86,12 @@ def window_fraction(
     -------
     fraction : (Z, Y, X) float32
         In [0, 1]; NaN outside ``roi``.
+
+    Notes
+    -----
+    An in-plane window (``half[0] == 0``) on ``'cpu'`` is summed in NumPy, without Warp
+    (:func:`_planar_fraction`): the same counts and the same float32 division, so the same
+    floats as the kernels.
     """
     phase = np.asarray(phase, dtype=bool)
     if phase.ndim != 3:

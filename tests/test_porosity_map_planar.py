@@ -72,3 +72,59 @@ def test_planar_porosity_map_reports_its_window():
     pm = porosity_map(bone, (0.3, 0.1, 0.05), window_mm=0.5, planar=True)
     np.testing.assert_allclose(pm.window_mm, (0.0, 0.5, 0.55))  # h = (0, 2, 5)
     np.testing.assert_array_equal(pm.porosity, _reference(~bone, None, (0, 2, 5)))
+
+
+def _reference_3d(phase, roi, half):
+    """float32(hits) / float32(valid) from SciPy's 3-D box correlation (exact integer counts)."""
+    kernel = np.ones(tuple(2 * h + 1 for h in half))
+    inside = np.ones_like(phase) if roi is None else roi
+    hits = ndimage.correlate((phase & inside).astype(float), kernel, mode="constant")
+    valid = ndimage.correlate(inside.astype(float), kernel, mode="constant")
+    out = np.full(phase.shape, np.nan, np.float32)
+    keep = inside & (valid > 0)
+    out[keep] = hits[keep].astype(np.float32) / valid[keep].astype(np.float32)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("shape", "half", "at"),
+    [
+        ((13, 17, 11), (2, 3, 1), (slice(1, 12, 4), slice(None, None, 4), slice(None, None, 4))),
+        ((9, 8, 21), (4, 0, 6), (slice(None), slice(2, None, 3), slice(0, 21, 5))),
+        ((6, 7, 5), (9, 9, 9), (slice(5, 6), slice(None, None, 2), slice(None))),
+        ((8, 8, 8), (1, 1, 1), (slice(7, 3), slice(None), slice(None))),  # no slice kept
+        ((5, 12, 10), (0, 2, 3), (slice(None), slice(None, None, 4), slice(1, None, 4))),
+    ],
+)
+@pytest.mark.parametrize("roi_kind", ["none", "all", "random"])
+def test_sampled_window_equals_exact_counts(shape, half, at, roi_kind):
+    """``at`` gives the full map's floats at those samples (CPU NumPy sums), bit for bit."""
+    rng = np.random.default_rng(sum(shape) + sum(half))
+    phase = rng.random(shape) > 0.45
+    roi = {"none": None, "all": np.ones(shape, bool), "random": rng.random(shape) > 0.25}[
+        roi_kind
+    ]
+    got = window_fraction(phase, half, roi=roi, device="cpu", at=at)
+    want = _reference_3d(phase, roi, half)[at]
+    assert got.shape == want.shape and got.dtype == np.float32
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def test_sampled_window_equals_the_kernels(device):
+    """The sampled NumPy sums give the Warp kernels' floats (3-D window, with and without ROI)."""
+    rng = np.random.default_rng(11)
+    phase = ndimage.gaussian_filter(rng.standard_normal((20, 24, 22)), 2) > 0.1
+    roi = ndimage.binary_erosion(np.ones_like(phase), iterations=2)
+    at = (slice(2, 20, 3), slice(None, None, 3), slice(1, None, 3))
+    for inside in (roi, None):
+        full = window_fraction(phase, (3, 4, 2), roi=inside, device=device)[at]
+        got = window_fraction(phase, (3, 4, 2), roi=inside, device=device, at=at)
+        np.testing.assert_array_equal(got.view(np.uint32), full.view(np.uint32))
+
+
+def test_sampled_window_refuses_bad_samples():
+    phase = np.zeros((4, 4, 4), bool)
+    with pytest.raises(ValueError, match="three slices with positive steps"):
+        window_fraction(phase, (1, 1, 1), at=(slice(None, None, -1), slice(None), slice(None)))
+    with pytest.raises(ValueError, match="three slices"):
+        window_fraction(phase, (1, 1, 1), at=(slice(None), slice(None)))

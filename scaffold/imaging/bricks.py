@@ -292,13 +292,15 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
 
         s = inp.map_stride
         first = (-z0) % s  # the map keeps the slices z % s == 0, every s-th row and column
-        out.porosity_map = window_fraction(~mask, inp.map_half, roi=roi, device=inp.device)[
-            c0 + first : c1 : s, ::s, ::s
-        ].copy()
+        rows = (slice(None, None, s), slice(None, None, s))
+        out.porosity_map = window_fraction(
+            ~mask, inp.map_half, roi=roi, device=inp.device, at=(slice(c0 + first, c1, s), *rows)
+        )
         planar = (0, inp.map_half[1], inp.map_half[2])
         out.porosity_slices = window_fraction(
-            ~mask[c0 + first : c1 : s], planar, roi=roi[c0 + first : c1 : s], device=inp.device
-        )[:, ::s, ::s].copy()
+            ~mask[c0 + first : c1 : s], planar, roi=roi[c0 + first : c1 : s], device=inp.device,
+            at=(slice(None), *rows),
+        )  # fmt: skip
     if not three_d:
         return out
     bone = mask & roi

@@ -68,7 +68,12 @@ def window_half_widths(voxel_size_mm, window_mm, *, planar: bool = False) -> tup
 
 
 def window_fraction(
-    phase: np.ndarray, half: tuple[int, int, int], *, roi: np.ndarray | None = None, device="cpu"
+    phase: np.ndarray,
+    half: tuple[int, int, int],
+    *,
+    roi: np.ndarray | None = None,
+    device="cpu",
+    at: tuple[slice, slice, slice] | None = None,
 ) -> np.ndarray:
     """Fraction of ``phase`` voxels among ROI voxels in a ``(2h+1)^3`` box around each voxel.
 
@@ -81,16 +86,22 @@ def window_fraction(
     roi : (Z, Y, X) bool, optional
         Voxels that count (default all); the result is NaN outside it.
     device : {'cpu', 'cuda', 'cuda:N', 'auto'}
+    at : (3,) slice, optional
+        Only these samples of the result (basic slices, one per axis, steps > 0): the
+        same floats as ``window_fraction(...)[at]``, without the voxels in between (a
+        strided map, e.g. ``--map-stride``).
 
     Returns
     -------
     fraction : (Z, Y, X) float32
-        In [0, 1]; NaN outside ``roi``.
+        In [0, 1]; NaN outside ``roi``. With ``at``, the shape of the slices.
 
     Notes
     -----
-    An in-plane window (``half[0] == 0``) on ``'cpu'`` is summed in NumPy, without Warp
-    (:func:`_planar_fraction`): the same counts and the same float32 division, so the same
+    On ``'cpu'`` an in-plane window (``half[0] == 0``) is summed in NumPy, without Warp
+    (:func:`_planar_fraction`), and so is any window sampled ``at`` points
+    (:func:`_sampled_fraction`: running sums along x, y and z, each kept only where the
+    next axis needs it): the same counts and the same float32 division, so the same
     floats as the kernels.
     """
     phase = np.asarray(phase, dtype=bool)
@@ -105,7 +116,15 @@ def window_fraction(
         roi = np.asarray(roi, dtype=bool)
         if roi.shape != phase.shape:
             raise ValueError(f"ROI shape {roi.shape} does not match the mask {phase.shape}")
-    if half[0] == 0 and str(device).strip().lower() == "cpu":
+    on_cpu = str(device).strip().lower() == "cpu"
+    if at is not None:
+        if len(at) != 3 or any(not isinstance(a, slice) or (a.step or 1) < 1 for a in at):
+            raise ValueError(f"'at' must be three slices with positive steps, got {at!r}")
+        if on_cpu:
+            keep = [np.arange(*a.indices(n)) for a, n in zip(at, phase.shape, strict=True)]
+            return _sampled_fraction(phase, half, roi, keep)
+        return window_fraction(phase, half, roi=roi, device=device)[tuple(at)].copy()
+    if half[0] == 0 and on_cpu:
         return _planar_fraction(phase, half[1:], roi)
     from kernels.imaging import box_count_kernel, box_sweep_kernel, window_fraction_box
     from kernels.imaging import window_fraction as fraction_kernel
@@ -163,6 +182,72 @@ def window_fraction(
 
     split_launch(fraction, nz, fraction_kernel, dev)
     return out.numpy()
+
+
+def _unsigned_for(top: int):
+    """The smallest unsigned NumPy type that holds ``0 .. top``."""
+    return np.uint16 if top < 2**16 else np.uint32 if top < 2**32 else np.uint64
+
+
+def _sums_along(values: np.ndarray, axis: int, h: int, keep: np.ndarray, dtype) -> np.ndarray:
+    """Window sums ``[i - h, i + h]`` (clipped to the axis) of ``values`` along ``axis``, only
+    at the indices ``keep``, in ``dtype`` (exact: no running sum exceeds it)."""
+    if h == 0:
+        return np.take(values, keep, axis=axis).astype(dtype, copy=False)
+    n = values.shape[axis]
+    shape = list(values.shape)
+    shape[axis] = n + 2 * h + 1
+    prefix = np.zeros(shape, dtype)  # h + 1 zeros, the n running sums, h copies of the total
+
+    def cut(a, b):
+        return (slice(None),) * axis + (slice(a, b),)
+
+    np.cumsum(values, axis=axis, dtype=dtype, out=prefix[cut(h + 1, h + 1 + n)])
+    prefix[cut(h + 1 + n, None)] = prefix[cut(h + n, h + 1 + n)]
+    return np.take(prefix, keep + 2 * h + 1, axis=axis) - np.take(prefix, keep, axis=axis)
+
+
+def _sampled_box_sums(mask: np.ndarray, half, keep) -> np.ndarray:
+    """Box sums of a ``(Z, Y, X)`` bool mask, windows ``2 h + 1`` clipped at the edges, at
+    the samples ``keep`` (index arrays z, y, x): along x at every row, along y on the kept
+    columns, along z on the kept rows and columns."""
+    (hz, hy, hx), (kz, ky, kx) = half, keep
+    nz, ny, nx = mask.shape
+    wx, wy = min(2 * hx + 1, nx), min(2 * hy + 1, ny)
+    sx = _sums_along(mask, 2, hx, kx, _unsigned_for(nx))
+    sy = _sums_along(sx, 1, hy, ky, _unsigned_for(wx * ny))
+    del sx
+    return _sums_along(sy, 0, hz, kz, _unsigned_for(wx * wy * nz))
+
+
+def _clipped_widths(n: int, h: int, keep: np.ndarray) -> np.ndarray:
+    """Voxels of the window ``[i - h, i + h]`` inside ``0 .. n - 1`` at each ``i`` of ``keep``."""
+    return np.minimum(keep + h, n - 1) - np.maximum(keep - h, 0) + 1
+
+
+def _sampled_fraction(phase: np.ndarray, half, roi: np.ndarray | None, keep) -> np.ndarray:
+    """:func:`window_fraction` at the samples ``keep`` (index arrays z, y, x), in NumPy.
+
+    The counts are the kernels' integers (exact sums in unsigned types wide enough), and
+    each fraction is the same float32 division (``float32(hits) / float32(valid)``, exact
+    integers below 2^24; NaN outside the ROI or where the window holds no ROI voxel)."""
+    kz, ky, kx = keep
+    shape = (len(kz), len(ky), len(kx))
+    out = np.empty(shape, np.float32)
+    if roi is None or roi.all():
+        hits = _sampled_box_sums(phase, half, keep)
+        w = [_clipped_widths(n, h, k) for n, h, k in zip(phase.shape, half, keep, strict=True)]
+        valid = (w[0][:, None, None] * w[1][None, :, None] * w[2][None, None, :]).astype(
+            np.int64
+        )
+        np.divide(hits, valid, out=out, dtype=np.float32)
+        return out
+    hits = _sampled_box_sums(phase & roi, half, keep)
+    valid = _sampled_box_sums(roi, half, keep)
+    inside = roi[np.ix_(kz, ky, kx)]
+    out.fill(np.nan)
+    np.divide(hits, valid, out=out, where=inside & (valid > 0), dtype=np.float32)
+    return out
 
 
 def _window_sums(prefix: np.ndarray, n: int, h: int) -> np.ndarray:

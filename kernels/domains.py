@@ -55,13 +55,29 @@ def mesh(p: wp.vec3, size: wp.vec3, mesh: wp.uint64) -> float:
     return q.sign * wp.length(p - closest)
 
 
+DISTANCE_HEADER = 16
+"""Floats before the values in a mesh domain's distance grid (:func:`mesh_grid`): origin x, y,
+z [mm], voxel [mm], band [mm], first row, rows, ny, nx, then unused."""
+
+
 @wp.func
 def mesh_grid(p: wp.vec3, size: wp.vec3, mesh: wp.uint64) -> float:
-    """A mesh domain's signed distance at a grid node, read from its distance volume (``mesh`` is
-    a Warp volume id, see :func:`mesh_distance_kernel`): exact within the volume's band, the
-    band's value with the node's side beyond it."""
-    u = wp.volume_world_to_index(mesh, p)
-    return wp.volume_lookup_f(mesh, int(wp.round(u[0])), int(wp.round(u[1])), int(wp.round(u[2])))
+    """A mesh domain's signed distance at a grid node, read from its distance grid (``mesh`` is
+    the address of a float32 buffer: :data:`DISTANCE_HEADER` floats of header, then the values
+    of the rows it covers, indexed ``[row, y, x]``; see :func:`mesh_distance_kernel`): exact
+    within the band, the band's value with the node's side beyond it, ``band`` off the rows."""
+    head = wp.array(ptr=mesh, shape=(DISTANCE_HEADER,), dtype=float)
+    h = head[3]
+    k = int(wp.round((p[0] - head[0]) / h))
+    j = int(wp.round((p[1] - head[1]) / h))
+    i = int(wp.round((p[2] - head[2]) / h)) - int(head[5])
+    nz = int(head[6])
+    ny = int(head[7])
+    nx = int(head[8])
+    if i < 0 or i >= nz or j < 0 or j >= ny or k < 0 or k >= nx:
+        return head[4]
+    values = wp.array(ptr=mesh + wp.uint64(DISTANCE_HEADER * 4), shape=(nz, ny, nx), dtype=float)
+    return values[i, j, k]
 
 
 DOMAINS = {
@@ -142,40 +158,145 @@ def row_crossings_kernel(
     counts[r, j] = n
 
 
+@wp.func
+def triangle_closest(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3) -> wp.vec2:
+    """Closest point of triangle ``abc`` to ``p`` as barycentric weights ``(u, v)`` of ``a``
+    and ``b`` (``c``'s is ``1 - u - v``), by the triangle's Voronoi regions (vertices, then
+    edges, then the face: Ericson, Real-Time Collision Detection, 5.1.5), in the order of
+    operations of Warp's own point queries, so a distance from it is bitwise what
+    ``wp.mesh_query_point_no_sign`` gives for the same triangle."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return wp.vec2(1.0, 0.0)
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return wp.vec2(0.0, 1.0)
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        return wp.vec2(1.0 - v, v)
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return wp.vec2(0.0, 0.0)
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        return wp.vec2(1.0 - w, 0.0)
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        v = 1.0 - w
+        return wp.vec2(1.0 - v - w, v)
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    return wp.vec2(1.0 - v - w, v)
+
+
+@wp.func
+def is_sliver(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> bool:
+    """Whether triangle ``abc`` is too thin to have a closest point (Warp's point queries skip
+    such triangles too)."""
+    e0 = b - a
+    e1 = c - a
+    e2 = c - b
+    return wp.length(wp.cross(e0, e1)) / (wp.dot(e0, e0) + wp.dot(e1, e1) + wp.dot(e2, e2)) < 1.0e-6
+
+
+@wp.func
+def triangle_distance_sq(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3) -> float:
+    """Squared distance [mm^2] from ``p`` to triangle ``abc`` (:func:`triangle_closest`)."""
+    uv = triangle_closest(a, b, c, p)
+    q = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * c
+    return wp.length_sq(q - p)
+
+
 @wp.kernel
-def near_blocks_kernel(
+def block_faces_kernel(
     mesh: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    indices: wp.array(dtype=int),
     origin: wp.vec3,
     spacing: wp.vec3,
     z0: int,
     zw: int,
     block: int,
-    reach: float,
+    band: float,
     first: int,
-    rows: int,
-    near: wp.array3d(dtype=wp.uint8),
+    offsets: wp.array3d(dtype=int),
+    fill: int,
+    counts: wp.array3d(dtype=int),
+    faces: wp.array(dtype=int),
+    reaches: wp.array(dtype=float),
 ):
-    """Which ``block^3`` blocks of grid nodes may hold a node within the band, one thread per
-    block: 1 where the mesh comes within ``reach`` mm (band + the block's half-diagonal) of the
-    block's centre. ``zw``: the launch's first block row in ``near`` (``z0`` unused);
-    ``first``: grid row of block row 0; ``rows``: node rows covered from ``first``.
+    """The triangles that can hold the closest point of a node of a ``block^3`` block of grid
+    nodes within ``band`` mm, one thread per block (run once to count, once to fill).
+
+    With ``c`` the block's centre, ``R`` its half-diagonal and ``U = min(band, d(c) + R)`` (a
+    bound on every node's distance that matters), a triangle is kept where it comes within
+    ``U + R`` of ``c``: it holds the closest point of no node within the band otherwise. None
+    are kept where the mesh is farther than ``band + R`` from ``c``. Parameters: ``mesh`` (Warp
+    mesh id) and its ``points: array vec3 [mm]``, ``indices: array int`` (3 per triangle),
+    ``origin, spacing: vec3 [mm]``, ``zw`` (the launch's first block row; ``z0`` unused),
+    ``block``, ``band: float [mm]``, ``first`` (grid row of block row 0), ``offsets: array3d
+    int`` (first face of each block in ``faces``, read when ``fill``), ``fill``; outputs
+    ``counts: array3d int`` (faces per block) and, with ``fill``, ``faces: array int`` and
+    ``reaches: array float [mm]`` (each face's distance from ``c``), in increasing distance, so
+    a node can stop at the first face farther than its closest so far plus its offset from
+    ``c``.
     """
     t, bj, bk = wp.tid()
     bi = t + zw
-    i0 = first + bi * block
-    i1 = wp.min(i0 + block, first + rows) - 1
+    half = 0.5 * float(block - 1)
     c = wp.vec3(
-        origin[0] + (float(bk * block) + 0.5 * float(block - 1)) * spacing[0],
-        origin[1] + (float(bj * block) + 0.5 * float(block - 1)) * spacing[1],
-        origin[2] + 0.5 * float(i0 + i1) * spacing[2],
+        origin[0] + (float(bk * block) + half) * spacing[0],
+        origin[1] + (float(bj * block) + half) * spacing[1],
+        origin[2] + (float(first + bi * block) + half) * spacing[2],
     )
-    q = wp.mesh_query_point_no_sign(mesh, c, reach)
-    near[bi, bj, bk] = wp.uint8(1) if q.result else wp.uint8(0)
+    r = half * wp.sqrt(3.0) * spacing[0] * 1.001
+    n = int(0)  # noqa: UP018 - a dynamic variable for Warp
+    q = wp.mesh_query_point_no_sign(mesh, c, band + r)
+    if q.result:
+        dc = wp.length(c - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+        reach = (wp.min(band, dc + r) + r) * 1.0001 + 1.0e-4 * spacing[0]
+        e = wp.vec3(reach, reach, reach)
+        box = wp.mesh_query_aabb(mesh, c - e, c + e)
+        face = int(0)  # noqa: UP018 - a dynamic variable for Warp
+        while wp.mesh_query_aabb_next(box, face):
+            a = points[indices[3 * face]]
+            b = points[indices[3 * face + 1]]
+            d = points[indices[3 * face + 2]]
+            if not is_sliver(a, b, d):
+                dist_sq = triangle_distance_sq(a, b, d, c)
+                if dist_sq <= reach * reach:
+                    if fill != 0:
+                        # insertion into the block's list, kept sorted by distance
+                        o = offsets[bi, bj, bk]
+                        dist = wp.sqrt(dist_sq)
+                        m = n
+                        while m > 0 and reaches[o + m - 1] > dist:
+                            faces[o + m] = faces[o + m - 1]
+                            reaches[o + m] = reaches[o + m - 1]
+                            m -= 1
+                        faces[o + m] = face
+                        reaches[o + m] = dist
+                    n += 1
+    counts[bi, bj, bk] = n
 
 
 @wp.kernel
 def mesh_distance_kernel(
     mesh: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    indices: wp.array(dtype=int),
     origin: wp.vec3,
     spacing: wp.vec3,
     z0: int,
@@ -184,48 +305,85 @@ def mesh_distance_kernel(
     offsets: wp.array2d(dtype=int),
     counts: wp.array2d(dtype=int),
     crossings: wp.array(dtype=float),
-    near: wp.array3d(dtype=wp.uint8),
     block: int,
+    block_offsets: wp.array3d(dtype=int),
+    block_counts: wp.array3d(dtype=int),
+    faces: wp.array(dtype=int),
+    reaches: wp.array(dtype=float),
     jitter_reach: float,
-    volume: wp.uint64,
+    values: wp.array3d(dtype=float),
 ):
-    """A mesh domain's signed distance at every node of some grid rows, into a Warp volume.
+    """A mesh domain's signed distance at every node of some grid rows, one thread per (z, y)
+    row sweeping along x.
 
     The node's side comes from the parity of its row's crossings before it
     (:func:`row_crossings_kernel`), or, within ``jitter_reach`` of the mesh (where the row's ray
     passes too close to tell), from the angle-weighted pseudo-normal as :func:`mesh`. Within
-    ``band`` mm of the mesh the distance is exact (closest point); beyond it the value is
-    ``-band`` inside, ``band`` outside. A point query bounded by ``band`` is made only for nodes
-    of blocks the mesh comes near (:func:`near_blocks_kernel`), and a few rays per row, where
-    :func:`mesh` makes an unbounded query per node and per evaluation. Parameters as
-    :func:`row_crossings_kernel`, ``band: float [mm]``, ``near`` and ``block`` (the blocks),
-    ``jitter_reach: float [mm]``,
-    ``volume`` (id of a volume allocated over the rows, index ``(k, j, i)`` for node
-    ``[i, j, k]``).
+    ``band`` mm of the mesh the distance is exact: the closest of its block's triangles
+    (:func:`block_faces_kernel`, nearest the block's centre first, until the next can be no
+closer), bitwise Warp's closest-point query; beyond, ``-band`` inside,
+    ``band`` outside. Parameters as :func:`row_crossings_kernel` and
+    :func:`block_faces_kernel` (``block_offsets``, ``block_counts``, ``faces``, ``reaches``), ``band:
+    float [mm]``, ``jitter_reach: float [mm]``; output ``values: array3d float32 [mm]``
+    (``[row, y, x]`` from the rows' first).
     """
-    t, j, k = wp.tid()
+    t, j = wp.tid()
     i = t + z0
     r = t + zw
-    p = node_position_mm(i, j, k, origin, spacing)
-    d = band
-    found = False
-    before = int(0)  # noqa: UP018 - a dynamic variable for Warp
     first = offsets[r, j]
-    for c in range(counts[r, j]):
-        if crossings[first + c] < p[0]:
+    m = counts[r, j]
+    before = int(0)  # noqa: UP018 - a dynamic variable for Warp
+    band_sq = band * band
+    for k in range(values.shape[2]):
+        p = node_position_mm(i, j, k, origin, spacing)
+        while before < m and crossings[first + before] < p[0]:
             before += 1
-    side = float(1.0)  # noqa: UP018 - a dynamic variable for Warp
-    if before % 2 == 1:
-        side = -1.0
-    if near[r // block, j // block, k // block] != wp.uint8(0):
-        q = wp.mesh_query_point_no_sign(mesh, p, band)
-        if q.result:
-            closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-            d = side * wp.length(p - closest)
-            found = True
-            if wp.length(p - closest) < jitter_reach:  # the row's ray passes too close
-                s = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
-                d = s.sign * wp.length(p - closest)
-    if not found:
+        side = float(1.0)  # noqa: UP018 - a dynamic variable for Warp
+        if before % 2 == 1:
+            side = -1.0
         d = side * band
-    wp.volume_store_f(volume, k, j, i, d)
+        bi = r // block
+        bj = j // block
+        bk = k // block
+        start = block_offsets[bi, bj, bk]
+        half = 0.5 * float(block - 1)
+        centre = wp.vec3(
+            origin[0] + (float(bk * block) + half) * spacing[0],
+            origin[1] + (float(bj * block) + half) * spacing[1],
+            origin[2] + (float(i - (r - bi * block)) + half) * spacing[2],
+        )
+        offset = wp.length(p - centre) * 1.0001 + 1.0e-4 * spacing[0]
+        best = band_sq
+        best_dist = band
+        best_face = int(-1)  # noqa: UP018 - a dynamic variable for Warp
+        best_v = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
+        best_w = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
+        for f in range(block_counts[bi, bj, bk]):
+            if reaches[start + f] - offset >= best_dist:
+                break  # this face and the rest are farther than the closest so far
+            face = faces[start + f]
+            a = points[indices[3 * face]]
+            b = points[indices[3 * face + 1]]
+            c = points[indices[3 * face + 2]]
+            uv = triangle_closest(a, b, c, p)
+            w = 1.0 - uv[0] - uv[1]
+            dist_sq = wp.length_sq(uv[0] * a + uv[1] * b + w * c - p)
+            if dist_sq < best:
+                best = dist_sq
+                best_dist = wp.sqrt(dist_sq)
+                best_face = face
+                best_v = uv[1]
+                best_w = w
+        if best_face >= 0:
+            # as wp.mesh_eval_position of the query's (u, v)
+            u = 1.0 - best_v - best_w
+            v = best_v
+            a = points[indices[3 * best_face]]
+            b = points[indices[3 * best_face + 1]]
+            c = points[indices[3 * best_face + 2]]
+            dist = wp.length(p - (a * u + b * v + c * (1.0 - u - v)))
+            d = side * dist
+            if dist < jitter_reach:  # the row's ray passes too close
+                s = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
+                d = s.sign * dist
+        values[r, j, k] = d

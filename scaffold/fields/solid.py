@@ -200,13 +200,13 @@ def _domain_args(domain: Domain, device="cpu", grid: Grid | None = None, rows=No
     base = (id(domain), str(device), grid, rows)
     found = [k for k in _MESHES if k[:4] == base and (lattice is None or k[4] >= band)]
     if found:
-        return _vec3(domain.size), wp.uint64(_MESHES[found[0]][1].id)
+        return _vec3(domain.size), wp.uint64(_MESHES[found[0]][1].ptr)
     volumes = [k for k in _MESHES if len(k) == 5]
     for old in volumes[: max(0, len(volumes) - _MESH_CACHE_SIZE + 1)]:
         del _MESHES[old]
     volume = mesh_distance_volume(mesh, domain, grid, rows, band_voxels=band)
     _MESHES[(*base, band)] = (domain, volume)
-    return _vec3(domain.size), wp.uint64(volume.id)
+    return _vec3(domain.size), wp.uint64(volume.ptr)
 
 
 def _domain_name(domain: Domain) -> str:
@@ -218,16 +218,29 @@ def _domain_name(domain: Domain) -> str:
 def mesh_distance_volume(
     mesh, domain: Domain, grid: Grid, rows: tuple[int, int], *, band_voxels=MESH_BAND_VOXELS
 ):
-    """A mesh domain's signed distance at the nodes of grid rows ``rows`` (inclusive), as a Warp
-    volume indexed like the grid (x, y, z).
+    """A mesh domain's signed distance at the nodes of grid rows ``rows`` (inclusive), as the
+    distance grid :func:`kernels.domains.mesh_grid` reads (its address is the domain's id).
 
     Exact within ``band_voxels`` voxels (plus the skin) of the surface; beyond, ``-band``
     inside and ``band`` outside, the side from the parity of the crossings of each row's ray
-    (:func:`kernels.domains.row_crossings_kernel`). Costs a few rays per row and one bounded
-    point query per node, once per design, where the unbounded query per node and evaluation
-    was the slow case of a mesh domain.
+    (:func:`kernels.domains.row_crossings_kernel`). The exact distances are the closest of the
+    few triangles each ``4^3`` block of nodes can be closest to
+    (:func:`kernels.domains.block_faces_kernel`: two bounded queries per block), bitwise the
+    per-node closest-point queries they replace at a fraction of their cost. Once per design
+    (and rows: a brick's when tiled).
+
+    Returns
+    -------
+    wp.array float32
+        :data:`kernels.domains.DISTANCE_HEADER` floats of header, then ``(rows, ny, nx)``
+        distances [mm].
     """
-    from kernels.domains import mesh_distance_kernel, near_blocks_kernel, row_crossings_kernel
+    from kernels.domains import (
+        DISTANCE_HEADER,
+        block_faces_kernel,
+        mesh_distance_kernel,
+        row_crossings_kernel,
+    )
 
     wp = warp()
     dev = mesh.points.device
@@ -244,31 +257,53 @@ def mesh_distance_volume(
     crossings = wp.zeros(1, dtype=float, device=dev)
     tail = [length, jitter, offsets, 0]
     launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
-    c = counts.numpy().ravel()
-    starts = np.concatenate([[0], np.cumsum(c)[:-1]]).astype(np.int32).reshape(n, ny)
-    offsets = wp.array(starts, dtype=int, device=dev)
-    crossings = wp.zeros(max(1, int(c.sum())), dtype=float, device=dev)
+    offsets = _starts(counts, dev)
+    crossings = wp.zeros(max(1, int(counts.numpy().sum())), dtype=float, device=dev)
     tail = [length, jitter, offsets, 1]
     launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
     block = 4
-    nb = [-(-m // block) for m in (n, ny, nx)]
-    near = wp.zeros(tuple(nb), dtype=wp.uint8, device=dev)
-    reach = band + 0.5 * (block - 1) * math.sqrt(3.0) * h * 1.001
-    launch_z(near_blocks_kernel, tuple(nb), head, [block, reach, first, n], [near], dev)
-    volume = wp.Volume.allocate(
-        min=[0, 0, first], max=[nx - 1, ny - 1, last], voxel_size=h, bg_value=band,
-        translation=tuple(grid.origin), device=dev,
+    nb = tuple(-(-m // block) for m in (n, ny, nx))
+    geometry = [wp.uint64(mesh.id), mesh.points, mesh.indices, _vec3(grid.origin), _vec3((h,) * 3)]
+    block_counts = wp.zeros(nb, dtype=int, device=dev)
+    block_offsets = wp.zeros(nb, dtype=int, device=dev)
+    faces = wp.zeros(1, dtype=int, device=dev)
+    reaches = wp.zeros(1, dtype=float, device=dev)
+    for fill in (0, 1):
+        if fill:
+            block_offsets = _starts(block_counts, dev)
+            total = max(1, int(block_counts.numpy().sum()))
+            faces = wp.zeros(total, dtype=int, device=dev)
+            reaches = wp.zeros(total, dtype=float, device=dev)
+        launch_z(
+            block_faces_kernel, nb, geometry, [block, band, first, block_offsets, fill],
+            [block_counts, faces, reaches], dev,
+        )  # fmt: skip
+    buffer = wp.empty(DISTANCE_HEADER + n * ny * nx, dtype=float, device=dev)
+    header = np.zeros(DISTANCE_HEADER, dtype=np.float32)
+    header[:9] = (*grid.origin, h, band, first, n, ny, nx)
+    wp.copy(buffer, wp.array(header, dtype=float, device=dev), count=DISTANCE_HEADER)
+    values = wp.array(
+        ptr=buffer.ptr + DISTANCE_HEADER * 4, shape=(n, ny, nx), dtype=float, device=dev,
+        deleter=None,
     )  # fmt: skip
     launch_z(
         mesh_distance_kernel,
-        (n, ny, nx),
-        head,
-        [band, offsets, counts, crossings, near, block, 1.0e-3 * h, wp.uint64(volume.id)],
-        [],
+        (n, ny),
+        geometry,
+        [band, offsets, counts, crossings, block, block_offsets, block_counts, faces, reaches,
+         1.0e-3 * h],
+        [values],
         dev,
         z0=first,
     )
-    return volume
+    return buffer
+
+
+def _starts(counts, device):
+    """Where each entry's items start in a packed list of ``counts`` (exclusive prefix sum)."""
+    c = counts.numpy().ravel()
+    starts = np.concatenate([[0], np.cumsum(c)[:-1]]).astype(np.int32).reshape(counts.shape)
+    return warp().array(starts, dtype=int, device=device)
 
 
 def solid_field(

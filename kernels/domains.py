@@ -222,8 +222,7 @@ def triangle_distance_sq(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3) -> floa
 @wp.kernel
 def block_faces_kernel(
     mesh: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
-    indices: wp.array(dtype=int),
+    triangles: wp.array2d(dtype=wp.vec3),
     origin: wp.vec3,
     spacing: wp.vec3,
     z0: int,
@@ -244,7 +243,7 @@ def block_faces_kernel(
     bound on every node's distance that matters), a triangle is kept where it comes within
     ``U + R`` of ``c``: it holds the closest point of no node within the band otherwise. None
     are kept where the mesh is farther than ``band + R`` from ``c``. Parameters: ``mesh`` (Warp
-    mesh id) and its ``points: array vec3 [mm]``, ``indices: array int`` (3 per triangle),
+    mesh id) and its ``triangles: array2d vec3 [mm]`` (the corners of each, ``(F, 3)``),
     ``origin, spacing: vec3 [mm]``, ``zw`` (the launch's first block row; ``z0`` unused),
     ``block``, ``band: float [mm]``, ``first`` (grid row of block row 0), ``offsets: array3d
     int`` (first face of each block in ``faces``, read when ``fill``), ``fill``; outputs
@@ -271,9 +270,9 @@ def block_faces_kernel(
         box = wp.mesh_query_aabb(mesh, c - e, c + e)
         face = int(0)  # noqa: UP018 - a dynamic variable for Warp
         while wp.mesh_query_aabb_next(box, face):
-            a = points[indices[3 * face]]
-            b = points[indices[3 * face + 1]]
-            d = points[indices[3 * face + 2]]
+            a = triangles[face, 0]
+            b = triangles[face, 1]
+            d = triangles[face, 2]
             if not is_sliver(a, b, d):
                 dist_sq = triangle_distance_sq(a, b, d, c)
                 if dist_sq <= reach * reach:
@@ -292,11 +291,58 @@ def block_faces_kernel(
     counts[bi, bj, bk] = n
 
 
+@wp.func
+def block_closest(
+    triangles: wp.array2d(dtype=wp.vec3),
+    faces: wp.array(dtype=int),
+    reaches: wp.array(dtype=float),
+    start: int,
+    count: int,
+    p: wp.vec3,
+    centre: wp.vec3,
+    band: float,
+    h: float,
+) -> float:
+    """Distance [mm] from ``p`` to the closest of a block's faces (:func:`block_faces_kernel`:
+    ``count`` from ``start``, sorted by their distance from the block's ``centre``), if under
+    ``band``, else -1. Stops at the first face farther from the centre than the closest so far
+    plus ``p``'s offset from it. The distance is bitwise ``wp.mesh_query_point_no_sign``'s
+    closest point's (same triangle, same weights, ``wp.mesh_eval_position``'s sum)."""
+    offset = wp.length(p - centre) * 1.0001 + 1.0e-4 * h
+    best = band * band
+    best_dist = band
+    best_face = int(-1)  # noqa: UP018 - a dynamic variable for Warp
+    best_v = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
+    best_w = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
+    for f in range(count):
+        if reaches[start + f] - offset >= best_dist:
+            break  # this face and the rest are farther than the closest so far
+        face = faces[start + f]
+        a = triangles[face, 0]
+        b = triangles[face, 1]
+        c = triangles[face, 2]
+        uv = triangle_closest(a, b, c, p)
+        w = 1.0 - uv[0] - uv[1]
+        dist_sq = wp.length_sq(uv[0] * a + uv[1] * b + w * c - p)
+        if dist_sq < best:
+            best = dist_sq
+            best_dist = wp.sqrt(dist_sq)
+            best_face = face
+            best_v = uv[1]
+            best_w = w
+    if best_face < 0:
+        return -1.0
+    u = 1.0 - best_v - best_w  # the query's (u, v), then wp.mesh_eval_position
+    a = triangles[best_face, 0]
+    b = triangles[best_face, 1]
+    c = triangles[best_face, 2]
+    return wp.length(p - (a * u + b * best_v + c * (1.0 - u - best_v)))
+
+
 @wp.kernel
 def mesh_distance_kernel(
     mesh: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
-    indices: wp.array(dtype=int),
+    triangles: wp.array2d(dtype=wp.vec3),
     origin: wp.vec3,
     spacing: wp.vec3,
     z0: int,
@@ -333,57 +379,37 @@ closer), bitwise Warp's closest-point query; beyond, ``-band`` inside,
     first = offsets[r, j]
     m = counts[r, j]
     before = int(0)  # noqa: UP018 - a dynamic variable for Warp
-    band_sq = band * band
+    bi = r // block
+    bj = j // block
+    half = 0.5 * float(block - 1)
+    cy = origin[1] + (float(bj * block) + half) * spacing[1]
+    cz = origin[2] + (float(i - r + bi * block) + half) * spacing[2]
+    bk = int(-1)  # noqa: UP018 - a dynamic variable for Warp
+    left = int(0)  # noqa: UP018 - nodes left in the block; a dynamic variable for Warp
+    start = int(0)  # noqa: UP018 - a dynamic variable for Warp
+    near = int(0)  # noqa: UP018 - a dynamic variable for Warp
     for k in range(values.shape[2]):
+        if left == 0:  # the next block along the row
+            bk += 1
+            left = block
+            start = block_offsets[bi, bj, bk]
+            near = block_counts[bi, bj, bk]
+        left -= 1
         p = node_position_mm(i, j, k, origin, spacing)
-        while before < m and crossings[first + before] < p[0]:
+        while before < m:
+            if crossings[first + before] >= p[0]:
+                break
             before += 1
         side = float(1.0)  # noqa: UP018 - a dynamic variable for Warp
         if before % 2 == 1:
             side = -1.0
         d = side * band
-        bi = r // block
-        bj = j // block
-        bk = k // block
-        start = block_offsets[bi, bj, bk]
-        half = 0.5 * float(block - 1)
-        centre = wp.vec3(
-            origin[0] + (float(bk * block) + half) * spacing[0],
-            origin[1] + (float(bj * block) + half) * spacing[1],
-            origin[2] + (float(i - (r - bi * block)) + half) * spacing[2],
-        )
-        offset = wp.length(p - centre) * 1.0001 + 1.0e-4 * spacing[0]
-        best = band_sq
-        best_dist = band
-        best_face = int(-1)  # noqa: UP018 - a dynamic variable for Warp
-        best_v = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
-        best_w = float(0.0)  # noqa: UP018 - a dynamic variable for Warp
-        for f in range(block_counts[bi, bj, bk]):
-            if reaches[start + f] - offset >= best_dist:
-                break  # this face and the rest are farther than the closest so far
-            face = faces[start + f]
-            a = points[indices[3 * face]]
-            b = points[indices[3 * face + 1]]
-            c = points[indices[3 * face + 2]]
-            uv = triangle_closest(a, b, c, p)
-            w = 1.0 - uv[0] - uv[1]
-            dist_sq = wp.length_sq(uv[0] * a + uv[1] * b + w * c - p)
-            if dist_sq < best:
-                best = dist_sq
-                best_dist = wp.sqrt(dist_sq)
-                best_face = face
-                best_v = uv[1]
-                best_w = w
-        if best_face >= 0:
-            # as wp.mesh_eval_position of the query's (u, v)
-            u = 1.0 - best_v - best_w
-            v = best_v
-            a = points[indices[3 * best_face]]
-            b = points[indices[3 * best_face + 1]]
-            c = points[indices[3 * best_face + 2]]
-            dist = wp.length(p - (a * u + b * v + c * (1.0 - u - v)))
-            d = side * dist
-            if dist < jitter_reach:  # the row's ray passes too close
-                s = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
-                d = s.sign * dist
+        if near > 0:
+            centre = wp.vec3(origin[0] + (float(bk * block) + half) * spacing[0], cy, cz)
+            dist = block_closest(triangles, faces, reaches, start, near, p, centre, band, spacing[0])
+            if dist >= 0.0:
+                d = side * dist
+                if dist < jitter_reach:  # the row's ray passes too close
+                    s = wp.mesh_query_point_sign_normal(mesh, p, band, 1.0e-3)
+                    d = s.sign * dist
         values[r, j, k] = d

@@ -127,7 +127,11 @@ def _launch_grid(kernel_for, shape, head, tail, outputs, device, *, z0: int = 0)
 
 MESH_BAND_VOXELS = 6
 """A mesh domain's distance is exact within at least this many voxels of its surface (beyond
-the skin); wider for steep surfaces (:func:`mesh_band`)."""
+the skin) for graded, blended and hierarchical designs and where no lattice is named; wider for
+steep surfaces (:func:`mesh_band`)."""
+
+MESH_BAND_UNIFORM_MIN = 3
+"""The narrowest band (voxels) of a uniform design's mesh domain (:func:`mesh_band`)."""
 
 _MESH_CACHE_SIZE = 4
 
@@ -157,10 +161,26 @@ def _surface_gradient(surface: str, terms: tuple) -> float:
 def mesh_band(lattice: Lattice | None, grid: Grid) -> float:
     """Voxels of a mesh domain's exact distance band for ``lattice``.
 
-    Beyond the band the distance is clamped; that changes the solid function only where its
-    magnitude exceeds ``band * sdf_scale``, which no node next to the surface reaches when the
-    band is wider than the field's largest change over a voxel and a half (twice, for margin):
-    ``2 * 1.5 * max|grad phi|`` voxels, hierarchical pores and a blend's second surface included.
+    Beyond the band the distance is clamped (``-band`` inside, ``band`` outside). With ``L =
+    max|grad phi|`` (per unit of ``q = 2 pi r / a``, over the steepest axis, hierarchical pores
+    and a blend's second surface included), the lattice term changes by at most ``L`` over a
+    voxel in units of the domain term's change (``2 pi / a_min`` per mm). The clamp changes the
+    solid function only inside, at nodes where the lattice term is below ``-band`` (deep in the
+    solid); outside it stays positive. So it changes nothing a consumer reads where
+
+    * no such node is next to a node of the other sign (marching cubes' vertices):
+      ``band > L``;
+    * none is in the central-difference stencil of a node whose solid fraction is between 0
+      and 1 (``|f| < |grad f| h / 2 <= sqrt(3) L / 2``, the porosity counts):
+      ``band >= (1 + sqrt(3) / 2) L``, and ``band >= sqrt(3) L / 2 + 1`` where the domain term
+      is the one near 0;
+    * the domain's own volume fraction (exact within half a voxel) and the skin (the band
+      starts beyond it) are unaffected.
+
+    A uniform design gets that bound (5 % over it for the sampled gradient, at least
+    :data:`MESH_BAND_UNIFORM_MIN`); graded, blended and hierarchical ones, whose level also
+    varies in space, keep twice a voxel and a half's change (``3 L``, at least
+    :data:`MESH_BAND_VOXELS`).
     """
     if lattice is None:
         return float(MESH_BAND_VOXELS)
@@ -171,6 +191,10 @@ def mesh_band(lattice: Lattice | None, grid: Grid) -> float:
     a = lattice.min_cell_size
     cells = lattice.cell_size if isinstance(lattice.cell_size, tuple) else (a, a, a)
     g *= a / min(cells)  # the steepest axis, against the domain term's 2 pi / a_min
+    if lattice.is_uniform:
+        root = 0.5 * math.sqrt(3.0)
+        need = max((1.0 + root) * g, root * g + 1.0) * 1.05
+        return float(max(MESH_BAND_UNIFORM_MIN, math.ceil(need)))
     return float(max(MESH_BAND_VOXELS, math.ceil(3.0 * max(g, 1.0))))
 
 
@@ -263,7 +287,9 @@ def mesh_distance_volume(
     launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
     block = 4
     nb = tuple(-(-m // block) for m in (n, ny, nx))
-    geometry = [wp.uint64(mesh.id), mesh.points, mesh.indices, _vec3(grid.origin), _vec3((h,) * 3)]
+    corners = domain.vertices[domain.faces].astype(np.float32)
+    triangles = wp.array(corners, dtype=wp.vec3, device=dev)
+    geometry = [wp.uint64(mesh.id), triangles, _vec3(grid.origin), _vec3((h,) * 3)]
     block_counts = wp.zeros(nb, dtype=int, device=dev)
     block_offsets = wp.zeros(nb, dtype=int, device=dev)
     faces = wp.zeros(1, dtype=int, device=dev)

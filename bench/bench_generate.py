@@ -155,10 +155,14 @@ def domain_cost(nodes: list[int], repeat: int) -> None:
         args = ["generate", *domain_args, "--grid", str(n), "-o", str(tmp / "o.stl"),
                 "--report", str(tmp / "o.json"), "-q"]  # fmt: skip
         return (
+            "from pathlib import Path\n"
             "from scaffold.cli import main\n"
             f"assert main({args!r}) == 0\n"
             f"extra = json.load(open({str(tmp / 'o.json')!r}))\n"
-            "extra = {k: extra[k] for k in ('timings_s', 'triangles', 'porosity_voxel')}"
+            "extra = {k: extra[k] for k in ('timings_s', 'triangles', 'porosity_voxel', "
+            "'watertight', 'bodies')}\n"
+            "import scaffold\n"
+            "extra['code'] = str(Path(scaffold.__file__).parent.parent)"
         )
 
     def naive(n: int) -> str:
@@ -175,18 +179,27 @@ def domain_cost(nodes: list[int], repeat: int) -> None:
         "STL cylinder (1,024 triangles)": lambda n: ours(["--domain", str(stl)], n),
         "naive script (analytic cylinder)": naive,
     }
-    print("| nodes | case | wall s (fresh process) | peak RSS GB | triangles | our stages s |")
-    print("|---|---|---|---|---|---|")
+    import os
+
+    print(f"code: {os.getcwd()} (the package imported from the working directory)")
+    print("| nodes | case | wall s (fresh process) | CPU s | peak RSS GB | load | triangles | "
+          "porosity | our stages s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for n in nodes:
         for name, body in cases.items():
-            runs = [_child(body(n)) for _ in range(repeat)]
-            best = min(runs, key=lambda r: r["wall_s"])
+            runs = []
+            for _ in range(repeat):
+                runs.append((_child(body(n)), os.getloadavg()[0]))
+            best, load = min(runs, key=lambda r: r[0]["wall_s"])
             extra = best["extra"]
             st = extra.get("timings_s")
             st = ", ".join(f"{k} {v:.2f}" for k, v in st.items()) if st else ""
+            porosity = extra.get("porosity_voxel")
             print(
-                f"| {n}^3 | {name} | {best['wall_s']:.2f} | {best['peak_rss_bytes'] / 1e9:.2f} | "
-                f"{extra['triangles']:,} | {st} |"
+                f"| {n}^3 | {name} | {best['wall_s']:.2f} | {best['cpu_s']:.2f} | "
+                f"{best['peak_rss_bytes'] / 1e9:.2f} | {load:.1f} | {extra['triangles']:,} | "
+                f"{'' if porosity is None else f'{porosity:.4f}'} | {st} |",
+                flush=True,
             )
 
 

@@ -366,12 +366,11 @@ def mesh_distance_kernel(
     (:func:`row_crossings_kernel`), or, within ``jitter_reach`` of the mesh (where the row's ray
     passes too close to tell), from the angle-weighted pseudo-normal as :func:`mesh`. Within
     ``band`` mm of the mesh the distance is exact: the closest of its block's triangles
-    (:func:`block_faces_kernel`, nearest the block's centre first, until the next can be no
-closer), bitwise Warp's closest-point query; beyond, ``-band`` inside,
-    ``band`` outside. Parameters as :func:`row_crossings_kernel` and
-    :func:`block_faces_kernel` (``block_offsets``, ``block_counts``, ``faces``, ``reaches``), ``band:
-    float [mm]``, ``jitter_reach: float [mm]``; output ``values: array3d float32 [mm]``
-    (``[row, y, x]`` from the rows' first).
+    (:func:`block_closest`), bitwise Warp's closest-point query; beyond, ``-band`` inside,
+    ``band`` outside. Parameters as :func:`row_crossings_kernel` and :func:`block_faces_kernel`
+    (``block_offsets``, ``block_counts``, ``faces``, ``reaches``), ``band: float [mm]``,
+    ``jitter_reach: float [mm]``; output ``values: array3d float32 [mm]`` (``[row, y, x]``
+    from the rows' first).
     """
     t, j = wp.tid()
     i = t + z0
@@ -406,7 +405,9 @@ closer), bitwise Warp's closest-point query; beyond, ``-band`` inside,
         d = side * band
         if near > 0:
             centre = wp.vec3(origin[0] + (float(bk * block) + half) * spacing[0], cy, cz)
-            dist = block_closest(triangles, faces, reaches, start, near, p, centre, band, spacing[0])
+            dist = block_closest(
+                triangles, faces, reaches, start, near, p, centre, band, spacing[0]
+            )
             if dist >= 0.0:
                 d = side * dist
                 if dist < jitter_reach:  # the row's ray passes too close

@@ -1,0 +1,215 @@
+"""A mesh (STL) domain's distance grid: exact against independent references, band edge
+included; the narrow band changes no output; tiled = untiled; watertight, one body, on target."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+from test_tiled import canonical, merged, run_tiled
+
+from scaffold.design.specs import Domain, Grid, Lattice
+from scaffold.generation.generate import generate
+from scaffold.runtime.device import warp
+
+
+def _brute_distance(points, tri):
+    """Unsigned distance from each point (N, 3) to the closest of triangles (F, 3, 3), by
+    checking every triangle's face, edges and corners in float64 (NumPy)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    out = np.empty(len(points))
+    for s in range(0, len(points), 512):
+        p = points[s : s + 512, None, :]  # (P, 1, 3) against (F, 3)
+        h = ((p - a) * n).sum(-1)  # signed height over each plane
+        q = p - h[..., None] * n  # projection onto the plane
+        inside = np.ones(h.shape, bool)
+        for e0, e1 in ((a, b), (b, c), (c, a)):
+            inside &= (np.cross(e1 - e0, q - e0) * n).sum(-1) >= 0
+        best = np.where(inside, np.abs(h), np.inf)
+        for e0, e1 in ((a, b), (b, c), (c, a)):
+            e = e1 - e0
+            t = np.clip(((p - e0) * e).sum(-1) / (e * e).sum(-1), 0.0, 1.0)
+            best = np.minimum(best, np.linalg.norm(p - (e0 + t[..., None] * e), axis=-1))
+        out[s : s + 512] = best.min(1)
+    return out
+
+
+def _grid_values(domain, grid, lattice):
+    """The distance grid a generate run reads, at every node (mm)."""
+    from kernels.domains import mesh_grid
+    from scaffold.fields.solid import _domain_args
+
+    wp = warp()
+    _, address = _domain_args(domain, "cpu", grid, None, lattice)
+
+    @wp.kernel
+    def read(grid_id: wp.uint64, origin: wp.vec3, h: float, out: wp.array3d(dtype=float)):
+        i, j, k = wp.tid()
+        p = wp.vec3(origin[0] + float(k) * h, origin[1] + float(j) * h, origin[2] + float(i) * h)
+        out[i, j, k] = mesh_grid(p, wp.vec3(0.0, 0.0, 0.0), grid_id)
+
+    out = wp.zeros(grid.shape, dtype=float, device="cpu")
+    wp.launch(read, dim=grid.shape, inputs=[address, wp.vec3(*grid.origin), grid.voxel, out])
+    return out.numpy().astype(np.float64)
+
+
+def _nodes(grid):
+    z, y, x = np.indices(grid.shape)
+    return np.stack([x, y, z], -1).reshape(-1, 3) * grid.voxel + np.asarray(grid.origin)
+
+
+def _domain(tmp_path, mesh, name="domain.stl"):
+    from scaffold.io.mesh import load_domain
+
+    path = tmp_path / name
+    mesh.export(path)
+    return load_domain(path), path
+
+
+@pytest.mark.parametrize("shape", ["torus", "sphere"])
+def test_distance_grid_is_exact_to_the_band_edge(tmp_path, shape):
+    """Every node: the side a winding number gives, the brute-force distance within the
+    band, the band's value beyond, on both sides of the band's edge."""
+    from scaffold.fields.solid import mesh_band
+
+    if shape == "torus":
+        m = trimesh.creation.torus(major_radius=2.6, minor_radius=1.2, major_sections=20,
+                                   minor_sections=10)  # fmt: skip
+    else:
+        m = trimesh.creation.icosphere(subdivisions=2, radius=2.5)
+    domain, _ = _domain(tmp_path, m)
+    lattice = Lattice(surface="gyroid", porosity=0.6, cell_size=1.5)
+    grid = Grid.covering(domain, voxel=0.2)
+    d = _grid_values(domain, grid, lattice).ravel()
+    points = _nodes(grid)
+    exact = _brute_distance(points, domain.vertices[domain.faces].astype(np.float64))
+    band = mesh_band(lattice, grid) * grid.voxel
+    inner, outer = exact < band * (1 - 1e-5), exact > band * (1 + 1e-5)
+    edge = np.abs(exact - band) < grid.voxel
+    assert (edge & inner).sum() > 50 and (edge & outer).sum() > 50  # the edge is exercised
+    np.testing.assert_allclose(np.abs(d[inner]), exact[inner], atol=2e-6)
+    np.testing.assert_allclose(np.abs(d[outer]), band, rtol=1e-6)
+    from test_generate_outside import _winding
+
+    inside = _winding(points, domain.vertices[domain.faces].astype(np.float64)) > 0.5
+    clear = exact > 1e-3
+    np.testing.assert_array_equal((d < 0)[clear], inside[clear])
+
+
+def test_distance_grid_matches_the_analytic_cylinder(tmp_path):
+    """A finely faceted STL cylinder's distance grid against the analytic cylinder's signed
+    distance, within the facets' chord error, inside the band."""
+    from scaffold.fields.solid import mesh_band
+
+    sections, r = 256, 2.5
+    m = trimesh.creation.cylinder(radius=r, height=4.0, sections=sections)
+    domain, _ = _domain(tmp_path, m)
+    lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.0)
+    grid = Grid.covering(domain, voxel=0.1)
+    d = _grid_values(domain, grid, lattice).ravel()
+    p = _nodes(grid)  # the domain's frame: its bounding box starts at 0
+    dr = np.hypot(p[:, 0] - r, p[:, 1] - r) - r
+    dz = np.abs(p[:, 2] - 2.0) - 2.0
+    analytic = np.hypot(np.maximum(dr, 0), np.maximum(dz, 0)) + np.minimum(np.maximum(dr, dz), 0)
+    band = mesh_band(lattice, grid) * grid.voxel
+    chord = r * (1 - np.cos(np.pi / sections))
+    within = np.abs(analytic) < band - chord - 1e-4
+    assert within.sum() > 1000
+    np.testing.assert_allclose(d[within], analytic[within], atol=chord + 1e-5)
+    beyond = np.abs(analytic) > band + chord + 1e-4
+    np.testing.assert_array_equal(np.sign(d[beyond]), np.sign(analytic[beyond]))
+
+
+def _mesh_arrays(result):
+    return np.asarray(result.mesh.vertices), np.asarray(result.mesh.faces)
+
+
+@pytest.mark.parametrize(
+    "lattice",
+    [
+        Lattice(surface="gyroid", porosity=0.7, cell_size=2.0),
+        Lattice(surface="schwarz-d", kind="sheet", porosity=0.75, cell_size=(2.0, 2.0, 1.5)),
+    ],
+    ids=["gyroid", "schwarz-d-sheet"],
+)
+def test_narrow_band_gives_the_wide_bands_mesh(tmp_path, monkeypatch, lattice):
+    """A uniform design's band (as wide as its consumers need) gives bitwise the mesh, level
+    and porosity of the wide band used before (3 L, at least 6 voxels), whose clamp was
+    already invisible."""
+    import dataclasses
+
+    import scaffold.fields.solid as solid
+
+    m = trimesh.creation.cylinder(radius=2.5, height=4.0, sections=64)
+    domain, _ = _domain(tmp_path, m)
+    grid = Grid.covering(domain, voxel=0.1)
+    narrow = generate(lattice, domain, grid)
+    band = solid.mesh_band(lattice, grid)
+    solid._MESHES.clear()
+    graded = dataclasses.replace(
+        lattice, porosity=f"linear:z:{lattice.porosity}:{lattice.porosity}"
+    )
+    wide = solid.mesh_band(graded, grid)
+    assert wide >= 1.5 * band  # the old rule
+    monkeypatch.setattr(solid, "mesh_band", lambda lat, g: wide)
+    before = generate(lattice, domain, grid)
+    solid._MESHES.clear()
+    for a, b in zip(_mesh_arrays(narrow), _mesh_arrays(before), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert narrow.report["level"] == before.report["level"]
+    assert narrow.report["porosity_voxel"] == before.report["porosity_voxel"]
+
+
+def _tiled_and_whole(tmp_path):
+    from scaffold.geometry.mesh import Mesh
+
+    m = trimesh.creation.torus(major_radius=2.4, minor_radius=1.1, major_sections=32,
+                               minor_sections=16)  # fmt: skip
+    domain, _ = _domain(tmp_path, m)
+    lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=1.5)
+    grid = Grid.covering(domain, voxel=0.08)
+    whole = generate(lattice, domain, grid)
+    bricks, _ = run_tiled(lattice, domain, grid, max_memory=grid.shape[1] * grid.shape[2] * 40 * 8)
+    assert len(bricks) >= 4
+    joined = merged(bricks)  # in the grid's frame; the whole mesh is where the STL is
+    ours = canonical(Mesh(joined.vertices + np.asarray(domain.origin), joined.faces))
+    return whole, ours, canonical(whole.mesh)
+
+
+def test_stl_domain_tiled_matches_untiled(tmp_path):
+    """Brick by brick (each brick's rows get their own distance grid): the untiled triangle
+    count, all but a handful of its triangles to float rounding; watertight, one body, on
+    target."""
+    whole, ours, theirs = _tiled_and_whole(tmp_path)
+    assert ours.shape == theirs.shape
+    off = cKDTree(theirs).query(ours)[0] > 1e-5
+    assert off.sum() <= 4  # see the xfail below
+    r = whole.report
+    assert r["watertight"] and r["bodies"] == 1
+    assert abs(r["porosity_voxel"] - 0.7) <= 0.002
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known before this change (7b8f068 gives the same): 4 of 63,520 triangles of a "
+    "tiled STL-domain torus differ from the untiled run by up to 0.11 mm, away from the seams",
+)
+def test_stl_domain_tiled_equals_untiled_exactly(tmp_path):
+    whole, ours, theirs = _tiled_and_whole(tmp_path)
+    assert cKDTree(theirs).query(ours)[0].max() < 1e-5
+
+
+def test_stl_domain_is_the_analytic_domain(tmp_path):
+    """The same cylinder as an STL and analytically: watertight, one body, on target, and
+    nearly the same solid volume (the facets' chord error is ~1e-4 of the radius)."""
+    m = trimesh.creation.cylinder(radius=3.0, height=5.0, sections=256)
+    stl, _ = _domain(tmp_path, m)
+    lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.0)
+    a = generate(lattice, Domain.cylinder(6.0, 5.0), Grid.covering(Domain.cylinder(6.0, 5.0),
+                                                                  voxel=0.1))  # fmt: skip
+    s = generate(lattice, stl, Grid.covering(stl, voxel=0.1))
+    for r in (a.report, s.report):
+        assert r["watertight"] and r["bodies"] == 1
+        assert abs(r["porosity_voxel"] - 0.7) <= 0.002
+    assert abs(s.report["solid_volume_mm3"] / a.report["solid_volume_mm3"] - 1) < 0.01

@@ -214,17 +214,22 @@ class SlabInput:
         side = np.greater if self.bone_above else np.less_equal
         return side(img, np.float32(self.threshold), signature=(np.float32, np.float32, np.bool_))
 
-    def bone(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """(segmentation, ROI) of slices ``[a, b)``; the segmentation is not cut to the ROI.
+    def to_segment(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """(values :meth:`segment` takes, values as read) of slices ``[a, b)``.
 
-        An unsmoothed scan of integers of 16 bits or less is compared as read (:meth:`segment`
-        casts in its loop): the same answer as its float32 grey values, without a float copy
-        of the slab."""
+        An unsmoothed scan of integers of 16 bits or less is segmented as read
+        (:meth:`segment` casts in its loop): the same answer as its float32 grey values,
+        without a float copy of the slab; other scans give :meth:`grey`'s values."""
         dt = np.dtype(self.volume.dtype)
         if self.smooth_sigma == 0 and dt.kind in "ui" and dt.itemsize <= 2:
-            return self.segment(self.volume.slab(a, b)), self.roi_slab(a, b)
-        img, _ = self.grey(a, b)
-        return self.segment(img), self.roi_slab(a, b)
+            raw = self.volume.slab(a, b)
+            return raw, raw
+        return self.grey(a, b)
+
+    def bone(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """(segmentation, ROI) of slices ``[a, b)``; the segmentation is not cut to the ROI."""
+        values, _ = self.to_segment(a, b)
+        return self.segment(values), self.roi_slab(a, b)
 
 
 @dataclass
@@ -266,11 +271,12 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
     z0, z1 = brick.z0, brick.z1
     hz = inp.map_half[0] if inp.map_half is not None else 0
     a, b = brick.reach(max(1, hz), nz)
-    img, raw = inp.grey(a, b)  # one read of the slab: segmented, and quantised for the GLCM
+    img, raw = inp.to_segment(a, b)  # one read of the slab: segmented, and quantised (GLCM)
     mask, roi = inp.segment(img), inp.roi_slab(a, b)
     del img
+    everywhere = inp.roi is None or bool(roi.all())  # no ROI: skip the masks' & roi
     c0, c1 = z0 - a, z1 - a  # core inside the slab
-    core_bone = mask[c0:c1] & roi[c0:c1]
+    core_bone = mask[c0:c1] if everywhere else mask[c0:c1] & roi[c0:c1]
     out = BrickMeasures(
         brick=brick,
         bone=np.count_nonzero(core_bone, axis=(1, 2)).astype(np.int64),
@@ -303,7 +309,7 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
         )  # fmt: skip
     if not three_d:
         return out
-    bone = mask & roi
+    bone = mask if everywhere else mask & roi
     # 2x2x2 windows with lower slice z0 - 1 .. z1 - 2 (and Z - 1 for the last brick), on the
     # volume padded by one empty voxel all round (Euler characteristic)
     lo = z0 - 1
@@ -318,9 +324,10 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
     if e1 > z0:
         cell_bone = bone[c0 : e1 - a + 1]
         codes = window_codes(cell_bone)
-        inside = window_codes(roi[c0 : e1 - a + 1]) == 255
-        out.surface_codes = np.bincount(codes[inside], minlength=256).astype(np.int64)
-        del codes, inside
+        if not everywhere:
+            codes = codes[window_codes(roi[c0 : e1 - a + 1]) == 255]
+        out.surface_codes = np.bincount(codes.ravel(), minlength=256).astype(np.int64)
+        del codes
     else:
         out.surface_codes = np.zeros(256, np.int64)
     # intercepts: pairs (p, p + d) with p in the core, both in the ROI
@@ -328,8 +335,12 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
     last = min(z1 + 1, nz) - a
     for d in morph.LATTICE_DIRECTIONS:
         m0, m1 = morph._shifted_pairs(bone[c0:last], d)
-        r0, r1 = morph._shifted_pairs(roi[c0:last], d)
         n_lo = c1 - c0 if d[0] == 0 else min(c1 - c0, last - c0 - 1)
+        if everywhere:  # every pair is in the ROI
+            pairs.append(m0[:n_lo].size)
+            cross.append(np.count_nonzero(m0[:n_lo] != m1[:n_lo]))
+            continue
+        r0, r1 = morph._shifted_pairs(roi[c0:last], d)
         both = r0[:n_lo] & r1[:n_lo]
         pairs.append(np.count_nonzero(both))
         cross.append(np.count_nonzero((m0[:n_lo] != m1[:n_lo]) & both))
@@ -340,7 +351,7 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
     out.bone_labels = int(n)
     out.bone_faces = (lab[0].copy(), lab[-1].copy())
     del lab
-    pores = ~mask & roi
+    pores = ~mask if everywhere else ~mask & roi
     lab, n = ndimage.label(pores[c0:c1])
     out.pore_labels = int(n)
     out.pore_faces = (lab[0].copy(), lab[-1].copy())

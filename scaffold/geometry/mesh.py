@@ -94,6 +94,36 @@ class Mesh:
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
 
+def weld_vertices(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indexed mesh from triangle soup: corners at the same position become one vertex.
+
+    Positions are compared exactly (``-0.0`` equals ``0.0``), not to a tolerance: an STL file
+    repeats each shared corner's coordinates bit for bit. Vertices are numbered in the order
+    their first corner appears (as trimesh's ``merge_vertices`` numbers them).
+
+    Parameters
+    ----------
+    corners : (F, 3, 3) float32 or float64 [mm]
+        The three corners of each triangle, finite.
+
+    Returns
+    -------
+    vertices : (V, 3) same dtype as ``corners`` [mm]
+    faces : (F, 3) int64
+        Vertex indices, in the corners' order.
+    """
+    points = np.ascontiguousarray(corners).reshape(-1, 3) + 0.0  # -0.0 -> +0.0
+    if not len(points):
+        return points, np.zeros((0, 3), np.int64)
+    # one row = one opaque value of 12 (float32) or 24 (float64) bytes: a single sort
+    rows = points.view(np.dtype((np.void, 3 * points.itemsize))).ravel()
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # by first appearance
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return points[first[order]], rank[inverse.ravel()].reshape(-1, 3).astype(np.int64)
+
+
 def self_intersections(mesh: Mesh, *, device: str = "cpu") -> int:
     """Number of pairs of triangles of ``mesh`` that cross each other (Warp BVH query)."""
     from kernels.meshes import count_self_intersections
@@ -159,9 +189,6 @@ def _check_mesh_sorted(mesh: Mesh) -> MeshCheck:
     """:func:`check_mesh` by one NumPy sort of the directed edge keys."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0:
         return MeshCheck(False, 0, 0)
@@ -180,6 +207,9 @@ def _check_mesh_sorted(mesh: Mesh) -> MeshCheck:
             wp = warp()
             flags = wp.array(used.view(np.uint8), dtype=wp.uint8, device="cpu")
             return _bodies_union_find(mesh._host_warp[1], flags)[1]
+        from scipy.sparse import coo_matrix  # past int32 indices only (a 0.2-0.4 s import)
+        from scipy.sparse.csgraph import connected_components
+
         graph = coo_matrix(
             (np.ones(2 * len(faces), dtype=np.int8), (faces[:, :2].ravel(), faces[:, 1:].ravel())),
             shape=(nv, nv),

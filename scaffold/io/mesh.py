@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import uuid
 import zipfile
 from pathlib import Path
@@ -337,7 +338,119 @@ def export_mesh(
     return Path(path)
 
 
-DOMAIN_MESH_EXTENSIONS = (".stl", ".obj", ".ply", ".off", ".3mf")
+def _not_stl(name: str) -> ValueError:
+    return ValueError(
+        f"domain mesh {name!r} is not an STL file (neither binary: 84 bytes + 50 per "
+        "triangle, nor ASCII: 'solid' ... 'facet')"
+    )
+
+
+def _no_triangles(name: str) -> ValueError:
+    return ValueError(f"domain mesh {name!r} holds no triangles")
+
+
+_ASCII_VERTEX = re.compile(rb"\bvertex\s+(\S+)\s+(\S+)\s+(\S+)", re.IGNORECASE)
+
+
+def read_stl(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of a binary or ASCII STL file, corners at the same position welded.
+
+    Binary when the file is ``84 + 50 * count`` bytes (the count at bytes 80-84, as trimesh
+    decides; a binary header may itself start with ``solid``), else ASCII when it starts with
+    ``solid`` (the three numbers after each ``vertex``; several solids are joined). Read with
+    NumPy alone (no trimesh import); the vertices and faces equal trimesh's
+    ``load(path, process=True)`` (tested) except that positions are welded exactly where trimesh
+    rounds to 1e-8 mm (the same for any binary STL whose coordinates are all 0 or at least
+    0.125 mm in size: float32 steps there exceed 1e-8).
+
+    Parameters
+    ----------
+    path : path-like
+        An ``.stl`` file.
+
+    Returns
+    -------
+    vertices : (V, 3) float64 [mm]
+        The file's float32 (binary) or decimal (ASCII) coordinates.
+    faces : (F, 3) int64
+        In the file's order, corners as written (the file's normals are not used).
+
+    Raises
+    ------
+    ValueError
+        One line naming the file: not laid out as either form (a truncated binary file, a
+        triangle count that does not match the size), no triangles, unreadable numbers,
+        non-finite coordinates.
+    """
+    from scaffold.geometry.mesh import weld_vertices
+
+    p = Path(path)
+    data = p.read_bytes()
+    count = int(np.frombuffer(data, "<u4", 1, 80)[0]) if len(data) >= 84 else -1
+    if len(data) == 84 + STL_RECORD.itemsize * count:
+        corners = np.frombuffer(data, STL_RECORD, count, 84)["corners"]
+    elif data.lstrip()[:5].lower() == b"solid" and b"\0" not in data[:84]:
+        found = _ASCII_VERTEX.findall(data)
+        lower = data.lower()
+        if not found and b"facet" not in lower and b"endsolid" not in lower:
+            raise _not_stl(p.name)
+        if found and b"endsolid" not in lower[lower.rfind(b"vertex") :]:
+            raise ValueError(
+                f"domain mesh {p.name!r} could not be read: the ASCII STL ends before "
+                "'endsolid' (truncated?)"
+            )
+        if len(found) % 3:
+            raise ValueError(
+                f"domain mesh {p.name!r} could not be read: {len(found)} ASCII STL vertices, "
+                "not three per facet"
+            )
+        try:
+            corners = np.array(found, dtype=np.float64).reshape(-1, 3, 3)
+        except ValueError as exc:
+            raise ValueError(f"domain mesh {p.name!r} could not be read: {exc}") from None
+    else:
+        raise _not_stl(p.name)
+    if not len(corners):
+        raise _no_triangles(p.name)
+    if not np.isfinite(corners).all():
+        bad = int((~np.isfinite(corners)).any(axis=(1, 2)).sum())
+        raise ValueError(
+            f"domain mesh {p.name!r} has non-finite vertex coordinates ({bad} of "
+            f"{len(corners)} triangles)"
+        )
+    vertices, faces = weld_vertices(corners)
+    return vertices.astype(np.float64), faces
+
+
+def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of an OBJ, PLY, OFF or 3MF file, by trimesh (merged, processed)."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise ValueError(f"domain mesh {path.name!r} could not be read: {exc}") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        if path.stat().st_size > 0:
+            raise ValueError(
+                f"domain mesh {path.name!r}: no triangles could be read from it as "
+                f"{path.suffix.lower()}; is it a mesh file?"
+            )
+        raise _no_triangles(path.name)
+    return np.asarray(loaded.vertices), np.asarray(loaded.faces)
+
+
+DOMAIN_READERS = {
+    ".stl": read_stl,
+    ".obj": _read_with_trimesh,
+    ".ply": _read_with_trimesh,
+    ".off": _read_with_trimesh,
+    ".3mf": _read_with_trimesh,
+}
+"""Domain mesh extension -> reader ``path -> (vertices (V, 3) [mm], faces (F, 3))``; STL by
+NumPy (:func:`read_stl`), the rest by trimesh."""
+
+DOMAIN_MESH_EXTENSIONS = tuple(DOMAIN_READERS)
 
 
 def load_domain(path: str | os.PathLike, *, shell: float = 0.0):
@@ -346,43 +459,15 @@ def load_domain(path: str | os.PathLike, *, shell: float = 0.0):
     Vertices shared by position are merged (STL stores none). Raises ``ValueError`` for an
     unreadable, empty, open or self-intersecting mesh, naming the file.
     """
-    import trimesh
-
     from scaffold.design.specs import Domain
 
     p = Path(path)
-    if p.suffix.lower() not in DOMAIN_MESH_EXTENSIONS:
+    reader = DOMAIN_READERS.get(p.suffix.lower())
+    if reader is None:
         raise ValueError(
             f"domain mesh {p.name!r}: unknown extension; valid: {', '.join(DOMAIN_MESH_EXTENSIONS)}"
         )
     if not p.is_file():
         raise ValueError(f"domain mesh {p} does not exist")
-    try:
-        loaded = trimesh.load(p, force="mesh", process=True)
-    except Exception as exc:  # trimesh raises many types for malformed files
-        raise ValueError(f"domain mesh {p.name!r} could not be read: {exc}") from None
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        if p.suffix.lower() == ".stl" and not _looks_like_stl(p):
-            raise ValueError(
-                f"domain mesh {p.name!r} is not an STL file (neither binary: 84 bytes + 50 per "
-                "triangle, nor ASCII: 'solid' ... 'facet')"
-            )
-        if p.stat().st_size > 0 and p.suffix.lower() != ".stl":
-            raise ValueError(
-                f"domain mesh {p.name!r}: no triangles could be read from it as "
-                f"{p.suffix.lower()}; is it a mesh file?"
-            )
-        raise ValueError(f"domain mesh {p.name!r} holds no triangles")
-    return Domain.from_mesh(loaded.vertices, loaded.faces, shell=shell, name=p.name)
-
-
-def _looks_like_stl(path: Path) -> bool:
-    """Whether ``path`` is laid out as a binary STL or starts as an ASCII one."""
-    size = path.stat().st_size
-    with open(path, "rb") as fh:
-        head = fh.read(84)
-        rest = fh.read(4096) if size > 84 else b""
-    if len(head) == 84 and size == 84 + 50 * int(np.frombuffer(head[80:], "<u4")[0]):
-        return True
-    text = (head + rest).lstrip().lower()
-    return text.startswith(b"solid") and (b"facet" in text or b"endsolid" in text)
+    vertices, faces = reader(p)
+    return Domain.from_mesh(vertices, faces, shell=shell, name=p.name)

@@ -1,5 +1,5 @@
-"""Indexed triangle meshes: the :class:`Mesh` type, its measures (area, signed volume)
-and its checks (:func:`check_mesh`: watertight, Euler number, bodies;
+"""Indexed triangle meshes: the :class:`Mesh` type, welding triangle soup into one
+(:func:`weld_vertices`), its measures (area, signed volume) and its checks (:func:`check_mesh`: watertight, Euler number, bodies;
 :func:`self_intersections`), on the host or where the mesh lives (Warp kernels of
 :mod:`kernels.components` and :mod:`kernels.meshes`).
 """

@@ -1,4 +1,5 @@
-"""Mesh export by file extension (``EXPORTERS``), every file written whole or not at all.
+"""Mesh files: export by file extension (``EXPORTERS``), every file written whole or not at
+all; a domain mesh read by extension (``DOMAIN_READERS``: STL with NumPy, the rest by trimesh).
 
 Coordinates are millimetres. Binary STL, ASCII STL, PLY (binary) and OBJ are written with NumPy,
 never per-triangle Python. 3MF is the core specification's package (one model part, its
@@ -349,7 +350,8 @@ def _no_triangles(name: str) -> ValueError:
     return ValueError(f"domain mesh {name!r} holds no triangles")
 
 
-_ASCII_VERTEX = re.compile(rb"\bvertex\s+(\S+)\s+(\S+)\s+(\S+)", re.IGNORECASE)
+_ASCII_VERTEX = re.compile(rb"\bvertex[ \t]+([^\r\n]*)", re.IGNORECASE)
+"""The text after each ASCII STL ``vertex`` keyword, to the end of its line."""
 
 
 def read_stl(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -404,8 +406,14 @@ def read_stl(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                 f"domain mesh {p.name!r} could not be read: {len(found)} ASCII STL vertices, "
                 "not three per facet"
             )
+        numbers = b" ".join(found).split()
+        if len(numbers) != 3 * len(found):
+            raise ValueError(
+                f"domain mesh {p.name!r} could not be read: {len(numbers)} numbers on "
+                f"{len(found)} ASCII STL vertex lines, not three on each"
+            )
         try:
-            corners = np.array(found, dtype=np.float64).reshape(-1, 3, 3)
+            corners = np.array(numbers).astype(np.float64).reshape(-1, 3, 3)
         except ValueError as exc:
             raise ValueError(f"domain mesh {p.name!r} could not be read: {exc}") from None
     else:

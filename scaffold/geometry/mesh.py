@@ -1,7 +1,8 @@
 """Indexed triangle meshes: the :class:`Mesh` type, welding triangle soup into one
-(:func:`weld_vertices`), its measures (area, signed volume) and its checks (:func:`check_mesh`: watertight, Euler number, bodies;
-:func:`self_intersections`), on the host or where the mesh lives (Warp kernels of
-:mod:`kernels.components` and :mod:`kernels.meshes`).
+(:func:`weld_vertices`), its measures (area, signed volume) and its checks
+(:func:`check_mesh`: watertight, Euler number, bodies; :func:`self_intersections`), on the
+host or where the mesh lives (Warp kernels of :mod:`kernels.components` and
+:mod:`kernels.meshes`).
 """
 
 from __future__ import annotations

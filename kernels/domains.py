@@ -306,8 +306,11 @@ def block_closest(
     """Distance [mm] from ``p`` to the closest of a block's faces (:func:`block_faces_kernel`:
     ``count`` from ``start``, sorted by their distance from the block's ``centre``), if under
     ``band``, else -1. Stops at the first face farther from the centre than the closest so far
-    plus ``p``'s offset from it. The distance is bitwise ``wp.mesh_query_point_no_sign``'s
-    closest point's (same triangle, same weights, ``wp.mesh_eval_position``'s sum)."""
+    plus ``p``'s offset from it. Of triangles equally close (mirror images: their distances
+    can still differ in the last bit once recomputed from the weights) the one with the lower
+    index is taken, so the value does not depend on the block's list: tiled = untiled. The
+    distance is bitwise ``wp.mesh_query_point_no_sign``'s closest point's for that triangle
+    (same weights, ``wp.mesh_eval_position``'s sum)."""
     offset = wp.length(p - centre) * 1.0001 + 1.0e-4 * h
     best = band * band
     best_dist = band
@@ -324,7 +327,9 @@ def block_closest(
         uv = triangle_closest(a, b, c, p)
         w = 1.0 - uv[0] - uv[1]
         dist_sq = wp.length_sq(uv[0] * a + uv[1] * b + w * c - p)
-        if dist_sq < best:
+        # a tie goes to the lower face index, whatever the list's order (a block's list
+        # depends on where the block starts: a brick's rows start the blocks elsewhere)
+        if dist_sq < best or (dist_sq == best and face < best_face):
             best = dist_sq
             best_dist = wp.sqrt(dist_sq)
             best_face = face

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
-from test_tiled import canonical, merged, run_tiled
+from test_tiled import merged, run_tiled
 
 from scaffold.design.specs import Domain, Grid, Lattice
 from scaffold.generation.generate import generate
@@ -161,43 +161,90 @@ def test_narrow_band_gives_the_wide_bands_mesh(tmp_path, monkeypatch, lattice):
     assert narrow.report["porosity_voxel"] == before.report["porosity_voxel"]
 
 
-def _tiled_and_whole(tmp_path):
-    from scaffold.geometry.mesh import Mesh
+def _tiled_and_whole(tmp_path, monkeypatch):
+    """A torus STL generated whole and in bricks; every distance grid either run builds."""
+    import scaffold.fields.solid as solid
+    from kernels.domains import DISTANCE_HEADER
 
+    built = []
+    build = solid.mesh_distance_volume
+
+    def recorded(mesh, domain, grid, rows, **kw):
+        buffer = build(mesh, domain, grid, rows, **kw)
+        n = rows[1] - rows[0] + 1
+        values = buffer.numpy()[DISTANCE_HEADER:].reshape(n, *grid.shape[1:]).copy()
+        built.append((rows, kw.get("band_voxels"), values))
+        return buffer
+
+    monkeypatch.setattr(solid, "mesh_distance_volume", recorded)
     m = trimesh.creation.torus(major_radius=2.4, minor_radius=1.1, major_sections=32,
                                minor_sections=16)  # fmt: skip
     domain, _ = _domain(tmp_path, m)
     lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=1.5)
     grid = Grid.covering(domain, voxel=0.08)
     whole = generate(lattice, domain, grid)
+    solid._MESHES.clear()
+    untiled = len(built)
     bricks, _ = run_tiled(lattice, domain, grid, max_memory=grid.shape[1] * grid.shape[2] * 40 * 8)
     assert len(bricks) >= 4
     joined = merged(bricks)  # in the grid's frame; the whole mesh is where the STL is
-    ours = canonical(Mesh(joined.vertices + np.asarray(domain.origin), joined.faces))
-    return whole, ours, canonical(whole.mesh)
+    from scaffold.geometry.mesh import Mesh
+
+    ours = Mesh(joined.vertices + np.asarray(domain.origin, np.float32), joined.faces)
+    return whole, ours, built[:untiled], built[untiled:], grid
 
 
-def test_stl_domain_tiled_matches_untiled(tmp_path):
-    """Brick by brick (each brick's rows get their own distance grid): the untiled triangle
-    count, all but a handful of its triangles to float rounding; watertight, one body, on
-    target."""
-    whole, ours, theirs = _tiled_and_whole(tmp_path)
-    assert ours.shape == theirs.shape
-    off = cKDTree(theirs).query(ours)[0] > 1e-5
-    assert off.sum() <= 4  # see the xfail below
+def _triangle_mismatch(a, b):
+    """Largest corner distance [mm] between the triangles of meshes ``a`` and ``b`` paired by
+    centroid, each pair compared in the best of its three rotations (winding kept); ``inf``
+    if the counts differ or the pairing is not one to one."""
+    ta = a.vertices.astype(np.float64)[a.faces]
+    tb = b.vertices.astype(np.float64)[b.faces]
+    if ta.shape != tb.shape:
+        return np.inf
+    _, pair = cKDTree(tb.mean(axis=1)).query(ta.mean(axis=1))
+    if len(np.unique(pair)) != len(pair):
+        return np.inf
+    tb = tb[pair]
+    rotations = [np.abs(ta - np.roll(tb, r, axis=1)).max(axis=(1, 2)) for r in range(3)]
+    return float(np.min(rotations, axis=0).max())
+
+
+def test_stl_domain_distance_grid_is_the_same_in_bricks(tmp_path, monkeypatch):
+    """Each brick's distance grid is bitwise the whole grid's rows: the closest of equally close
+    triangles (mirror images about the torus's diagonal planes) does not depend on where the
+    brick starts its 4^3 blocks."""
+    _, _, whole, tiled, grid = _tiled_and_whole(tmp_path, monkeypatch)
+    full = {band: values for rows, band, values in whole if rows == (0, grid.shape[0] - 1)}
+    assert tiled and full
+    for (first, last), band, values in tiled:
+        np.testing.assert_array_equal(values, full[band][first : last + 1])
+
+
+def test_stl_domain_tiled_equals_untiled(tmp_path, monkeypatch):
+    """Brick by brick: the untiled mesh, every triangle (corners to float32 rounding of the
+    frames, 1e-5 mm); watertight, one body, on target."""
+    whole, ours, _, _, _ = _tiled_and_whole(tmp_path, monkeypatch)
+    assert _triangle_mismatch(ours, whole.mesh) < 1e-5
     r = whole.report
     assert r["watertight"] and r["bodies"] == 1
     assert abs(r["porosity_voxel"] - 0.7) <= 0.002
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known before this change (7b8f068 gives the same): 4 of 63,520 triangles of a "
-    "tiled STL-domain torus differ from the untiled run by up to 0.11 mm, away from the seams",
-)
-def test_stl_domain_tiled_equals_untiled_exactly(tmp_path):
-    whole, ours, theirs = _tiled_and_whole(tmp_path)
-    assert cKDTree(theirs).query(ours)[0].max() < 1e-5
+def test_triangle_mismatch_sees_a_moved_or_flipped_triangle():
+    """The comparison above is not blind: a corner moved by 1e-4 mm, or one triangle's winding
+    reversed, is found."""
+    m = trimesh.creation.icosphere(subdivisions=2, radius=2.0)
+    from scaffold.geometry.mesh import Mesh
+
+    a = Mesh(m.vertices.astype(np.float32), m.faces)
+    assert _triangle_mismatch(a, Mesh(a.vertices, np.roll(a.faces, 1, axis=1))) == 0.0
+    moved = a.vertices.copy()
+    moved[5, 0] += 1e-4
+    assert _triangle_mismatch(a, Mesh(moved, a.faces)) > 9e-5
+    flipped = a.faces.copy()
+    flipped[7] = flipped[7][::-1]
+    assert _triangle_mismatch(a, Mesh(a.vertices, flipped)) > 0.1
 
 
 def test_stl_domain_is_the_analytic_domain(tmp_path):

@@ -222,10 +222,11 @@ def test_stl_domain_distance_grid_is_the_same_in_bricks(tmp_path, monkeypatch):
 
 
 def test_stl_domain_tiled_equals_untiled(tmp_path, monkeypatch):
-    """Brick by brick: the untiled mesh, every triangle (corners to float32 rounding of the
-    frames, 1e-5 mm); watertight, one body, on target."""
+    """Brick by brick: the untiled mesh, every triangle's corners bitwise (the bricks' grid
+    frame moved by the origin in float32, as the whole run's); watertight, one body, on
+    target."""
     whole, ours, _, _, _ = _tiled_and_whole(tmp_path, monkeypatch)
-    assert _triangle_mismatch(ours, whole.mesh) < 1e-5
+    assert _triangle_mismatch(ours, whole.mesh) == 0.0
     r = whole.report
     assert r["watertight"] and r["bodies"] == 1
     assert abs(r["porosity_voxel"] - 0.7) <= 0.002

@@ -222,7 +222,8 @@ def print_part_table(rows) -> None:
             f"| {r['solver']} | {r['voxel_mm']:g} | {r['voxels']:,} | {r['solid_voxels']:,} "
             f"| {r['nodes']:,} | {r['iterations']} | {r['voxelise_s']:.2f} | {setup:.2f} "
             f"| {t['solve']:.2f} | {t['stress']:.2f} | {r['total_s']:.2f} "
-            f"| {r['peak_rss_mb']:.0f} | {r['peak_gpu_pool_mb']:.0f} | {r['youngs_modulus_mpa']:.4f} |"
+            f"| {r['peak_rss_mb']:.0f} | {r['peak_gpu_pool_mb']:.0f} "
+            f"| {r['youngs_modulus_mpa']:.4f} |"
         )
 
 

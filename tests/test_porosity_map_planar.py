@@ -101,9 +101,7 @@ def test_sampled_window_equals_exact_counts(shape, half, at, roi_kind):
     """``at`` gives the full map's floats at those samples (CPU NumPy sums), bit for bit."""
     rng = np.random.default_rng(sum(shape) + sum(half))
     phase = rng.random(shape) > 0.45
-    roi = {"none": None, "all": np.ones(shape, bool), "random": rng.random(shape) > 0.25}[
-        roi_kind
-    ]
+    roi = {"none": None, "all": np.ones(shape, bool), "random": rng.random(shape) > 0.25}[roi_kind]
     got = window_fraction(phase, half, roi=roi, device="cpu", at=at)
     want = _reference_3d(phase, roi, half)[at]
     assert got.shape == want.shape and got.dtype == np.float32

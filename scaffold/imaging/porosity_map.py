@@ -237,9 +237,7 @@ def _sampled_fraction(phase: np.ndarray, half, roi: np.ndarray | None, keep) -> 
     if roi is None or roi.all():
         hits = _sampled_box_sums(phase, half, keep)
         w = [_clipped_widths(n, h, k) for n, h, k in zip(phase.shape, half, keep, strict=True)]
-        valid = (w[0][:, None, None] * w[1][None, :, None] * w[2][None, None, :]).astype(
-            np.int64
-        )
+        valid = (w[0][:, None, None] * w[1][None, :, None] * w[2][None, None, :]).astype(np.int64)
         np.divide(hits, valid, out=out, dtype=np.float32)
         return out
     hits = _sampled_box_sums(phase & roi, half, keep)

@@ -185,6 +185,20 @@ def test_brick_thickness_maps_equal_the_whole_volume_map(phase):
              for b in painted]
         )  # fmt: skip
         np.testing.assert_array_equal(got, want)
+        # the figure's slice and the value table, without the whole map kept
+        z = m.shape[0] // 2
+        part = next(
+            th.paint_brick(b, inp=inp, phase=phase, spheres=balls, shown=z)
+            for b in painted if b.z0 <= z < b.z1
+        )  # fmt: skip
+        assert part.core_map is None
+        np.testing.assert_array_equal(part.shown, want[z])
+        assert part.shown.dtype == np.float32
+        whole_table = M.ValueCounts.of(want[target])
+        tables = [th.paint_brick(b, inp=inp, phase=phase, spheres=balls).table for b in painted]
+        merged = M.ValueCounts.merge(tables)
+        np.testing.assert_array_equal(merged.values, whole_table.values)
+        np.testing.assert_array_equal(merged.counts, whole_table.counts)
 
 
 def test_value_table_statistics_equal_numpys():

@@ -83,9 +83,9 @@ RIDGE_BYTES_PER_VOXEL = 24
 two phase masks, the distances (float32) with the transform's own buffers, their ridge rows
 (a float32 copy) and flags."""
 
-PAINT_BYTES_PER_VOXEL = 16
+PAINT_BYTES_PER_VOXEL = 14
 """Host memory of the paint pass per core voxel: the slab as read, its segmentation and target
-mask, the radius map and the thickness (float32), and the thickness values' sorted table."""
+mask, the radius map (float32), and the target's radii with their sorted table."""
 
 CENTRE_BYTES = 8
 """Host memory of one ridge sphere between the passes: its in-slice index (uint32) and its
@@ -244,21 +244,22 @@ def _painted(centres, radii, target_core, brick, vox, dev, shown, keep, radius_m
 
     wp = warp()
     on_device = PAINT_ON_DEVICE and not wp.get_device(dev).is_cpu
-    radius = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
-    morph.paint_ridge_spheres(centres, radii, target_core, vox, radius)
-    thick = 2.0 * radius.numpy()
-    del radius
-    thick[~target_core] = 0.0
+    radius_w = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
+    morph.paint_ridge_spheres(centres, radii, target_core, vox, radius_w)
+    radius = radius_w.numpy()  # the host array itself on the CPU; 0 off the target
+    # thickness = 2 radius: doubling a float32 is exact, so the table of the radii, doubled,
+    # is the table of the thickness values (no full-size thickness array)
+    table = ValueCounts.of(radius[target_core])
+    table.values *= np.float32(2.0)
     view = None
     if shown is not None and brick.z0 <= shown < brick.z1:
-        view = thick[shown - brick.z0].copy()
-    return BrickThickness(
-        ValueCounts.of(thick[target_core]),
-        view,
-        len(centres),
-        thick if keep else None,
-        radius_mm=float(radius_mm),
-    )
+        view = np.where(target_core[shown - brick.z0], 2.0 * radius[shown - brick.z0], 0.0)
+        view = view.astype(np.float32)
+    thick = None
+    if keep:
+        thick = 2.0 * radius
+        thick[~target_core] = 0.0
+    return BrickThickness(table, view, len(centres), thick, radius_mm=float(radius_mm))
 
 
 @dataclass

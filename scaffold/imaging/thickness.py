@@ -83,9 +83,10 @@ RIDGE_BYTES_PER_VOXEL = 24
 two phase masks, the distances (float32) with the transform's own buffers, their ridge rows
 (a float32 copy) and flags."""
 
-PAINT_BYTES_PER_VOXEL = 14
+PAINT_BYTES_PER_VOXEL = 16
 """Host memory of the paint pass per core voxel: the slab as read, its segmentation and target
-mask, the radius map (float32), and the target's radii with their sorted table."""
+mask, the radius map (float32), and the target's radii with their sorted table (measured: about
+15 bytes at a 70 % phase, the process's own ~0.2 GB aside)."""
 
 CENTRE_BYTES = 8
 """Host memory of one ridge sphere between the passes: its in-slice index (uint32) and its

@@ -9,7 +9,7 @@ from scaffold.imaging.porosity_map import porosity_map, window_fraction
 
 def _reference(phase, roi, half):
     """float32(hits) / float32(valid) from SciPy's box correlation (exact integer counts)."""
-    kernel = np.ones((1, 2 * half[1] + 1, 2 * half[2] + 1))
+    kernel = np.ones(tuple(2 * h + 1 for h in half))
     inside = np.ones_like(phase) if roi is None else roi
     hits = ndimage.correlate((phase & inside).astype(float), kernel, mode="constant")
     valid = ndimage.correlate(inside.astype(float), kernel, mode="constant")
@@ -74,18 +74,6 @@ def test_planar_porosity_map_reports_its_window():
     np.testing.assert_array_equal(pm.porosity, _reference(~bone, None, (0, 2, 5)))
 
 
-def _reference_3d(phase, roi, half):
-    """float32(hits) / float32(valid) from SciPy's 3-D box correlation (exact integer counts)."""
-    kernel = np.ones(tuple(2 * h + 1 for h in half))
-    inside = np.ones_like(phase) if roi is None else roi
-    hits = ndimage.correlate((phase & inside).astype(float), kernel, mode="constant")
-    valid = ndimage.correlate(inside.astype(float), kernel, mode="constant")
-    out = np.full(phase.shape, np.nan, np.float32)
-    keep = inside & (valid > 0)
-    out[keep] = hits[keep].astype(np.float32) / valid[keep].astype(np.float32)
-    return out
-
-
 @pytest.mark.parametrize(
     ("shape", "half", "at"),
     [
@@ -103,7 +91,7 @@ def test_sampled_window_equals_exact_counts(shape, half, at, roi_kind):
     phase = rng.random(shape) > 0.45
     roi = {"none": None, "all": np.ones(shape, bool), "random": rng.random(shape) > 0.25}[roi_kind]
     got = window_fraction(phase, half, roi=roi, device="cpu", at=at)
-    want = _reference_3d(phase, roi, half)[at]
+    want = _reference(phase, roi, half)[at]
     assert got.shape == want.shape and got.dtype == np.float32
     np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
 

@@ -219,6 +219,26 @@ def triangle_distance_sq(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3) -> floa
     return wp.length_sq(q - p)
 
 
+@wp.func
+def face_plane(a: wp.vec3, b: wp.vec3, d: wp.vec3, c: wp.vec3, q: wp.vec3, dist: float) -> wp.vec4:
+    """A half-space that triangle ``abd`` lies in, seen from a block's centre ``c`` (``q`` the
+    triangle's closest point to it, ``dist`` [mm] their distance): ``(u, s)`` with ``u`` a
+    direction of length under 1 (from ``q`` towards ``c``; the triangle's normal where ``c``
+    is on it) and ``s`` [mm] the largest ``(v - c) . u`` of the corners ``v``, plus a margin
+    for rounding. The triangle is the hull of its corners, so every point ``p`` is at least
+    ``(p - c) . u - s`` from it: a node farther than that bound from its closest so far skips
+    the triangle, and the bound holds for any ``u``, however rounded."""
+    u = wp.cross(b - a, d - a)
+    if dist > 1.0e-6 * (wp.length(c) + 1.0):
+        u = c - q
+    u = wp.normalize(u) * 0.99999
+    s = wp.max(wp.dot(a - c, u), wp.max(wp.dot(b - c, u), wp.dot(d - c, u)))
+    # the bound's and the compared distances' rounding: a few float32 steps of the
+    # coordinates, far under this
+    extent = wp.max(wp.length(a - c), wp.max(wp.length(b - c), wp.length(d - c)))
+    return wp.vec4(u[0], u[1], u[2], s + 1.0e-5 * (extent + wp.length(c) + 1.0))
+
+
 @wp.kernel
 def block_faces_kernel(
     mesh: wp.uint64,
@@ -235,6 +255,7 @@ def block_faces_kernel(
     counts: wp.array3d(dtype=int),
     faces: wp.array(dtype=int),
     reaches: wp.array(dtype=float),
+    planes: wp.array(dtype=wp.vec4),
 ):
     """The triangles that can hold the closest point of a node of a ``block^3`` block of grid
     nodes within ``band`` mm, one thread per block (run once to count, once to fill).
@@ -250,7 +271,8 @@ def block_faces_kernel(
     ``counts: array3d int`` (faces per block) and, with ``fill``, ``faces: array int`` and
     ``reaches: array float [mm]`` (each face's distance from ``c``), in increasing distance, so
     a node can stop at the first face farther than its closest so far plus its offset from
-    ``c``.
+    ``c``, and ``planes: array vec4`` (a half-space each face lies in, :func:`face_plane`), so
+    a node can skip a face it is farther from than its closest so far.
     """
     t, bj, bk = wp.tid()
     bi = t + zw
@@ -274,19 +296,24 @@ def block_faces_kernel(
             b = triangles[face, 1]
             d = triangles[face, 2]
             if not is_sliver(a, b, d):
-                dist_sq = triangle_distance_sq(a, b, d, c)
+                uv = triangle_closest(a, b, d, c)
+                near = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * d
+                dist_sq = wp.length_sq(near - c)
                 if dist_sq <= reach * reach:
                     if fill != 0:
                         # insertion into the block's list, kept sorted by distance
                         o = offsets[bi, bj, bk]
                         dist = wp.sqrt(dist_sq)
+                        plane = face_plane(a, b, d, c, near, dist)
                         m = n
                         while m > 0 and reaches[o + m - 1] > dist:
                             faces[o + m] = faces[o + m - 1]
                             reaches[o + m] = reaches[o + m - 1]
+                            planes[o + m] = planes[o + m - 1]
                             m -= 1
                         faces[o + m] = face
                         reaches[o + m] = dist
+                        planes[o + m] = plane
                     n += 1
     counts[bi, bj, bk] = n
 
@@ -296,6 +323,7 @@ def block_closest(
     triangles: wp.array2d(dtype=wp.vec3),
     faces: wp.array(dtype=int),
     reaches: wp.array(dtype=float),
+    planes: wp.array(dtype=wp.vec4),
     start: int,
     count: int,
     p: wp.vec3,
@@ -320,6 +348,10 @@ def block_closest(
     for f in range(count):
         if reaches[start + f] - offset >= best_dist:
             break  # this face and the rest are farther than the closest so far
+        plane = planes[start + f]
+        o = p - centre
+        if o[0] * plane[0] + o[1] * plane[1] + o[2] * plane[2] - plane[3] > best_dist:
+            continue  # this face is farther than the closest so far (its half-space)
         face = faces[start + f]
         a = triangles[face, 0]
         b = triangles[face, 1]
@@ -361,6 +393,7 @@ def mesh_distance_kernel(
     block_counts: wp.array3d(dtype=int),
     faces: wp.array(dtype=int),
     reaches: wp.array(dtype=float),
+    planes: wp.array(dtype=wp.vec4),
     jitter_reach: float,
     values: wp.array3d(dtype=float),
 ):
@@ -411,7 +444,7 @@ def mesh_distance_kernel(
         if near > 0:
             centre = wp.vec3(origin[0] + (float(bk * block) + half) * spacing[0], cy, cz)
             dist = block_closest(
-                triangles, faces, reaches, start, near, p, centre, band, spacing[0]
+                triangles, faces, reaches, planes, start, near, p, centre, band, spacing[0]
             )
             if dist >= 0.0:
                 d = side * dist

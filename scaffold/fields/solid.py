@@ -294,15 +294,17 @@ def mesh_distance_volume(
     block_offsets = wp.zeros(nb, dtype=int, device=dev)
     faces = wp.zeros(1, dtype=int, device=dev)
     reaches = wp.zeros(1, dtype=float, device=dev)
+    planes = wp.zeros(1, dtype=wp.vec4, device=dev)
     for fill in (0, 1):
         if fill:
             block_offsets = _starts(block_counts, dev)
             total = max(1, int(block_counts.numpy().sum()))
             faces = wp.zeros(total, dtype=int, device=dev)
             reaches = wp.zeros(total, dtype=float, device=dev)
+            planes = wp.zeros(total, dtype=wp.vec4, device=dev)
         launch_z(
             block_faces_kernel, nb, geometry, [block, band, first, block_offsets, fill],
-            [block_counts, faces, reaches], dev,
+            [block_counts, faces, reaches, planes], dev,
         )  # fmt: skip
     buffer = wp.empty(DISTANCE_HEADER + n * ny * nx, dtype=float, device=dev)
     header = np.zeros(DISTANCE_HEADER, dtype=np.float32)
@@ -326,6 +328,7 @@ def mesh_distance_volume(
             block_counts,
             faces,
             reaches,
+            planes,
             1.0e-3 * h,
         ],
         [values],

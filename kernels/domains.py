@@ -282,6 +282,8 @@ def block_faces_kernel(
         origin[1] + (float(bj * block) + half) * spacing[1],
         origin[2] + (float(first + bi * block) + half) * spacing[2],
     )
+    if fill != 0 and counts[bi, bj, bk] == 0:
+        return  # the count found none
     r = half * wp.sqrt(3.0) * spacing[0] * 1.001
     n = int(0)  # noqa: UP018 - a dynamic variable for Warp
     q = wp.mesh_query_point_no_sign(mesh, c, band + r)

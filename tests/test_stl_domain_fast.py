@@ -35,6 +35,41 @@ def _brute_distance(points, tri):
     return out
 
 
+def test_face_plane_bounds_the_distance_from_below():
+    """The half-space a block keeps for each face (:func:`kernels.domains.face_plane`) never
+    puts a point farther from the face than it is (brute force in float64), and is tight for
+    points straight off the face, so skipping a face by it changes no closest face."""
+    from kernels.domains import face_plane, triangle_closest
+
+    wp = warp()
+
+    @wp.kernel
+    def planes(tri: wp.array2d(dtype=wp.vec3), c: wp.array(dtype=wp.vec3), p: wp.array2d(dtype=wp.vec3),
+               out: wp.array2d(dtype=float)):  # fmt: skip
+        f, k = wp.tid()
+        a, b, d = tri[f, 0], tri[f, 1], tri[f, 2]
+        uv = triangle_closest(a, b, d, c[f])
+        q = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * d
+        h = face_plane(a, b, d, c[f], q, wp.length(q - c[f]))
+        o = p[f, k] - c[f]
+        out[f, k] = o[0] * h[0] + o[1] * h[1] + o[2] * h[2] - h[3]
+
+    rng = np.random.default_rng(7)
+    n, m = 300, 64
+    tri = rng.uniform(0, 10, (n, 3, 3)).astype(np.float32)
+    centre = (tri.mean(axis=1) + rng.normal(0, 0.5, (n, 3))).astype(np.float32)
+    centre[:20] = tri[:20].mean(axis=1)  # centres on their face: the normal is the direction
+    points = (centre[:, None] + rng.normal(0, 0.3, (n, m, 3))).astype(np.float32)
+    out = wp.zeros((n, m), dtype=float, device="cpu")
+    wp.launch(planes, dim=(n, m), inputs=[wp.array(tri, dtype=wp.vec3), wp.array(centre, dtype=wp.vec3),
+                                          wp.array(points, dtype=wp.vec3), out])  # fmt: skip
+    bound = out.numpy()
+    exact = np.stack([_brute_distance(points[f].astype(np.float64), tri[f : f + 1].astype(np.float64))
+                      for f in range(n)])  # fmt: skip
+    assert (bound <= exact).all()
+    assert (bound > exact - 0.01).mean() > 0.2  # not a vacuous bound
+
+
 def _grid_values(domain, grid, lattice):
     """The distance grid a generate run reads, at every node (mm)."""
     from kernels.domains import mesh_grid

@@ -249,8 +249,10 @@ def mesh_distance_volume(
     inside and ``band`` outside, the side from the parity of the crossings of each row's ray
     (:func:`kernels.domains.row_crossings_kernel`). The exact distances are the closest of the
     few triangles each ``4^3`` block of nodes can be closest to
-    (:func:`kernels.domains.block_faces_kernel`: two bounded queries per block), bitwise the
-    per-node closest-point queries they replace at a fraction of their cost. Once per design
+    (:func:`kernels.domains.block_faces_kernel`: two bounded queries per block, each face kept
+    with a half-space it lies in, so a node skips the faces it is provably farther from than
+    its closest so far), bitwise the per-node closest-point queries they replace at a fraction
+    of their cost. Once per design
     (and rows: a brick's when tiled).
 
     Returns

@@ -44,8 +44,12 @@ def test_face_plane_bounds_the_distance_from_below():
     wp = warp()
 
     @wp.kernel
-    def planes(tri: wp.array2d(dtype=wp.vec3), c: wp.array(dtype=wp.vec3), p: wp.array2d(dtype=wp.vec3),
-               out: wp.array2d(dtype=float)):  # fmt: skip
+    def planes(
+        tri: wp.array2d(dtype=wp.vec3),
+        c: wp.array(dtype=wp.vec3),
+        p: wp.array2d(dtype=wp.vec3),
+        out: wp.array2d(dtype=float),
+    ):
         f, k = wp.tid()
         a, b, d = tri[f, 0], tri[f, 1], tri[f, 2]
         uv = triangle_closest(a, b, d, c[f])
@@ -61,11 +65,13 @@ def test_face_plane_bounds_the_distance_from_below():
     centre[:20] = tri[:20].mean(axis=1)  # centres on their face: the normal is the direction
     points = (centre[:, None] + rng.normal(0, 0.3, (n, m, 3))).astype(np.float32)
     out = wp.zeros((n, m), dtype=float, device="cpu")
-    wp.launch(planes, dim=(n, m), inputs=[wp.array(tri, dtype=wp.vec3), wp.array(centre, dtype=wp.vec3),
-                                          wp.array(points, dtype=wp.vec3), out])  # fmt: skip
+    arrays = [wp.array(v, dtype=wp.vec3) for v in (tri, centre, points)]
+    wp.launch(planes, dim=(n, m), inputs=[*arrays, out])
     bound = out.numpy()
-    exact = np.stack([_brute_distance(points[f].astype(np.float64), tri[f : f + 1].astype(np.float64))
-                      for f in range(n)])  # fmt: skip
+    exact = np.stack(
+        [_brute_distance(points[f].astype(np.float64), tri[f : f + 1].astype(np.float64))
+         for f in range(n)]
+    )  # fmt: skip
     assert (bound <= exact).all()
     assert (bound > exact - 0.01).mean() > 0.2  # not a vacuous bound
 

@@ -242,8 +242,7 @@ def _paint_levels(centres, radii, target, vox, radius_map) -> None:
     dev = radius_map.device
     if not len(radii):
         return
-    order = np.argsort(-radii, kind="stable")
-    centres, radii = centres[order], radii[order]
+    centres, radii = _largest_first(centres, radii)
     starts = np.r_[0, np.nonzero(np.diff(radii))[0] + 1, len(radii)]
     free_w = _free_bits(target, dev)
     centres_w = wp.array(centres, dtype=wp.vec3i, device=dev)
@@ -258,6 +257,16 @@ def _paint_levels(centres, radii, target, vox, radius_map) -> None:
             outputs=[radius_map],
             device=dev,
         )
+
+
+def _largest_first(centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The spheres sorted by decreasing radius, those of one radius in their given (raster)
+    order: spheres of equal radius paint the same value, so any order gives the same map, but
+    neighbours painted one after the other keep the painter's memory walk local (an unstable
+    sort made the painting 10 % slower). ``np.take`` gathers the (n, 3) rows about three times
+    faster than fancy indexing."""
+    order = np.argsort(-radii, kind="stable")
+    return np.take(centres, order, axis=0), np.take(radii, order)
 
 
 def _free_bits(target: np.ndarray, device):
@@ -299,9 +308,7 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     from kernels.imaging import paint_spheres_sorted
 
     wp = warp()
-    order = np.argsort(-radii, kind="stable")
-    centres, radii = centres[order], radii[order]
-    del order
+    centres, radii = _largest_first(centres, radii)
     nz = target.shape[0]
     free_w, links_w = paint_free_blocks(target)
     b = PAINT_BLOCK

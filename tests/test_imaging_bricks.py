@@ -175,6 +175,15 @@ def test_brick_thickness_maps_equal_the_whole_volume_map(phase):
         reach = int(np.ceil(one.radius_mm / vox[0])) + 1
         assert first_halo <= max(p.halo for p in parts) <= max(first_halo, 2 * reach)
         balls = th.RidgeSpheres(parts, m.shape)
+        # radii kept as level indices give back the parts' floats; largest first is the stable
+        # sort of the slice order by decreasing radius
+        c, r = balls.between(0, m.shape[0])
+        np.testing.assert_array_equal(r, np.concatenate([p.radii for p in parts]))
+        c2, r2 = balls.between(2, m.shape[0] - 3, z_origin=2, largest_first=True)
+        c1, r1 = balls.between(2, m.shape[0] - 3, z_origin=2)
+        order = np.argsort(-r1, kind="stable")
+        np.testing.assert_array_equal(c2, c1[order])
+        np.testing.assert_array_equal(r2, r1[order])
         # pass 1 finds the whole volume's ridge, sphere for sphere
         assert len(balls) == one.ridge_spheres
         assert balls.max_radius_mm == one.radius_mm

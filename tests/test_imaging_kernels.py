@@ -131,7 +131,7 @@ def test_both_painting_kernels_agree(device):
 def test_level_painter_equals_brute_force(device):
     """The GPU painter (one launch per distinct radius, its spheres in parallel) gives the
     brute-force maximum on the target voxels, with many spheres sharing each radius."""
-    from scaffold.imaging.morphometry import _paint_levels
+    from scaffold.imaging.morphometry import _largest_first, _paint_levels
     from scaffold.runtime.device import warp
 
     wp = warp()
@@ -142,7 +142,7 @@ def test_level_painter_equals_brute_force(device):
     radii = rng.choice([1.5, 2.0, 3.25, 4.0, 5.5], size=300).astype(np.float32)
     target = rng.random(shape) < 0.8
     got = wp.zeros(shape, dtype=float, device=device)
-    _paint_levels(centres, radii, target, vox, got)
+    _paint_levels(*_largest_first(centres, radii), target, vox, got)
     ref = np.zeros(shape, dtype=np.float32)
     grid = np.indices(shape).reshape(3, -1).T * np.array(vox)
     for c, r in zip(centres, radii, strict=True):

@@ -218,15 +218,20 @@ def local_thickness(phase, voxel_size_mm, *, roi=None, device="cpu") -> np.ndarr
     return 2.0 * radius
 
 
-def paint_ridge_spheres(centres, radii, target, voxel_size_mm, radius_map) -> None:
+def paint_ridge_spheres(
+    centres, radii, target, voxel_size_mm, radius_map, *, largest_first: bool = False
+) -> None:
     """Paint spheres into ``radius_map`` (zeros, float32 Warp array) on its device: on the
     ``target`` voxels, the largest radius of the spheres holding each voxel (0 elsewhere).
 
     Largest sphere first, each voxel painted once: on the CPU one sequential kernel per z-slab
     thread (:func:`_paint_sorted_cpu`), on CUDA one launch per distinct radius, its spheres in
     parallel (:func:`_paint_levels`). Both skip the 4^3 blocks with nothing left to paint.
+    ``largest_first``: the spheres already come by decreasing radius (not sorted again).
     """
     vox = voxel_triple(voxel_size_mm)
+    if not largest_first:
+        centres, radii = _largest_first(centres, radii)
     if radius_map.device.is_cpu:
         _paint_sorted_cpu(centres, radii, target, vox, radius_map)
     else:
@@ -234,15 +239,15 @@ def paint_ridge_spheres(centres, radii, target, voxel_size_mm, radius_map) -> No
 
 
 def _paint_levels(centres, radii, target, vox, radius_map) -> None:
-    """Largest radius first on ``radius_map``'s device, one launch per distinct radius
-    (:func:`kernels.imaging.paint_spheres_level`); spheres of one radius paint in parallel."""
+    """Spheres sorted by decreasing radius painted on ``radius_map``'s device, one launch per
+    distinct radius (:func:`kernels.imaging.paint_spheres_level`); spheres of one radius paint
+    in parallel."""
     from kernels.imaging import paint_spheres_level
 
     wp = warp()
     dev = radius_map.device
     if not len(radii):
         return
-    centres, radii = _largest_first(centres, radii)
     starts = np.r_[0, np.nonzero(np.diff(radii))[0] + 1, len(radii)]
     free_w = _free_bits(target, dev)
     centres_w = wp.array(centres, dtype=wp.vec3i, device=dev)
@@ -296,7 +301,8 @@ def paint_free_blocks(target: np.ndarray):
 
 
 def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
-    """Largest-first sphere painting on the CPU, z-slabs in parallel threads (one per core).
+    """Largest-first sphere painting on the CPU (spheres sorted by decreasing radius), z-slabs
+    in parallel threads (one per core).
 
     Warp runs a CPU kernel on one thread and releases the GIL while it runs, so each slab's
     launch (spheres that reach it, painting only its planes; slab bounds on block multiples)
@@ -308,7 +314,6 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     from kernels.imaging import paint_spheres_sorted
 
     wp = warp()
-    centres, radii = _largest_first(centres, radii)
     nz = target.shape[0]
     free_w, links_w = paint_free_blocks(target)
     b = PAINT_BLOCK

@@ -169,8 +169,13 @@ def ridge_brick(brick, *, inp, phase: str, first_halo: int = FIRST_HALO) -> Ridg
 class RidgeSpheres:
     """The ridge spheres of a whole volume, from its bricks' :class:`RidgePart` (in z order).
 
-    Centres are kept by slice (``starts[z]`` .. ``starts[z + 1]``), 8 bytes each
-    (:data:`CENTRE_BYTES`); :meth:`between` gives those of a run of slices.
+    Centres are kept by slice (``starts[z]`` .. ``starts[z + 1]``) as their in-slice index
+    (uint32), and radii as the index of their value among the volume's distinct radii
+    (``levels``, float32 [mm]; uint16 while there are fewer than 65,536 of them, as for radii
+    up to about 250 cubic voxels, uint32 beyond): 6 bytes a sphere (:data:`CENTRE_BYTES` is
+    the 8 of a brick's part, whose radii are floats).
+    :meth:`between` gives those of a run of slices, largest first if asked (a counting sort on
+    the level index, which keeps their raster order within a radius).
     """
 
     def __init__(self, parts, shape: tuple[int, int, int]):
@@ -181,7 +186,13 @@ class RidgeSpheres:
             counts[p.z0 : p.z0 + len(p.counts)] = p.counts
         self.starts = np.r_[0, np.cumsum(counts)]
         self.yx = np.concatenate([p.yx for p in parts]) if parts else np.zeros(0, np.uint32)
-        self.radii = np.concatenate([p.radii for p in parts]) if parts else np.zeros(0, np.float32)
+        uniques = [np.unique(p.radii) for p in parts]
+        self.levels = np.unique(np.concatenate(uniques)) if parts else np.zeros(0, np.float32)
+        dtype = np.uint16 if len(self.levels) < 2**16 else np.uint32
+        # part by part, so the int64 indices of searchsorted never span the whole volume
+        self.level = np.concatenate(
+            [np.searchsorted(self.levels, p.radii).astype(dtype) for p in parts]
+        ) if parts else np.zeros(0, dtype)  # fmt: skip
         self.max_radius_mm = max((p.max_radius_mm for p in parts), default=0.0)
 
     def __len__(self) -> int:
@@ -193,23 +204,36 @@ class RidgeSpheres:
 
     @property
     def nbytes(self) -> int:
-        return int(self.yx.nbytes + self.radii.nbytes + self.starts.nbytes)
+        return int(self.yx.nbytes + self.level.nbytes + self.starts.nbytes + self.levels.nbytes)
 
-    def between(self, za: int, zb: int, z_origin: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def between(
+        self, za: int, zb: int, z_origin: int = 0, *, largest_first: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Centres ``(n, 3)`` int32 (slice relative to ``z_origin``) and radii [mm] of the
-        spheres centred in slices ``[za, zb)``."""
+        spheres centred in slices ``[za, zb)``; by decreasing radius with ``largest_first``
+        (slice and raster order within a radius), else by slice."""
         za, zb = max(0, za), min(self.shape[0], zb)
         if zb <= za:
             return np.zeros((0, 3), np.int32), np.zeros(0, np.float32)
         i, j = int(self.starts[za]), int(self.starts[zb])
         nx = np.uint32(self.shape[2])
+        level = self.level[i:j]
+        slices = np.repeat(
+            np.arange(za - z_origin, zb - z_origin, dtype=np.int32),
+            np.diff(self.starts[za : zb + 1]),
+        )
         yx = self.yx[i:j]
+        if largest_first:
+            # stable sort on the reversed level index: a radix sort for 16-bit keys
+            top = level.dtype.type(len(self.levels) - 1)
+            order = np.argsort(top - level, kind="stable")
+            level, slices, yx = (np.take(a, order) for a in (level, slices, yx))
+            del order
         centres = np.empty((j - i, 3), np.int32)  # filled column by column: no int64 copies
-        slices = np.arange(za - z_origin, zb - z_origin, dtype=np.int32)
-        centres[:, 0] = np.repeat(slices, np.diff(self.starts[za : zb + 1]))
+        centres[:, 0] = slices
         centres[:, 1] = yx // nx
         centres[:, 2] = yx % nx
-        return centres, self.radii[i:j]
+        return centres, np.take(self.levels, level)
 
 
 def paint_brick(
@@ -234,19 +258,23 @@ def paint_brick(
         view = zero[shown - brick.z0] if inside else None
         return BrickThickness(ValueCounts.of(zero[:0]), view, 0, zero if keep else None)
     reach = spheres.reach_slices(vox[0])
-    centres, radii = spheres.between(brick.z0 - reach, brick.z1 + reach, z_origin=brick.z0)
+    centres, radii = spheres.between(brick.z0 - reach, brick.z1 + reach, z_origin=brick.z0,
+                                     largest_first=True)  # fmt: skip
     return _painted(centres, radii, target_core, brick, vox, dev, shown, keep,
-                    spheres.max_radius_mm)  # fmt: skip
+                    spheres.max_radius_mm, largest_first=True)  # fmt: skip
 
 
-def _painted(centres, radii, target_core, brick, vox, dev, shown, keep, radius_mm):
-    """Paint ``centres`` (core coordinates) onto ``target_core``: the brick's thickness part."""
+def _painted(centres, radii, target_core, brick, vox, dev, shown, keep, radius_mm,
+             largest_first=False):  # fmt: skip
+    """Paint ``centres`` (core coordinates) onto ``target_core``: the brick's thickness part
+    (``largest_first``: the spheres come by decreasing radius already)."""
     from scaffold.imaging import morphometry as morph
 
     wp = warp()
     on_device = PAINT_ON_DEVICE and not wp.get_device(dev).is_cpu
     radius_w = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
-    morph.paint_ridge_spheres(centres, radii, target_core, vox, radius_w)
+    morph.paint_ridge_spheres(centres, radii, target_core, vox, radius_w,
+                              largest_first=largest_first)  # fmt: skip
     radius = radius_w.numpy()  # the host array itself on the CPU; 0 off the target
     # thickness = 2 radius: doubling a float32 is exact, so the table of the radii, doubled,
     # is the table of the thickness values (no full-size thickness array)

@@ -121,7 +121,7 @@ def window_fraction(
         if len(at) != 3 or any(not isinstance(a, slice) or (a.step or 1) < 1 for a in at):
             raise ValueError(f"'at' must be three slices with positive steps, got {at!r}")
         if on_cpu:
-            keep = [np.arange(*a.indices(n)) for a, n in zip(at, phase.shape, strict=True)]
+            keep = [range(*a.indices(n)) for a, n in zip(at, phase.shape, strict=True)]
             return _sampled_fraction(phase, half, roi, keep)
         return window_fraction(phase, half, roi=roi, device=device)[tuple(at)].copy()
     if half[0] == 0 and on_cpu:
@@ -189,27 +189,37 @@ def _unsigned_for(top: int):
     return np.uint16 if top < 2**16 else np.uint32 if top < 2**32 else np.uint64
 
 
-def _sums_along(values: np.ndarray, axis: int, h: int, keep: np.ndarray, dtype) -> np.ndarray:
+def _sums_along(values: np.ndarray, axis: int, h: int, keep: range, dtype) -> np.ndarray:
     """Window sums ``[i - h, i + h]`` (clipped to the axis) of ``values`` along ``axis``, only
     at the indices ``keep``, in ``dtype`` (exact: no running sum exceeds it)."""
+
+    def cut(start, stop, step=None):
+        return (slice(None),) * axis + (slice(start, stop, step),)
+
     if h == 0:
-        return np.take(values, keep, axis=axis).astype(dtype, copy=False)
+        return values[cut(keep.start, keep.stop, keep.step)].astype(dtype, copy=False)
     n = values.shape[axis]
     shape = list(values.shape)
     shape[axis] = n + 2 * h + 1
     prefix = np.zeros(shape, dtype)  # h + 1 zeros, the n running sums, h copies of the total
-
-    def cut(a, b):
-        return (slice(None),) * axis + (slice(a, b),)
-
-    np.cumsum(values, axis=axis, dtype=dtype, out=prefix[cut(h + 1, h + 1 + n)])
+    if axis == values.ndim - 1:
+        np.cumsum(values, axis=axis, dtype=dtype, out=prefix[cut(h + 1, h + 1 + n)])
+    else:  # a recurrence over the axis's planes walks memory along the last axis (2-3x faster)
+        run, step = np.moveaxis(prefix, axis, 0), np.moveaxis(values, axis, 0)  # views
+        for i in range(n):
+            np.add(run[h + i], step[i], out=run[h + 1 + i])
     prefix[cut(h + 1 + n, None)] = prefix[cut(h + n, h + 1 + n)]
-    return np.take(prefix, keep + 2 * h + 1, axis=axis) - np.take(prefix, keep, axis=axis)
+    # the sum at i is prefix[i + 2h + 1] - prefix[i]
+    w = 2 * h + 1
+    return (
+        prefix[cut(keep.start + w, keep.stop + w, keep.step)]
+        - prefix[cut(keep.start, keep.stop, keep.step)]
+    )
 
 
 def _sampled_box_sums(mask: np.ndarray, half, keep) -> np.ndarray:
     """Box sums of a ``(Z, Y, X)`` bool mask, windows ``2 h + 1`` clipped at the edges, at
-    the samples ``keep`` (index arrays z, y, x): along x at every row, along y on the kept
+    the samples ``keep`` (ranges z, y, x): along x at every row, along y on the kept
     columns, along z on the kept rows and columns."""
     (hz, hy, hx), (kz, ky, kx) = half, keep
     nz, ny, nx = mask.shape
@@ -220,90 +230,50 @@ def _sampled_box_sums(mask: np.ndarray, half, keep) -> np.ndarray:
     return _sums_along(sy, 0, hz, kz, _unsigned_for(wx * wy * nz))
 
 
-def _clipped_widths(n: int, h: int, keep: np.ndarray) -> np.ndarray:
+def _clipped_widths(n: int, h: int, keep: range) -> np.ndarray:
     """Voxels of the window ``[i - h, i + h]`` inside ``0 .. n - 1`` at each ``i`` of ``keep``."""
-    return np.minimum(keep + h, n - 1) - np.maximum(keep - h, 0) + 1
+    i = np.arange(keep.start, keep.stop, keep.step)
+    return np.minimum(i + h, n - 1) - np.maximum(i - h, 0) + 1
 
 
 def _sampled_fraction(phase: np.ndarray, half, roi: np.ndarray | None, keep) -> np.ndarray:
-    """:func:`window_fraction` at the samples ``keep`` (index arrays z, y, x), in NumPy.
+    """:func:`window_fraction` at the samples ``keep`` (ranges z, y, x), in NumPy.
 
     The counts are the kernels' integers (exact sums in unsigned types wide enough), and
     each fraction is the same float32 division (``float32(hits) / float32(valid)``, exact
-    integers below 2^24; NaN outside the ROI or where the window holds no ROI voxel)."""
-    kz, ky, kx = keep
-    shape = (len(kz), len(ky), len(kx))
-    out = np.empty(shape, np.float32)
+    integers below 2^24; NaN outside the ROI or where the window holds no ROI voxel), so the
+    result is bit for bit the kernels'."""
+    out = np.empty(tuple(len(k) for k in keep), np.float32)
     if roi is None or roi.all():
         hits = _sampled_box_sums(phase, half, keep)
-        w = [_clipped_widths(n, h, k) for n, h, k in zip(phase.shape, half, keep, strict=True)]
-        valid = (w[0][:, None, None] * w[1][None, :, None] * w[2][None, None, :]).astype(np.int64)
-        np.divide(hits, valid, out=out, dtype=np.float32)
+        wz, wy, wx = (
+            _clipped_widths(n, h, k).astype(np.float32)  # exact: window sizes below 2^24
+            for n, h, k in zip(phase.shape, half, keep, strict=True)
+        )
+        plane = wy[:, None] * wx[None, :]
+        for i, w in enumerate(wz):  # plane by plane: no full-size array of window sizes
+            np.divide(hits[i], w * plane, out=out[i], dtype=np.float32)
         return out
     hits = _sampled_box_sums(phase & roi, half, keep)
     valid = _sampled_box_sums(roi, half, keep)
-    inside = roi[np.ix_(kz, ky, kx)]
+    inside = roi[tuple(slice(k.start, k.stop, k.step) for k in keep)]
     out.fill(np.nan)
     np.divide(hits, valid, out=out, where=inside & (valid > 0), dtype=np.float32)
     return out
 
 
-def _window_sums(prefix: np.ndarray, n: int, h: int) -> np.ndarray:
-    """Sums over ``[i - h, i + h]`` (clipped to ``0 .. n - 1``) along the last-but-one axis of
-    ``prefix``, which holds ``h + 1`` zeros, the running sums of the ``n`` values and ``h``
-    copies of the total: the sum at ``i`` is ``prefix[i + 2h + 1] - prefix[i]``."""
-    return prefix[..., 2 * h + 1 : 2 * h + 1 + n, :] - prefix[..., :n, :]
-
-
-def _plane_box_sums(planes: np.ndarray, hy: int, hx: int, dtype) -> np.ndarray:
-    """In-plane box sums of ``(K, Y, X)`` bool planes, each window ``(2 hy + 1) x (2 hx + 1)``
-    clipped at the plane's edge: running sums along x then y, in the unsigned ``dtype``
-    (exact: no partial sum exceeds it). The y sums are a row recurrence, which walks memory
-    along x."""
-    k, ny, nx = planes.shape
-    # x: running sums along each row, padded so that every window is one subtraction
-    px = np.zeros((k, ny, nx + 2 * hx + 1), dtype)
-    np.cumsum(planes, axis=2, dtype=dtype, out=px[:, :, hx + 1 : hx + 1 + nx])
-    px[:, :, hx + 1 + nx :] = px[:, :, hx + nx : hx + 1 + nx]
-    sx = px[:, :, 2 * hx + 1 :] - px[:, :, :nx]
-    py = np.zeros((k, ny + 2 * hy + 1, nx), dtype)
-    for i in range(ny):
-        np.add(py[:, hy + i], sx[:, i], out=py[:, hy + 1 + i])
-    py[:, hy + 1 + ny :] = py[:, hy + ny : hy + 1 + ny]
-    return _window_sums(py, ny, hy)
-
-
 def _planar_fraction(phase: np.ndarray, half: tuple[int, int], roi: np.ndarray | None):
-    """:func:`window_fraction` for an in-plane window (``half = (hy, hx)``) on the CPU, in NumPy.
-
-    The window counts are the same integers the Warp kernels sum, and each fraction is the
-    same float32 division (``float32(hits) / float32(valid)``, NaN outside the ROI or where
-    the window holds no ROI voxel), so the result is bit for bit the kernels'. Prefix sums
-    over a few planes at a time, in the smallest unsigned type that holds them, are cheaper
-    here than the kernels' threads, and need no Warp start-up.
-    """
-    hy, hx = half
+    """:func:`window_fraction` for an in-plane window (``half = (hy, hx)``) on the CPU, in NumPy:
+    :func:`_sampled_fraction` at every voxel, a few planes (about a million voxels) at a
+    time. Cheaper here than the kernels' threads, and needs no Warp start-up."""
     nz, ny, nx = phase.shape
-    top = max(nx, ny * (2 * hx + 1))  # the largest running sum
-    dtype = np.uint16 if top < 2**16 else np.uint32 if top < 2**32 else np.uint64
     out = np.empty(phase.shape, np.float32)
-    chunk = max(1, 2**20 // max(1, ny * nx))  # about a million voxels at a time
+    chunk = max(1, 2**20 // max(1, ny * nx))
     for z0 in range(0, nz, chunk):
         z1 = min(nz, z0 + chunk)
-        ph = phase[z0:z1]
-        if roi is None:
-            hits = _plane_box_sums(ph, hy, hx, dtype)
-            wy = np.minimum(np.arange(ny) + hy, ny - 1) - np.maximum(np.arange(ny) - hy, 0) + 1
-            wx = np.minimum(np.arange(nx) + hx, nx - 1) - np.maximum(np.arange(nx) - hx, 0) + 1
-            valid = np.broadcast_to((wy[:, None] * wx[None, :]).astype(dtype), hits.shape)
-            np.divide(hits, valid, out=out[z0:z1], dtype=np.float32)
-            continue
-        inside = roi[z0:z1]
-        hits = _plane_box_sums(ph & inside, hy, hx, dtype)
-        valid = _plane_box_sums(inside, hy, hx, dtype)
-        part = out[z0:z1]
-        part.fill(np.nan)
-        np.divide(hits, valid, out=part, where=inside & (valid > 0), dtype=np.float32)
+        inside = None if roi is None else roi[z0:z1]
+        keep = (range(z1 - z0), range(ny), range(nx))
+        out[z0:z1] = _sampled_fraction(phase[z0:z1], (0, *half), inside, keep)
     return out
 
 

@@ -283,8 +283,8 @@ def mesh_distance_volume(
     crossings = wp.zeros(1, dtype=float, device=dev)
     tail = [length, jitter, offsets, 0]
     launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
-    offsets = _starts(counts, dev)
-    crossings = wp.zeros(max(1, int(counts.numpy().sum())), dtype=float, device=dev)
+    offsets, total = _starts(counts, dev)
+    crossings = wp.zeros(max(1, total), dtype=float, device=dev)
     tail = [length, jitter, offsets, 1]
     launch_z(row_crossings_kernel, (n, ny), head, tail, [counts, crossings], dev, z0=first)
     block = 4
@@ -299,8 +299,8 @@ def mesh_distance_volume(
     planes = wp.zeros(1, dtype=wp.vec4, device=dev)
     for fill in (0, 1):
         if fill:
-            block_offsets = _starts(block_counts, dev)
-            total = max(1, int(block_counts.numpy().sum()))
+            block_offsets, total = _starts(block_counts, dev)
+            total = max(1, total)
             faces = wp.zeros(total, dtype=int, device=dev)
             reaches = wp.zeros(total, dtype=float, device=dev)
             planes = wp.zeros(total, dtype=wp.vec4, device=dev)
@@ -341,10 +341,11 @@ def mesh_distance_volume(
 
 
 def _starts(counts, device):
-    """Where each entry's items start in a packed list of ``counts`` (exclusive prefix sum)."""
+    """Where each entry's items start in a packed list of ``counts`` (exclusive prefix sum, a
+    Warp array on ``device``) and the items in all (one copy of ``counts`` to the host)."""
     c = counts.numpy().ravel()
     starts = np.concatenate([[0], np.cumsum(c)[:-1]]).astype(np.int32).reshape(counts.shape)
-    return warp().array(starts, dtype=int, device=device)
+    return warp().array(starts, dtype=int, device=device), int(c.sum())
 
 
 def solid_field(

@@ -3,9 +3,9 @@
 Volumes are indexed ``[z, y, x]``. The transform is the squared distance (mm^2) from each voxel
 centre to the nearest feature voxel centre, computed in three passes over lines of the volume:
 
-1. :data:`nearest_feature_x` -- along x, the 1-D distance to the nearest feature of the row
-   (a forward and a backward sweep), written as ``hx^2 dx^2``;
-2. :func:`envelope_pass_kernel` ``(1)`` then ``(0)`` -- along y, then z, the lower envelope of
+1. :data:`nearest_feature_z` -- along z, the 1-D distance to the nearest feature of the
+   column (a forward and a backward sweep), written as ``hz^2 dz^2``;
+2. :func:`envelope_pass_kernel` ``(1)`` then ``(2)`` -- along y, then x, the lower envelope of
    the parabolas ``g[k] + h^2 (i - k)^2`` over the line's previous values ``g`` (Felzenszwalb &
    Huttenlocher 2012, "Distance transforms of sampled functions", Theory Comput. 8:415),
    in place.
@@ -36,54 +36,60 @@ def candidate(height: wp.float32, site: int, i: int, h2: wp.float64) -> wp.float
 
 
 @wp.kernel
-def nearest_feature_x(
+def nearest_feature_z(
     features: wp.array3d(dtype=wp.uint8),
     h2: wp.float64,
+    row0: int,
     line0: int,
     lines_per_thread: int,
     sq: wp.array3d(dtype=wp.float32),
 ):
-    """Squared distance [mm^2] along x to the nearest voxel with ``features != 0`` in its row.
+    """Squared distance [mm^2] along z to the nearest voxel with ``features != 0`` in its column.
 
-    ``features`` (Z, Y, X) uint8; ``h2`` = ``hx^2`` [mm^2], float32-representable; output
-    ``sq`` (Z, Y, X) float32, ``h2 dx^2`` or ``+inf`` in a row without a feature. Thread ``t``
-    handles rows ``line0 + t * lines_per_thread + j`` (row ``r`` is ``(r // Y, r % Y)``),
-    ``j < lines_per_thread``; the launch must cover only rows that exist.
+    ``features`` (Z, Y, X) uint8; ``h2`` = ``hz^2`` [mm^2], float32-representable; output
+    ``sq`` (R, Y, X) float32 for the planes ``row0 .. row0 + R - 1`` of ``features``: ``h2 dz^2``
+    or ``+inf`` in a column without a feature. The whole column is searched, so the planes
+    around the output ones only cost a read. Thread ``t`` handles columns ``line0 + t *
+    lines_per_thread + j`` (column ``r`` is ``(r // X, r % X)``), ``j < lines_per_thread``; the
+    launch must cover only columns that exist.
     """
     t = wp.tid()
-    ny = features.shape[1]
+    nz = features.shape[0]
     nx = features.shape[2]
+    rows = sq.shape[0]
     for j in range(lines_per_thread):
         r = line0 + t * lines_per_thread + j
-        a = r // ny
-        b = r % ny
-        # Forward sweep: offset to the last feature at or before x (as a float; +inf if none).
+        b = r // nx
+        c = r % nx
+        # Forward sweep: offset to the last feature at or before z (as a float; +inf if none).
         last = int(-1)  # noqa: UP018
-        for x in range(nx):
-            if features[a, b, x] != wp.uint8(0):
-                last = x
-            if last >= 0:
-                sq[a, b, x] = wp.float32(x - last)
-            else:
-                sq[a, b, x] = wp.inf
-        # Backward sweep: the nearer of that and the first feature at or after x.
+        for z in range(row0 + rows):
+            if features[z, b, c] != wp.uint8(0):
+                last = z
+            if z >= row0:
+                if last >= 0:
+                    sq[z - row0, b, c] = wp.float32(z - last)
+                else:
+                    sq[z - row0, b, c] = wp.inf
+        # Backward sweep: the nearer of that and the first feature at or after z.
         nxt = int(-1)  # noqa: UP018
-        for xr in range(nx):
-            x = nx - 1 - xr
-            if features[a, b, x] != wp.uint8(0):
-                nxt = x
-            d = sq[a, b, x]
-            if nxt >= 0:
-                d = wp.min(d, wp.float32(nxt - x))
-            if d < wp.inf:
-                sq[a, b, x] = wp.float32(candidate(wp.float32(0.0), int(d), 0, h2))
-            else:
-                sq[a, b, x] = wp.inf
+        for zr in range(nz - row0):
+            z = nz - 1 - zr
+            if features[z, b, c] != wp.uint8(0):
+                nxt = z
+            if z < row0 + rows:
+                d = sq[z - row0, b, c]
+                if nxt >= 0:
+                    d = wp.min(d, wp.float32(nxt - z))
+                if d < wp.inf:
+                    sq[z - row0, b, c] = wp.float32(candidate(wp.float32(0.0), int(d), 0, h2))
+                else:
+                    sq[z - row0, b, c] = wp.inf
 
 
 @functools.cache
 def envelope_pass_kernel(axis: int):
-    """Kernel of one envelope pass along ``axis`` (0 = z or 1 = y), in place on ``sq``.
+    """Kernel of one envelope pass along ``axis`` (1 = y or 2 = x), in place on ``sq``.
 
     For each line ``g`` along ``axis`` it writes ``min_k (g[k] + h2 (i - k)^2)`` at each ``i``,
     over the sites ``k`` with a finite ``g[k]`` (``+inf`` where there is none): the exact
@@ -97,24 +103,25 @@ def envelope_pass_kernel(axis: int):
     Parameters: ``h2: float64`` (``h^2`` along ``axis`` [mm^2], float32-representable),
     ``line0: int``, ``lines_per_thread: int``; scratch ``sites: array2d int32`` and
     ``heights: array2d float32``, each ``(n, threads)``; in/out ``sq: array3d float32``.
-    Line ``r`` is ``(r // X, r % X)`` over the two other axes in order (x last); thread ``t``
-    handles lines ``line0 + t * lines_per_thread + j``, ``j < lines_per_thread``.
+    Line ``r`` is ``(r // B, r % B)`` over z and the other axis of the plane (``B`` its
+    length); thread ``t`` handles lines ``line0 + t * lines_per_thread + j``,
+    ``j < lines_per_thread``.
     """
-    if axis not in (0, 1):
-        raise ValueError(f"axis must be 0 or 1, got {axis}")
+    if axis not in (1, 2):
+        raise ValueError(f"axis must be 1 or 2, got {axis}")
 
     @wp.func
     def get(sq: wp.array3d(dtype=wp.float32), a: int, b: int, i: int) -> wp.float32:
-        if wp.static(axis == 0):
-            return sq[i, a, b]
-        return sq[a, i, b]
+        if wp.static(axis == 1):
+            return sq[a, i, b]
+        return sq[a, b, i]
 
     @wp.func
     def put(sq: wp.array3d(dtype=wp.float32), a: int, b: int, i: int, v: wp.float32):
-        if wp.static(axis == 0):
-            sq[i, a, b] = v
-        else:
+        if wp.static(axis == 1):
             sq[a, i, b] = v
+        else:
+            sq[a, b, i] = v
 
     @wp.kernel(module="unique")
     def envelope_pass(
@@ -127,7 +134,7 @@ def envelope_pass_kernel(axis: int):
     ):
         t = wp.tid()
         n = sq.shape[axis]
-        nb = sq.shape[2]
+        nb = sq.shape[wp.static(3 - axis)]  # the plane's other axis
         for j in range(lines_per_thread):
             r = line0 + t * lines_per_thread + j
             a = r // nb

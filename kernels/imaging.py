@@ -423,13 +423,17 @@ def paint_spheres_sorted(
 
 
 @wp.kernel
-def pack_blocks(mask: wp.array3d(dtype=wp.uint8), free: wp.array3d(dtype=wp.uint64)):
+def pack_blocks(
+    mask: wp.array3d(dtype=wp.uint8), z_offset: int, free: wp.array3d(dtype=wp.uint64)
+):
     """One ``uint64`` per ``4^3`` block of ``mask``: bit ``(lz * 4 + ly) * 4 + lx`` set where the
     voxel is 1 (see :data:`PAINT_BLOCK`); voxels beyond the volume's edge give 0 bits.
 
-    Launched over the blocks ``(Z_blocks, Y_blocks, X_blocks)``.
+    Launched over block planes ``(planes, Y_blocks, X_blocks)`` from plane ``z_offset``, so
+    disjoint runs of planes can run concurrently (one CPU thread each).
     """
     bz, by, bx = wp.tid()
+    bz = bz + z_offset
     nz = mask.shape[0]
     ny = mask.shape[1]
     nx = mask.shape[2]

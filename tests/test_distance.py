@@ -201,6 +201,38 @@ def test_brick_with_halo_equals_whole(device):
             np.testing.assert_array_equal(slab[z0 - lo : z1 - lo], whole[z0:z1])
 
 
+def test_rows_of_a_halo_slab_equal_whole(device):
+    """Distances only on the core's planes (``rows``), the halo's features counted: the whole
+    volume's values, and the same bits as the slab's full transform there."""
+    rng = np.random.default_rng(13)
+    vox = (0.9, 0.55, 0.35)
+    f = rng.random((48, 21, 18)) < 0.01
+    whole = ours(f, vox, device)
+    halo = int(np.ceil(np.sqrt(whole.max()) / vox[0]))
+    for brick in (1, 6, 11):
+        for z0 in range(0, f.shape[0], brick):
+            z1 = min(z0 + brick, f.shape[0])
+            lo, hi = max(z0 - halo, 0), min(z1 + halo, f.shape[0])
+            slab = np.ascontiguousarray(f[lo:hi])
+            part = distance_transform_sq(slab, vox, device=device, rows=(z0 - lo, z1 - lo))
+            assert part.shape == (z1 - z0, *f.shape[1:])
+            np.testing.assert_array_equal(part.numpy(), whole[z0:z1])
+            np.testing.assert_array_equal(part.numpy(), ours(slab, vox, device)[z0 - lo : z1 - lo])
+    # the features' planes count even where no distance is asked: a point below the rows
+    point = single_point((20, 5, 6), (2, 1, 1))
+    got = distance_transform_sq(point, 1.0, device=device, rows=(10, 12)).numpy()
+    np.testing.assert_array_equal(got, exact_sq(point, 1.0)[10:12].astype(np.float32))
+    d = distance_transform(point, 1.0, device=device, rows=(19, 20))
+    np.testing.assert_allclose(d, np.sqrt(exact_sq(point, 1.0)[19:20]), rtol=1e-7)
+
+
+@pytest.mark.parametrize("rows", [(-1, 3), (2, 1), (0, 9)])
+def test_bad_rows(rows):
+    with pytest.raises(ValueError, match="rows") as info:
+        distance_transform_sq(np.zeros((8, 3, 4), dtype=np.uint8), 1.0, rows=rows)
+    assert "\n" not in str(info.value)
+
+
 def test_cpu_threads_do_not_change_values(monkeypatch):
     f = random_mask((11, 13, 17), 0.02, 9)
     vox = (0.7, 0.5, 0.3)

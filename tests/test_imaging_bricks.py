@@ -224,6 +224,17 @@ def test_value_table_statistics_equal_numpys():
     np.testing.assert_allclose(s["histogram"]["volume_fraction"], counts / values.size)
 
 
+def test_value_table_of_scratch_equals_numpys_unique():
+    rng = np.random.default_rng(4)
+    for size in (0, 1, 7, 5000):
+        values = rng.choice(np.float32([0.0, 0.1, 0.2, 0.25, 0.7, 1.3]), size=size)
+        want_v, want_c = np.unique(values, return_counts=True)
+        got = M.ValueCounts.of_scratch(values.copy())
+        np.testing.assert_array_equal(got.values, want_v)
+        np.testing.assert_array_equal(got.counts, want_c)
+        assert got.values.dtype == np.float32 and got.counts.dtype == np.int64
+
+
 def test_window_tables_against_scikit_image():
     from skimage.measure import euler_number, marching_cubes, mesh_surface_area
 

@@ -760,8 +760,10 @@ def _thickness_in_bricks(stage, name, shape, *, inp, phase, budget, core_slices,
 
     def ridge_plan(z0, halo, room):  # bricks over slices z0.. with this halo, in ``room`` bytes
         rest = bk.plan_bricks((shape[0] - z0, *shape[1:]), budget_bytes=room,
-                              bytes_per_voxel=th.RIDGE_BYTES_PER_VOXEL,
+                              bytes_per_voxel=th.RIDGE_BYTES_PER_VOXEL
+                              + th.READ_BYTES_PER_VOXEL,
                               halo=halo + hood + inp.smooth_reach,
+                              halo_bytes_per_voxel=th.READ_BYTES_PER_VOXEL,
                               core_slices=core_slices)  # fmt: skip
         return [bk.Brick(i, z0 + r.z0, z0 + r.z1) for i, r in enumerate(rest)]
 

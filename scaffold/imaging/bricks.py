@@ -56,10 +56,12 @@ def plan_bricks(
     bytes_per_voxel: float,
     halo: int,
     core_slices: int | None = None,
+    halo_bytes_per_voxel: float | None = None,
 ) -> list[Brick]:
     """Z-bricks whose slab (core and ``halo`` slices each side) fits ``budget_bytes``.
 
-    ``core_slices`` forces the core's height instead (tests, tuning).
+    ``core_slices`` forces the core's height instead (tests, tuning). A halo slice costs
+    ``halo_bytes_per_voxel`` per voxel where given (halos only read), else as a core slice.
 
     Raises
     ------
@@ -71,12 +73,14 @@ def plan_bricks(
         core = max(1, int(core_slices))
         return [Brick(i, z, min(z + core, nz)) for i, z in enumerate(range(0, nz, core))]
     slice_bytes = float(ny) * float(nx) * float(bytes_per_voxel)
-    fit = int(budget_bytes // slice_bytes)
-    if fit >= nz + 2 * halo or fit >= nz:
+    halo_bytes = slice_bytes
+    if halo_bytes_per_voxel is not None:
+        halo_bytes = float(ny) * float(nx) * float(halo_bytes_per_voxel)
+    if nz * slice_bytes <= budget_bytes:
         return [Brick(0, 0, nz)]
-    core = fit - 2 * halo
+    core = int((budget_bytes - 2 * halo * halo_bytes) // slice_bytes)
     if core < 1:
-        need = (1 + 2 * min(halo, nz)) * slice_bytes
+        need = slice_bytes + 2 * min(halo, nz) * halo_bytes
         raise ValueError(
             f"a memory budget of {budget_bytes / 1e9:.3g} GB is too small for one brick: one "
             f"{ny} x {nx} slice with its halo of {halo} slice{'s' if halo != 1 else ''} each side "

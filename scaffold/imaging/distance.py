@@ -6,17 +6,19 @@ in mm. It is exact (the lower envelope of parabolas of Felzenszwalb & Huttenloch
 per axis; see :mod:`kernels.distance`), not a chamfer or a propagated approximation, and it
 is what :func:`scipy.ndimage.distance_transform_edt` returns for ``~features`` (squared).
 
-**Slabs give the whole volume's values.** Passes 1 and 2 run inside z-planes, so a z-slab
-``features[z0:z1]`` has the whole volume's values after them; pass 3 evaluates every candidate
-from its integer z-offset (never from a position along the line) and keeps the smallest, so the
-transform of the slab equals, bitwise, the whole volume's at every voxel of the slab whose
-nearest features lie inside the slab and every feature outside is farther. A brick with a halo
-of ``H`` planes on each side therefore has the whole volume's values at every voxel whose
-distance is below ``(H + 1) h_z`` (the features outside are then at least a plane farther).
-With integer voxel sizes the arithmetic is exact, so ties with features outside change nothing
-either. The values do not depend on how lines are split among CPU threads or CUDA launches,
-and the CPU and CUDA results are the same bits (every product is exact in float64, so a fused
-multiply-add rounds like a multiply and an add).
+**Slabs give the whole volume's values.** Pass 1 runs along z over every plane of the
+features given, passes 2 and 3 inside z-planes; each candidate is evaluated from its integer
+offset (never from a position along the line) and the smallest is kept. So the transform of
+the planes ``rows`` of a z-slab ``features[a:b]`` equals, bitwise, the whole volume's at every
+voxel whose nearest features lie inside the slab and every feature outside is farther. A brick
+whose features are read with a halo of ``H`` planes on each side therefore has the whole
+volume's values at every voxel of its core whose distance is below ``(H + 1) h_z`` (the
+features outside are then at least a plane farther), and the halo planes cost only their read
+in pass 1 (``rows``: no distances are computed there). With integer voxel sizes the
+arithmetic is exact, so ties with features outside change nothing either. The values do not
+depend on how lines are split among CPU threads or CUDA launches, and the CPU and CUDA results
+are the same bits (every product is exact in float64, so a fused multiply-add rounds like a
+multiply and an add).
 
 On the CPU each pass runs as one Warp launch per core over disjoint ranges of lines (Warp
 runs a CPU launch on one thread and releases the GIL), on CUDA as one thread per line, in
@@ -94,6 +96,7 @@ def distance_transform_sq(
     *,
     out: wp.array | None = None,
     device: str | None = None,
+    rows: tuple[int, int] | None = None,
 ) -> wp.array:
     """Squared Euclidean distance from each voxel centre to the nearest feature voxel centre.
 
@@ -104,15 +107,18 @@ def distance_transform_sq(
         the computation's); a NumPy array is copied to ``device`` (not copied on the CPU).
     voxel_size_mm : float or (3,) float [mm]
         Voxel size ``(z, y, x)``, positive; anisotropic sizes are exact.
-    out : (Z, Y, X) float32 wp.array, optional
+    out : (R, Y, X) float32 wp.array, optional
         Where to write the result (on the computation's device); allocated if not given.
     device : {'cpu', 'cuda', 'cuda:N', 'auto'}, optional
         Device for NumPy input (default ``'cpu'``); with a ``wp.array`` it must be the array's
         or None.
+    rows : (int, int), optional
+        The planes ``[r0, r1)`` whose distances are wanted (``R = r1 - r0``; default all): the
+        features of every plane count, but distances are computed only on these.
 
     Returns
     -------
-    sq : (Z, Y, X) float32 wp.array [mm^2]
+    sq : (R, Y, X) float32 wp.array [mm^2]
         ``0`` on feature voxels, ``min |p - f|^2`` elsewhere (``p``, ``f`` voxel centres in mm);
         :data:`NO_FEATURE` (``+inf``) everywhere when there is no feature at all. Each value
         is the float64 candidate ``g + h^2 k^2`` of each pass rounded to float32, with ``h^2``
@@ -123,14 +129,19 @@ def distance_transform_sq(
     ------
     ValueError
         If ``features`` is not 3-D, not uint8/bool, has an axis longer than :data:`MAX_LINE`,
-        if the voxel size is not positive and finite, or ``out`` does not fit.
+        if the voxel size is not positive and finite, ``rows`` is not a range of its planes, or
+        ``out`` does not fit.
     """
     wp = warp()
     feats, dev = _as_features(features, device)
     vox = voxel_triple(voxel_size_mm)
-    shape = tuple(int(s) for s in feats.shape)
-    if max(shape) > MAX_LINE:
-        raise ValueError(f"features {shape} have an axis longer than {MAX_LINE} voxels")
+    nz, ny, nx = (int(s) for s in feats.shape)
+    if max(nz, ny, nx) > MAX_LINE:
+        raise ValueError(f"features {(nz, ny, nx)} have an axis longer than {MAX_LINE} voxels")
+    r0, r1 = (0, nz) if rows is None else (int(rows[0]), int(rows[1]))
+    if not 0 <= r0 <= r1 <= nz:
+        raise ValueError(f"rows {rows} are not a range of the features' {nz} planes")
+    shape = (r1 - r0, ny, nx)
     if out is None:
         out = wp.empty(shape, dtype=wp.float32, device=dev)
     elif not (
@@ -147,12 +158,12 @@ def distance_transform_sq(
         return out
     # h^2 rounded to float32, so that h^2 k^2 is exact in float64 (see kernels.distance).
     h2 = [wp.float64(float(np.float32(h * h))) for h in vox]
-    from kernels.distance import envelope_pass_kernel, nearest_feature_x
+    from kernels.distance import envelope_pass_kernel, nearest_feature_z
 
-    nz, ny, nx = shape
-    _run_lines(nearest_feature_x, [feats, h2[2]], out, lines=nz * ny, n=0, dev=dev)
-    _run_lines(envelope_pass_kernel(1), [h2[1]], out, lines=nz * nx, n=ny, dev=dev)
-    _run_lines(envelope_pass_kernel(0), [h2[0]], out, lines=ny * nx, n=nz, dev=dev)
+    rz = shape[0]
+    _run_lines(nearest_feature_z, [feats, h2[0], r0], out, lines=ny * nx, n=0, dev=dev)
+    _run_lines(envelope_pass_kernel(1), [h2[1]], out, lines=rz * nx, n=ny, dev=dev)
+    _run_lines(envelope_pass_kernel(2), [h2[2]], out, lines=rz * ny, n=nx, dev=dev)
     return out
 
 
@@ -223,10 +234,12 @@ def distance_transform(
     voxel_size_mm: float | Sequence[float],
     *,
     device: str | None = None,
+    rows: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Euclidean distance [mm] from each voxel centre to the nearest feature voxel centre.
 
-    The square root of :func:`distance_transform_sq`, as a NumPy array on the host.
+    The square root of :func:`distance_transform_sq` (``rows``: only those planes, every
+    plane's features counted), as a NumPy array on the host.
 
     Parameters
     ----------
@@ -239,9 +252,9 @@ def distance_transform(
 
     Returns
     -------
-    dist : (Z, Y, X) float32 ndarray [mm]
+    dist : (R, Y, X) float32 ndarray [mm]
         0 on features; ``+inf`` everywhere when there is no feature.
     """
     # On the CPU ``numpy()`` is a view that keeps the Warp array alive; on CUDA a host copy.
-    host = distance_transform_sq(features, voxel_size_mm, device=device).numpy()
+    host = distance_transform_sq(features, voxel_size_mm, device=device, rows=rows).numpy()
     return np.sqrt(host, out=host)

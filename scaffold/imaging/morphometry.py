@@ -282,8 +282,15 @@ def _free_bits(target: np.ndarray, device):
     wp = warp()
     blocks = tuple(-(-n // PAINT_BLOCK) for n in target.shape)
     free_w = wp.empty(blocks, dtype=wp.uint64, device=device)
-    mask_w = wp.array(np.ascontiguousarray(target).view(np.uint8), dtype=wp.uint8, device=device)
-    wp.launch(pack_blocks, dim=blocks, inputs=[mask_w], outputs=[free_w], device=device)
+    mask = np.ascontiguousarray(target).view(np.uint8)
+    on_cpu = wp.get_device(device).is_cpu
+    mask_w = wp.array(mask, dtype=wp.uint8, device=device, copy=not on_cpu)  # no host copy
+
+    def run(z0, z1):
+        wp.launch(pack_blocks, dim=(z1 - z0, *blocks[1:]), inputs=[mask_w, z0], outputs=[free_w],
+                  device=device)  # fmt: skip
+
+    split_launch(run, blocks[0], pack_blocks, str(device), most=PAINT_THREADS)
     return free_w
 
 
@@ -305,8 +312,8 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     in parallel threads (one per core).
 
     Warp runs a CPU kernel on one thread and releases the GIL while it runs, so each slab's
-    launch (spheres that reach it, painting only its planes; slab bounds on block multiples)
-    takes a core.
+    launch (all the spheres, painting only its planes; slab bounds on block multiples) takes a
+    core.
     """
     import os
     from concurrent.futures import ThreadPoolExecutor
@@ -321,38 +328,29 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     slabs = max(1, min(os.cpu_count() or 1, PAINT_THREADS, -(-nz // (4 * b))))
     per_slab = -(-nz // slabs)  # ceil
     step = -(-per_slab // b) * b  # slab height, rounded up to a multiple of the block
-    reach = np.floor(radii / vox[0]).astype(np.int32)
-    jobs = []
-    for z_lo in range(0, nz, step):
+    if not len(radii):
+        return
+    # every slab walks all the spheres (the kernel clips each to its planes and skips those
+    # that do not reach them): cheaper than selecting and copying each slab's
+    centres_w = wp.array(np.ascontiguousarray(centres, dtype=np.int32), dtype=wp.vec3i,
+                         device="cpu", copy=False)  # fmt: skip
+    radii_w = wp.array(np.ascontiguousarray(radii, dtype=np.float32), dtype=float, device="cpu",
+                       copy=False)  # fmt: skip
+    wp.load_module(paint_spheres_sorted.module, device="cpu")
+
+    def paint(z_lo):
         z_hi = min(z_lo + step, nz) - 1
-        sel = (centres[:, 0] + reach >= z_lo) & (centres[:, 0] - reach <= z_hi)
-        jobs.append((z_lo, z_hi, centres[sel], radii[sel]))
-    del reach, centres, radii, sel
+        wp.launch(
+            paint_spheres_sorted,
+            dim=1,
+            inputs=[centres_w, radii_w, spacing, z_lo, z_hi, free_w, links_w],
+            outputs=[radius_map],
+            device="cpu",
+        )
 
-    def paint(job):
-        z_lo, z_hi, c, r = job
-        if len(c):
-            wp.launch(
-                paint_spheres_sorted,
-                dim=1,
-                inputs=[
-                    wp.array(c, dtype=wp.vec3i, device="cpu", copy=False),
-                    wp.array(r, dtype=float, device="cpu", copy=False),
-                    spacing,
-                    z_lo,
-                    z_hi,
-                    free_w,
-                    links_w,
-                ],
-                outputs=[radius_map],
-                device="cpu",
-            )
-
-    if len(jobs) == 1:
-        paint(jobs[0])
-    else:
-        with ThreadPoolExecutor(len(jobs)) as pool:
-            list(pool.map(paint, jobs))
+    starts = range(0, nz, step)
+    with ThreadPoolExecutor(len(starts)) as pool:
+        list(pool.map(paint, starts))
 
 
 @dataclass
@@ -366,6 +364,19 @@ class ValueCounts:
     def of(cls, values: np.ndarray) -> ValueCounts:
         v, c = np.unique(np.asarray(values, dtype=np.float32), return_counts=True)
         return cls(v, c.astype(np.int64))
+
+    @classmethod
+    def of_scratch(cls, values: np.ndarray) -> ValueCounts:
+        """:meth:`of` a 1-D float32 array the caller no longer needs: sorted in place (no copy,
+        as ``np.unique`` makes), then counted by runs."""
+        if values.dtype != np.float32 or values.ndim != 1:
+            return cls.of(values)
+        values.sort()
+        if not len(values):
+            return cls(values, np.zeros(0, np.int64))
+        starts = np.flatnonzero(values[1:] != values[:-1]) + 1
+        edges = np.r_[0, starts, len(values)]
+        return cls(values[edges[:-1]].copy(), np.diff(edges).astype(np.int64))
 
     @classmethod
     def merge(cls, parts) -> ValueCounts:

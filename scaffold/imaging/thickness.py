@@ -9,7 +9,9 @@ over z-bricks:
    slab's distance is exact at a voxel when it is no larger than the voxel's distance to the
    slab's cut ends (the true nearest voxel cannot lie beyond them); the ridge test of a core
    voxel reads ``D`` up to ``RIDGE_HOOD`` slices away, so the slab's halo grows until those
-   rows are exact. The ridge spheres (centre and radius, 8 bytes each) are kept;
+   rows are exact. Distances are computed on those rows alone: the halo's slices are only
+   read (their other-phase voxels count in the transform's pass along z). The ridge spheres
+   (centre and radius, 8 bytes each) are kept;
 2. **paint** (:func:`paint_brick`): every sphere centred within ``P = floor(R / h_z) + 1``
    slices of a core (``R`` the largest radius: a sphere reaches no further) is painted onto
    that core, largest first. No distances and no halo are needed.
@@ -43,21 +45,23 @@ FIRST_HALO = 16
 """Slices of halo the first distance pass starts with (doubled where a core is not exact)."""
 
 
-def distance_to_other(other: np.ndarray, voxel_size_mm, *, device="cpu") -> np.ndarray:
+def distance_to_other(other: np.ndarray, voxel_size_mm, *, device="cpu", rows=None) -> np.ndarray:
     """Euclidean distance [mm] (float32, exact; Warp kernels on ``device``) from each voxel
-    centre to the nearest ``other`` voxel centre; +inf everywhere when ``other`` is empty."""
+    centre to the nearest ``other`` voxel centre; +inf everywhere when ``other`` is empty.
+    ``rows``: only those planes (every plane's ``other`` voxels counted)."""
     from scaffold.imaging.distance import distance_transform
 
-    return distance_transform(other, voxel_size_mm, device=device)
+    return distance_transform(other, voxel_size_mm, device=device, rows=rows)
 
 
-def exact_rows(dist: np.ndarray, a: int, b: int, nz: int, hz: float) -> np.ndarray:
-    """Per voxel of slab ``[a, b)``: whether its distance is certainly the whole volume's.
+def exact_rows(dist: np.ndarray, z0: int, a: int, b: int, nz: int, hz: float) -> np.ndarray:
+    """Per voxel of planes ``z0 .. z0 + len(dist)``, whose distances were computed from the
+    other phase of slab ``[a, b)``: whether its distance is certainly the whole volume's.
 
     True where ``dist`` is no more than the distance to the slab's cut ends (a slab end on the
     volume's boundary is no cut).
     """
-    z = np.arange(a, b, dtype=np.float64)
+    z = np.arange(z0, z0 + len(dist), dtype=np.float64)
     lo = (z - a) * hz if a > 0 else np.full(z.shape, np.inf)
     hi = (b - 1 - z) * hz if b < nz else np.full(z.shape, np.inf)
     return dist <= np.minimum(lo, hi)[:, None, None]
@@ -78,10 +82,14 @@ def _phase_slab(inp, a: int, b: int, phase: str) -> PhaseSlab:
     return PhaseSlab(bone, pores) if phase == "bone" else PhaseSlab(pores, bone)
 
 
-RIDGE_BYTES_PER_VOXEL = 24
-"""Host memory of the ridge pass per slab voxel: the slab as read, segmentation, ROI and the
-two phase masks, the distances (float32) with the transform's own buffers, their ridge rows
-(a float32 copy) and flags."""
+RIDGE_BYTES_PER_VOXEL = 16
+"""Host memory of the ridge pass per voxel of the rows whose distances it computes (the core
+and the ridge test's reach): the distances (float32) with the transform's own buffers, the
+ridge flags, the exactness flags and their temporaries; plus :data:`READ_BYTES_PER_VOXEL`."""
+
+READ_BYTES_PER_VOXEL = 8
+"""Host memory of the ridge pass per voxel of the slab it reads (halo included): the slab as
+read, its segmentation, ROI and the two phase masks."""
 
 PAINT_BYTES_PER_VOXEL = 16
 """Host memory of the paint pass per core voxel: the slab as read, its segmentation and target
@@ -140,21 +148,20 @@ def ridge_brick(brick, *, inp, phase: str, first_halo: int = FIRST_HALO) -> Ridg
             empty = np.zeros(0, np.uint32)
             return RidgePart(brick.z0, np.zeros(n_core, np.int64), empty,
                              np.zeros(0, np.float32), 0.0, halo, any_other)  # fmt: skip
-        dist = distance_to_other(s.other, vox, device=dev)
-        rows = dist[r0:r1]
+        # distances on the rows alone: the halo's other-phase voxels count, at a read's cost
+        sub = distance_to_other(s.other, vox, device=dev, rows=(r0, r1))
         want = s.target[r0:r1]
-        exact = exact_rows(dist, a, b, nz, vox[0])[r0:r1]
+        exact = exact_rows(sub, a + r0, a, b, nz, vox[0])
         if (a == 0 and b == nz) or (exact | ~want).all():
             break
         # slab distances only overestimate, so the largest one bounds the halo needed
-        bound = float(rows[want].max())
+        bound = float(sub[want].max())
         need = int(math.ceil(bound / vox[0])) + 1 if math.isfinite(bound) else 2 * halo
         halo = min(2 * halo, need) if need > halo else 2 * halo
-    sub = np.ascontiguousarray(rows)
+    del s, exact
     sub[~want] = 0.0  # spheres are centred in the phase, inside the ROI
-    del dist, rows, exact
     radius_mm = float(sub[c0 - r0 : c1 - r0].max())
-    dist_w = wp.array(sub, dtype=float, device=dev)
+    dist_w = wp.array(sub, dtype=float, device=dev, copy=not wp.get_device(dev).is_cpu)
     ridge = morph.distance_ridge_flags(dist_w, max(radius_mm, float(sub.max())), vox).numpy()
     del dist_w
     core = ridge[c0 - r0 : c1 - r0]
@@ -272,13 +279,17 @@ def _painted(centres, radii, target_core, brick, vox, dev, shown, keep, radius_m
 
     wp = warp()
     on_device = PAINT_ON_DEVICE and not wp.get_device(dev).is_cpu
-    radius_w = wp.zeros(target_core.shape, dtype=float, device=dev if on_device else "cpu")
+    if on_device:
+        radius_w = wp.zeros(target_core.shape, dtype=float, device=dev)
+    else:  # pages zeroed where the painter's threads first touch them, not here
+        radius_w = wp.array(np.zeros(target_core.shape, np.float32), dtype=float, device="cpu",
+                            copy=False)  # fmt: skip
     morph.paint_ridge_spheres(centres, radii, target_core, vox, radius_w,
                               largest_first=largest_first)  # fmt: skip
     radius = radius_w.numpy()  # the host array itself on the CPU; 0 off the target
     # thickness = 2 radius: doubling a float32 is exact, so the table of the radii, doubled,
     # is the table of the thickness values (no full-size thickness array)
-    table = ValueCounts.of(radius[target_core])
+    table = ValueCounts.of_scratch(radius[target_core])
     table.values *= np.float32(2.0)
     view = None
     if shown is not None and brick.z0 <= shown < brick.z1:

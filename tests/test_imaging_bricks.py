@@ -404,3 +404,22 @@ def test_quantize_by_table_equals_the_formula(dtype):
         lo, hi = (img[mask].min(), img[mask].max()) if value_range is None else value_range
         want = np.clip(np.floor(8 * (img - lo) / (hi - lo)), 0, 7).astype(np.int32)
         np.testing.assert_array_equal(quantize(a, 8, mask=mask, value_range=value_range), want)
+
+
+def test_open_pores_without_roi_equal_the_general_rule():
+    """The no-ROI shortcut (labels on the volume's faces) against the 6-neighbour rule with an
+    all-True ROI, for bricks at the bottom, the middle and the top of a volume."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(12)
+    nz = 12
+    pores = rng.random((nz, 9, 10)) < 0.45
+    roi = np.ones_like(pores)
+    for z0, z1 in ((0, 4), (4, 8), (8, 12), (0, 12)):
+        a, b = max(z0 - 1, 0), min(z1 + 1, nz)
+        lab, n = ndimage.label(pores[z0:z1])
+        args = (lab, n, pores[z0:z1], roi[a:b])
+        fast = bk._open_pores(*args, True, a, z0, z1, nz)
+        slow = bk._open_pores(*args, False, a, z0, z1, nz)
+        np.testing.assert_array_equal(fast, slow)
+        assert fast[1:].any() and not fast[0]

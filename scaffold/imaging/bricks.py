@@ -360,7 +360,23 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
     out.pore_labels = int(n)
     out.pore_faces = (lab[0].copy(), lab[-1].copy())
     out.pore_sizes = np.bincount(lab.ravel(), minlength=n + 1).astype(np.int64)
-    # a pore voxel reaches the outside if a 6-neighbour is outside the ROI or the volume
+    out.pore_open = _open_pores(lab, n, pores[c0:c1], roi, everywhere, a, z0, z1, nz)
+    return out
+
+
+def _open_pores(lab, n, pores, roi, everywhere, a, z0, z1, nz) -> np.ndarray:
+    """(n + 1,) bool: pore labels with a voxel whose 6-neighbour is outside the ROI or the
+    volume (label 0 never). Without an ROI those are the labels on the volume's faces."""
+    opened = np.zeros(n + 1, dtype=bool)
+    if everywhere:
+        faces = [lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]]
+        faces += [lab[0]] if z0 == 0 else []
+        faces += [lab[-1]] if z1 == nz else []
+        for f in faces:
+            opened[f] = True
+        opened[0] = False
+        return opened
+    c0, c1 = z0 - a, z1 - a
     ra, rb = max(z0 - 1, 0), min(z1 + 1, nz)
     ext = np.zeros((c1 - c0 + 2, roi.shape[1] + 2, roi.shape[2] + 2), dtype=bool)
     ext[ra - (z0 - 1) : rb - (z0 - 1), 1:-1, 1:-1] = roi[ra - a : rb - a]
@@ -373,11 +389,9 @@ def measure_brick(brick: Brick, *, inp: SlabInput, three_d: bool) -> BrickMeasur
         | outside[1:-1, 1:-1, :-2]
         | outside[1:-1, 1:-1, 2:]
     )
-    opened = np.zeros(n + 1, dtype=bool)
-    opened[np.unique(lab[near & pores[c0:c1]])] = True
+    opened[np.unique(lab[near & pores])] = True
     opened[0] = False
-    out.pore_open = opened
-    return out
+    return opened
 
 
 def join_components(

@@ -549,3 +549,130 @@ def set_runs_kernel(
         if flagged[r] != wp.uint8(0):
             for k in range(runs.starts[r], runs.ends[r]):
                 field[i, j, k] = sign * wp.max(wp.abs(field[i, j, k]), 1.0e-6)
+
+
+@wp.kernel
+def label_runs_kernel(
+    runs: PhaseRuns,
+    z0: int,
+    zw: int,
+    labels: wp.array(dtype=int),
+    base: int,
+    out: wp.array3d(dtype=int),
+):
+    """Per (z, y) row ``zw + t``: the nodes of each run set to the run's label in ``out``'s row
+    ``zw + t - base`` (the other nodes are left as they are). ``z0`` is unused."""
+    t, j = wp.tid()
+    i = t + zw
+    r0 = runs.first[i, j]
+    for r in range(r0, r0 + runs.counts[i, j]):
+        for k in range(runs.starts[r], runs.ends[r]):
+            out[i - base, j, k] = labels[r]
+
+
+@wp.func
+def _contact(
+    p: int,
+    q: int,
+    state: wp.vec3i,
+    emit: int,
+    out: int,
+    solid_labels: wp.array(dtype=int),
+    void_labels: wp.array(dtype=int),
+    flagged: wp.array(dtype=wp.uint8),
+    near: wp.array(dtype=wp.uint8),
+    pair_solid: wp.array(dtype=int),
+    pair_void: wp.array(dtype=int),
+) -> wp.vec3i:
+    """One contact of solid run ``p`` with void run ``q`` (:func:`piece_contacts_kernel`);
+    ``state`` is [pairs so far, the last pair's solid and void labels]."""
+    if flagged[q] != wp.uint8(0):
+        if emit == 0:
+            near[p] = wp.uint8(1)
+        return state
+    s = solid_labels[p]
+    v = void_labels[q]
+    if s == state[1] and v == state[2]:
+        return state
+    if emit != 0:
+        pair_solid[out + state[0]] = s
+        pair_void[out + state[0]] = v
+    return wp.vec3i(state[0] + 1, s, v)
+
+
+@wp.kernel
+def piece_contacts_kernel(
+    solid: PhaseRuns,
+    pores: PhaseRuns,
+    z0: int,
+    zw: int,
+    solid_labels: wp.array(dtype=int),
+    void_labels: wp.array(dtype=int),
+    flagged: wp.array(dtype=wp.uint8),
+    first: wp.array2d(dtype=int),
+    emit: int,
+    counts: wp.array2d(dtype=int),
+    near: wp.array(dtype=wp.uint8),
+    pair_solid: wp.array(dtype=int),
+    pair_void: wp.array(dtype=int),
+):
+    """Face contacts of the solid runs of row ``(zw + t, j)`` with the void runs ``pores``:
+    along x in the row (the two phases' runs alternate, so a run's neighbours are the void runs
+    just before and after it) and in the four rows beside it (runs sharing a column, one sweep
+    of both sorted lists). A contact with a void run ``flagged`` marks the solid run in
+    ``near`` (with ``emit`` 0); any other adds the pair (solid label, void label), skipped
+    where it equals the row's previous pair: with ``emit`` 0 their number per row into
+    ``counts``, with ``emit`` 1 the pairs from the row's ``first`` index into ``pair_solid`` /
+    ``pair_void``. Each thread writes only its own row's runs and pairs. ``z0`` is unused
+    (slab launch parameters)."""
+    t, j = wp.tid()
+    i = t + zw
+    nz = solid.first.shape[0]
+    ny = solid.first.shape[1]
+    a0 = solid.first[i, j]
+    a1 = a0 + solid.counts[i, j]
+    out = int(0)  # noqa: UP018
+    if emit != 0:
+        out = first[i, j]
+    state = wp.vec3i(0, -1, -1)
+    for side in range(5):
+        ii = i
+        jj = j
+        if side == 1:
+            jj = j - 1
+        elif side == 2:
+            jj = j + 1
+        elif side == 3:
+            ii = i - 1
+        elif side == 4:
+            ii = i + 1
+        if a1 > a0 and ii >= 0 and ii < nz and jj >= 0 and jj < ny:
+            b0 = pores.first[ii, jj]
+            b1 = b0 + pores.counts[ii, jj]
+            if side == 0:
+                shift = int(-1)  # noqa: UP018 -- run k is after void run k - 1 ...
+                if b1 > b0:
+                    if pores.starts[b0] == 0:
+                        shift = 0  # ... or k, where the row starts with void
+                for p in range(a0, a1):
+                    before = b0 + p - a0 + shift
+                    for q in range(wp.max(before, b0), wp.min(before + 2, b1)):
+                        state = _contact(
+                            p, q, state, emit, out, solid_labels, void_labels, flagged, near,
+                            pair_solid, pair_void,
+                        )  # fmt: skip
+            else:
+                p = int(a0)
+                q = int(b0)
+                while p < a1 and q < b1:
+                    if pores.starts[q] < solid.ends[p] and solid.starts[p] < pores.ends[q]:
+                        state = _contact(
+                            p, q, state, emit, out, solid_labels, void_labels, flagged, near,
+                            pair_solid, pair_void,
+                        )  # fmt: skip
+                    if solid.ends[p] < pores.ends[q]:
+                        p += 1
+                    else:
+                        q += 1
+    if emit == 0:
+        counts[i, j] = state[0]

@@ -250,6 +250,68 @@ def test_host_cleanup_by_runs_is_scipys(case, keep, threads):
         assert ref.count >= 1 and (case != "hollow" or ref.cavities == 1)
 
 
+def _contacts_brute(f: np.ndarray, flagged: np.ndarray):
+    """SciPy's labels of both phases, and node by node over the six face neighbours: the solid
+    labels next to a void label ``flagged`` (bool over labels 1..), and ``np.unique`` of the
+    (solid, void) label pairs of the other face-adjacent nodes."""
+    from scipy import ndimage
+
+    solid, ns = ndimage.label(f <= 0)
+    void, _ = ndimage.label(f > 0)
+    flags = np.concatenate([[False], flagged])
+    near, pairs = np.zeros(ns + 1, bool), []
+    for axis in range(3):
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        for a, b in ((tuple(lo), tuple(hi)), (tuple(hi), tuple(lo))):
+            s, v = solid[a], void[b]
+            touch = (s > 0) & (v > 0)
+            near[s[touch & flags[v]]] = True
+            inner = touch & ~flags[v]
+            pairs.append(np.stack([s[inner], v[inner]], 1).astype(np.int64))
+    return solid, void, near[1:], np.unique(np.concatenate(pairs), axis=0)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 5])
+@pytest.mark.parametrize("case", ["noise-0", "noise-1", "smooth", "hollow", "thin", "tiny"])
+def test_runs_give_scipys_labels_and_contacts(case, threads):
+    """Runs expanded to labels are SciPy's label volumes; the contacts between solid and void
+    pieces are the brute-force node pairs' (flagged void pieces only marked); the distinct
+    pairs equal ``np.unique(..., axis=0)``."""
+    from scaffold.fields.islands import phase_pieces, piece_contacts, unique_pairs
+
+    rng = np.random.default_rng(7)
+    if case == "hollow":
+        f = _hollow_balls()
+    elif case == "thin":
+        f = _noise(4, shape=(11, 3, 29), shift=0.3)
+        f[:, :, ::4] = -1.0
+    elif case == "tiny":
+        f = rng.standard_normal((2, 1, 3)).astype(np.float32)
+    elif case == "smooth":
+        f = _noise(3, shape=(37, 26, 45))
+    else:
+        f = rng.standard_normal((13, 9, 21)).astype(np.float32) + float(case[-1]) * 0.3
+    solid, void = phase_pieces(f, 1, threads=threads), phase_pieces(f, 0, threads=threads)
+    s_labels, v_labels = solid.labels(), void.labels()
+    nz, _, nx = f.shape
+    flagged = rng.random(int(v_labels.max(initial=0))) < 0.4
+    ref_solid, ref_void, ref_near, ref_pairs = _contacts_brute(f, flagged)
+    np.testing.assert_array_equal(solid.label_rows(s_labels, 0, nz, nx), ref_solid)
+    np.testing.assert_array_equal(void.label_rows(v_labels, 0, nz, nx), ref_void)
+    np.testing.assert_array_equal(void.label_rows(v_labels, 1, nz, nx), ref_void[1:])
+    near, pairs = piece_contacts(solid, void, flagged[v_labels - 1], threads=threads)
+    got_near = np.zeros(len(ref_near) + 1, bool)
+    got_near[s_labels[near]] = True
+    np.testing.assert_array_equal(got_near[1:], ref_near)
+    np.testing.assert_array_equal(pairs, ref_pairs)
+    assert pairs.dtype == np.int64 and pairs.shape[1] == 2
+    a, b = rng.integers(0, 40, 500), rng.integers(0, 9, 500)
+    np.testing.assert_array_equal(
+        unique_pairs(a, b, 8), np.unique(np.stack([a, b], 1).astype(np.int64), axis=0)
+    )
+
+
 @pytest.mark.parametrize("case", ["closed", "opened", "flipped", "doubled", "fan", "pieces"])
 def test_host_mesh_check_agrees_with_the_sorted_check_and_trimesh(case):
     """The linear host check (out-edge lists, pairing in z slabs) and the sorted one agree,

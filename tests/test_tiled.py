@@ -202,7 +202,7 @@ def test_brick_cleanup_equals_remove_islands(rows, keep):
     from scipy import ndimage
 
     from scaffold.fields.islands import remove_islands
-    from scaffold.generation.tiled import LabelJoin, _label, apply_flips, summarize_labels
+    from scaffold.generation.tiled import LabelJoin, _pieces, apply_flips, summarize_labels
 
     f = _phantom()
     grid = Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape)
@@ -215,14 +215,14 @@ def test_brick_cleanup_equals_remove_islands(rows, keep):
     join, pieces = LabelJoin(), []
     for b in bricks:
         extent = f[b.e0 : b.z1 + 1].copy()
-        labelled = _label(extent)
-        join.add(summarize_labels(*labelled, b, None))
+        labelled = _pieces(extent)
+        join.add(summarize_labels(*labelled, extent.shape, b, None))
         pieces.append((b, extent, labelled))
     cleanup = join.cleanup(keep=keep)
     assert (cleanup.count, cleanup.cavities) == (islands.count, islands.cavities)
     assert cleanup.loose_nodes * 0.1**3 == pytest.approx(islands.volume_mm3)
     assert cleanup.cavity_nodes * 0.1**3 == pytest.approx(islands.cavity_volume_mm3)
-    for b, extent, (solid, _, void, _) in pieces:
+    for b, extent, (solid, void) in pieces:
         apply_flips(extent, solid, void, cleanup.flips[b.index])
         np.testing.assert_array_equal(extent, whole[b.e0 : b.z1 + 1])  # halo rows too
     assert ndimage.label(whole <= 0)[1] == (1 if not keep else 1 + islands.count)

@@ -129,6 +129,46 @@ class PhasePieces:
             np.int64
         )
 
+    def labels(self) -> np.ndarray:
+        """(R,) int32: each run's piece, numbered from 1 in raster order (the label SciPy's
+        ``ndimage.label`` gives its nodes)."""
+        number = np.cumsum(self.root == np.arange(len(self.root)), dtype=np.int32)
+        return number[self.root]
+
+    def on_border(self, nx: int, *, front: bool = True, back: bool = True) -> np.ndarray:
+        """(R,) bool: runs with a node on the grid's x or y faces, or in its first (``front``)
+        or last (``back``) z plane; ``nx`` nodes a row."""
+        nz, ny = self.counts.shape
+        rows = np.repeat(np.arange(nz * ny), self.counts.ravel())
+        i, j = rows // ny, rows % ny
+        edge = (j == 0) | (j == ny - 1) | (self.starts == 0) | (self.ends == nx)
+        if front:
+            edge |= i == 0
+        if back:
+            edge |= i == nz - 1
+        return edge
+
+    def label_rows(self, labels: np.ndarray, i0: int, i1: int, nx: int) -> np.ndarray:
+        """``(i1 - i0, ny, nx)`` int32: the z planes ``i0 .. i1 - 1`` with each run's nodes set
+        to its entry of ``labels`` (R,) int32, the other phase's nodes 0."""
+        from kernels import fields as kf
+        from scaffold.runtime.device import warp
+
+        wp = warp()
+        ny = self.counts.shape[1]
+        out = wp.zeros((i1 - i0, ny, nx), dtype=int, device="cpu")
+        if i1 > i0:
+            wp.launch(
+                kf.label_runs_kernel, dim=(i1 - i0, ny),
+                inputs=[self.runs(), 0, i0, _int_array(labels), i0], outputs=[out], device="cpu",
+            )  # fmt: skip
+        return out.numpy()
+
+    def runs(self):
+        """:class:`kernels.fields.PhaseRuns` of these runs (Warp CPU views, not copies)."""
+        return _phase_runs(*(_int_array(a) for a in (self.first, self.counts, self.starts,
+                                                       self.ends)))  # fmt: skip
+
 
 def phase_pieces(field: np.ndarray, phase: int, *, threads: int | None = None) -> PhasePieces:
     """Pieces of ``phase`` (1 solid ``f <= 0``, 0 void) of a field on the host, 6-connected.
@@ -196,8 +236,29 @@ def _phase_runs(first, counts, starts, ends):
     return runs
 
 
-def _set_runs(field: np.ndarray, pieces: PhasePieces, flagged: np.ndarray, sign: float, threads):
-    """Nodes of the runs ``flagged`` set to ``sign * max(|f|, 1e-6)``, in place."""
+def _int_array(a: np.ndarray):
+    """A Warp CPU int32 view of ``a`` (a copy only where it is not C-contiguous int32)."""
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    a = np.ascontiguousarray(a, dtype=np.int32)
+    return wp.array(a if a.size else np.zeros(1, np.int32), dtype=int, device="cpu", copy=False)
+
+
+def _uint8_array(mask: np.ndarray):
+    """A Warp CPU uint8 view of a bool mask."""
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    flags = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    return wp.array(flags if flags.size else np.zeros(1, np.uint8), dtype=wp.uint8, device="cpu",
+                    copy=False)  # fmt: skip
+
+
+def set_runs(field: np.ndarray, pieces: PhasePieces, flagged: np.ndarray, sign: float, *,
+             threads=None):  # fmt: skip
+    """Nodes of the runs ``flagged`` (R,) bool set to ``sign * max(|f|, 1e-6)``, in place
+    (``sign`` 1 makes them void, -1 solid)."""
     from kernels import fields as kf
     from scaffold.fields.solid import launch_z
     from scaffold.runtime.device import warp
@@ -205,15 +266,82 @@ def _set_runs(field: np.ndarray, pieces: PhasePieces, flagged: np.ndarray, sign:
     wp = warp()
     nz, ny, _ = field.shape
     f = wp.array(field, dtype=float, device="cpu", copy=False)
-    arrays = [
-        wp.array(a, dtype=int, device="cpu")
-        for a in (pieces.first, pieces.counts, pieces.starts, pieces.ends)
-    ]
     launch_z(
-        kf.set_runs_kernel, (nz, ny), [_phase_runs(*arrays)],
-        [wp.array(flagged.view(np.uint8), dtype=wp.uint8, device="cpu"), float(sign)], [f],
+        kf.set_runs_kernel, (nz, ny), [pieces.runs()], [_uint8_array(flagged), float(sign)], [f],
         "cpu", threads=threads,
     )  # fmt: skip
+
+
+def piece_contacts(
+    solid: PhasePieces,
+    void: PhasePieces,
+    flagged: np.ndarray,
+    *,
+    threads: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which solid pieces touch which void pieces (6-connected) of one field.
+
+    Parameters
+    ----------
+    solid, void : PhasePieces
+        The field's solid and void pieces (:func:`phase_pieces` with 1 and 0).
+    flagged : (Rv,) bool
+        Void runs whose contacts are only marked, not listed (e.g. the outside's).
+
+    Returns
+    -------
+    near : (Rs,) bool
+        Solid runs face-adjacent to a ``flagged`` void run.
+    pairs : (K, 2) int64
+        The distinct (solid label, void label) pairs (labels of :meth:`PhasePieces.labels`)
+        of face-adjacent nodes whose void run is not ``flagged``, sorted by solid label, then
+        void label.
+    """
+    from kernels import fields as kf
+    from scaffold.fields.solid import launch_z
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nz, ny = solid.counts.shape
+    s_labels, v_labels = solid.labels(), void.labels()
+    runs = [solid.runs(), void.runs()]
+    labels = [_int_array(s_labels), _int_array(v_labels)]
+    flags = _uint8_array(flagged)
+    counts = wp.zeros((nz, ny), dtype=int, device="cpu")
+    near = wp.zeros(max(1, len(s_labels)), dtype=wp.uint8, device="cpu")
+    none = wp.empty(0, dtype=int, device="cpu")
+    launch_z(
+        kf.piece_contacts_kernel, (nz, ny), runs, [*labels, flags, counts, 0],
+        [counts, near, none, none], "cpu", threads=threads,
+    )  # fmt: skip
+    c = counts.numpy().ravel()
+    first = np.zeros(len(c), np.int64)
+    np.cumsum(c[:-1], out=first[1:])
+    total = int(first[-1] + c[-1]) if len(c) else 0
+    pairs = np.zeros((0, 2), np.int64)
+    if total:
+        if total >= 2**31:
+            raise ValueError(f"{total:,} contacts are over int32 indices: use --max-memory")
+        first = wp.array(first.astype(np.int32).reshape(nz, ny), dtype=int, device="cpu")
+        out = [wp.empty(total, dtype=int, device="cpu") for _ in range(2)]
+        launch_z(
+            kf.piece_contacts_kernel, (nz, ny), runs, [*labels, flags, first, 1],
+            [counts, near, *out], "cpu", threads=threads,
+        )  # fmt: skip
+        pairs = unique_pairs(out[0].numpy(), out[1].numpy(), int(v_labels.max(initial=0)))
+    return near.numpy()[: len(s_labels)].astype(bool), pairs
+
+
+def unique_pairs(a: np.ndarray, b: np.ndarray, b_max: int) -> np.ndarray:
+    """(K, 2) int64: the distinct pairs ``(a[n], b[n])`` of non-negative integers (``b`` at
+    most ``b_max``), sorted by ``a``, then ``b`` (``np.unique`` of the rows, by one 1-D
+    ``np.unique`` of int64 keys after dropping repeats of the previous pair)."""
+    keys = np.asarray(a, np.int64) * (b_max + 1)
+    keys += b
+    if len(keys) > 1:
+        keys = keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
+    keys = np.unique(keys)
+    return np.stack([keys // (b_max + 1), keys % (b_max + 1)], 1)
 
 
 def _remove_islands_runs(field: np.ndarray, grid: Grid, keep: bool, threads=None) -> Islands:
@@ -223,7 +351,7 @@ def _remove_islands_runs(field: np.ndarray, grid: Grid, keep: bool, threads=None
     if field.dtype != np.float32 or not field.flags.c_contiguous:
         raise TypeError(f"remove_islands takes a C-contiguous float32 field, got {field.dtype}")
     cell = grid.voxel**3
-    nz, ny, nx = field.shape
+    nx = field.shape[2]
     solid = phase_pieces(field, 1, threads=threads)
     roots = solid.root == np.arange(len(solid.root))
     loose, count = 0, 0
@@ -232,24 +360,20 @@ def _remove_islands_runs(field: np.ndarray, grid: Grid, keep: bool, threads=None
         main = int(np.argmax(sizes))  # ties: the first in raster order, as SciPy's labels
         loose, count = int(sizes.sum() - sizes[main]), int(roots.sum()) - 1
         if not keep:
-            _set_runs(field, solid, solid.root != main, 1.0, threads)
+            set_runs(field, solid, solid.root != main, 1.0, threads=threads)
     del solid
     void = phase_pieces(field, 0, threads=threads)
     roots = void.root == np.arange(len(void.root))
     cavities, cavity_nodes = 0, 0
     if roots.sum() > 1:
-        rows = np.repeat(np.arange(nz * ny), void.counts.ravel())
-        i, j = rows // ny, rows % ny
-        edge = (i == 0) | (i == nz - 1) | (j == 0) | (j == ny - 1)
-        edge |= (void.starts == 0) | (void.ends == nx)
         outside = np.zeros(len(void.root), bool)
-        outside[void.root[edge]] = True
+        outside[void.root[void.on_border(nx)]] = True
         enclosed = roots & ~outside
         cavities = int(enclosed.sum())
         if cavities:
             cavity_nodes = int(void.sizes()[enclosed].sum())
             if not keep:
-                _set_runs(field, void, enclosed[void.root], -1.0, threads)
+                set_runs(field, void, enclosed[void.root], -1.0, threads=threads)
     return Islands(
         count=count,
         volume_mm3=loose * cell,

@@ -103,12 +103,12 @@ def plan_bricks(grid: Grid, *, max_memory: float, workers: int = 1) -> list[Bric
     return bricks
 
 
-def _label(host: np.ndarray):
-    from scipy import ndimage
+def _pieces(host: np.ndarray, threads: int | None = None):
+    """(solid, void) :class:`~scaffold.fields.islands.PhasePieces` of a brick's host field:
+    6-connected pieces as runs along x, numbered as SciPy's ``ndimage.label`` numbers them."""
+    from scaffold.fields.islands import phase_pieces
 
-    solid, ns = ndimage.label(host <= 0)
-    void, nv = ndimage.label(host > 0)
-    return solid, ns, void, nv
+    return phase_pieces(host, 1, threads=threads), phase_pieces(host, 0, threads=threads)
 
 
 def _brick_field(builder, brick: Brick, device: str):
@@ -129,7 +129,9 @@ class BrickLabels:
     """First-pass summary of one brick: its counts before cleanup and its labels' ties.
 
     Labels are SciPy's face-connected components of the brick's solid (``field <= 0``) and void,
-    over its evaluated rows (halo included); arrays over labels are indexed ``label - 1``.
+    over its evaluated rows (halo included), numbered as ``ndimage.label`` numbers them but
+    found as runs along x (:func:`~scaffold.fields.islands.phase_pieces`); arrays over labels
+    are indexed ``label - 1``.
 
     Attributes
     ----------
@@ -164,47 +166,45 @@ class BrickLabels:
     pairs: np.ndarray | None = None
 
 
-def _on_border(labels: np.ndarray, n: int, brick: Brick) -> np.ndarray:
+def _on_border(pieces, labels: np.ndarray, n: int, shape, brick: Brick) -> np.ndarray:
     """(n,) bool: labels on the grid's border (x and y faces; z faces of the end bricks)."""
-    faces = [labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
-    if brick.z0 == 0:
-        faces.append(labels[0])
-    if brick.last:
-        faces.append(labels[-1])
     flags = np.zeros(n + 1, bool)
-    flags[np.concatenate([f.ravel() for f in faces])] = True
+    flags[labels[pieces.on_border(shape[2], front=brick.z0 == 0, back=brick.last)]] = True
     return flags[1:]
 
 
-def summarize_labels(solid, ns: int, void, nv: int, brick: Brick, counts) -> BrickLabels:
-    """:class:`BrickLabels` of a brick's solid and void labels (over its evaluated rows)."""
-    own = slice(brick.halo, brick.halo + brick.owned)
-    void_outside = _on_border(void, nv, brick)
-    outside_node = np.concatenate([[False], void_outside])[void]
-    inner_node = (void > 0) & ~outside_node
+def summarize_labels(solid, void, shape, brick: Brick, counts) -> BrickLabels:
+    """:class:`BrickLabels` of a brick's solid and void pieces (:class:`~scaffold.fields.islands.
+    PhasePieces` over its evaluated rows, ``shape`` (z, y, x) nodes): SciPy's labels, found
+    from the runs (contacts between pieces by :func:`~scaffold.fields.islands.piece_contacts`)."""
+    from scaffold.fields.islands import piece_contacts
+
+    nz, _, nx = shape
+    s_labels, v_labels = solid.labels(), void.labels()
+    ns, nv = int(s_labels.max(initial=0)), int(v_labels.max(initial=0))
+    void_outside = _on_border(void, v_labels, nv, shape, brick)
+    near_runs, pairs = piece_contacts(solid, void, void_outside[v_labels - 1])
     near = np.zeros(ns + 1, bool)
-    pairs = []
-    for axis in range(3):
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-        for a, b in ((tuple(lo), tuple(hi)), (tuple(hi), tuple(lo))):
-            s = solid[a]
-            near[s[outside_node[b]]] = True
-            m = inner_node[b] & (s > 0)
-            if m.any():
-                pairs.append(np.stack([s[m], void[b][m]], 1).astype(np.int64))
-    pairs = np.unique(np.concatenate(pairs), axis=0) if pairs else np.zeros((0, 2), np.int64)
+    near[s_labels[near_runs]] = True
+    own0, own1 = brick.halo, brick.halo + brick.owned
+
+    def sizes(pieces, labels, n):
+        """Nodes per label in the owned rows (a contiguous range of runs)."""
+        r0 = pieces.first[own0, 0]
+        r1 = pieces.first[own1, 0] if own1 < nz else len(labels)
+        lengths = pieces.lengths[r0:r1]
+        return np.bincount(labels[r0:r1], weights=lengths, minlength=n + 1)[1:].astype(np.int64)
+
     return BrickLabels(
         counts=counts,
-        solid_sizes=np.bincount(solid[own].ravel(), minlength=ns + 1)[1:],
-        void_sizes=np.bincount(void[own].ravel(), minlength=nv + 1)[1:],
-        solid_bottom=solid[: brick.halo + 1].copy(),
-        solid_top=solid[-2:].copy(),
-        void_bottom=void[: brick.halo + 1].copy(),
-        void_top=void[-2:].copy(),
+        solid_sizes=sizes(solid, s_labels, ns),
+        void_sizes=sizes(void, v_labels, nv),
+        solid_bottom=solid.label_rows(s_labels, 0, brick.halo + 1, nx),
+        solid_top=solid.label_rows(s_labels, nz - 2, nz, nx),
+        void_bottom=void.label_rows(v_labels, 0, brick.halo + 1, nx),
+        void_top=void.label_rows(v_labels, nz - 2, nz, nx),
         void_outside=void_outside,
-        solid_outside=_on_border(solid, ns, brick) | near[1:],
+        solid_outside=_on_border(solid, s_labels, ns, shape, brick) | near[1:],
         pairs=pairs,
     )
 
@@ -215,7 +215,8 @@ def label_brick(builder, brick: Brick, device: str, *, labels: bool = True) -> B
     counts = _brick_counts(builder, field, brick)
     if not labels:
         return BrickLabels(counts)
-    return summarize_labels(*_label(field.numpy()), brick, counts)
+    host = field.numpy()
+    return summarize_labels(*_pieces(host), host.shape, brick, counts)
 
 
 @dataclass(frozen=True)
@@ -270,13 +271,14 @@ def _components(n: int, edges: list) -> tuple[int, np.ndarray]:
     return connected_components(graph, directed=False)
 
 
-def _plane_edges(upper: np.ndarray, ub: int, lower: np.ndarray, lb: int) -> np.ndarray:
-    """Label pairs meeting on shared rows (``upper``'s top, ``lower``'s bottom) as global
-    indices: label ``l`` (from 1) of a brick whose labels start at index ``base`` is
-    ``base + l - 1``."""
+def _plane_edges(upper: np.ndarray, ub: int, lower: np.ndarray, lb: int, ln: int) -> np.ndarray:
+    """Label pairs meeting on shared rows (``upper``'s top, ``lower``'s bottom, whose labels
+    go up to ``ln``) as global indices: label ``l`` (from 1) of a brick whose labels start at
+    index ``base`` is ``base + l - 1``."""
+    from scaffold.fields.islands import unique_pairs
+
     both = (upper > 0) & (lower > 0)
-    pairs = np.unique(np.stack([upper[both], lower[both]], 1).astype(np.int64), axis=0)
-    return pairs + np.array([ub - 1, lb - 1])
+    return unique_pairs(upper[both], lower[both], ln) + np.array([ub - 1, lb - 1])
 
 
 class LabelJoin:
@@ -300,8 +302,8 @@ class LabelJoin:
             p, ps, pv = self._prev
             rows = min(len(p.solid_top), len(r.solid_bottom))
             up, lo = slice(len(p.solid_top) - rows, None), slice(None, rows)
-            self.s_edges.append(_plane_edges(p.solid_top[up], ps, r.solid_bottom[lo], self.ns))
-            self.v_edges.append(_plane_edges(p.void_top[up], pv, r.void_bottom[lo], self.nv))
+            self.s_edges.append(_plane_edges(p.solid_top[up], ps, r.solid_bottom[lo], self.ns, ns))
+            self.v_edges.append(_plane_edges(p.void_top[up], pv, r.void_bottom[lo], self.nv, nv))
         self._prev = (r, self.ns, self.nv)
         self.kept.append(
             BrickLabels(
@@ -389,30 +391,38 @@ def _decide(results: list[BrickLabels], s_edges, v_edges, *, keep: bool) -> Clea
 
 
 def apply_flips(host: np.ndarray, solid, void, flips: Flips) -> bool:
-    """Flip a brick's field in place as untiled cleanup does; whether anything changed."""
+    """Flip a brick's field in place as untiled cleanup does (``solid``, ``void``: its
+    :class:`~scaffold.fields.islands.PhasePieces` before any flip); whether anything changed."""
+    from scaffold.fields.islands import set_runs
+
     if not flips.any:
         return False
-    remove = np.concatenate([[False], flips.remove])[solid]
-    fill = (
-        np.concatenate([[False], flips.refill])[solid] | np.concatenate([[False], flips.fill])[void]
-    )
-    host[remove] = np.maximum(np.abs(host[remove]), 1e-6)
-    host[fill] = -np.maximum(np.abs(host[fill]), 1e-6)
+    for pieces, flip, sign in (
+        (solid, flips.remove, 1.0),
+        (solid, flips.refill, -1.0),
+        (void, flips.fill, -1.0),
+    ):
+        if flip.any():
+            set_runs(host, pieces, flip[pieces.labels() - 1], sign)
     return True
 
 
 def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None):
-    """A brick's field with the cleanup applied: (field on the device, host copy, labels)."""
+    """A brick's field with the cleanup applied: (field on the device, host copy, its pieces
+    before the cleanup where they were needed: ``flips`` None (only counted) or any flip)."""
     from scaffold.runtime.device import warp
 
     wp = warp()
     field = _brick_field(builder, brick, device)
     host = field.numpy()
-    labelled = _label(host)
-    if flips is not None and apply_flips(host, labelled[0], labelled[2], flips):
+    pieces = None
+    if flips is None or flips.any:
+        pieces = _pieces(host)
+    if flips is not None and flips.any:
+        apply_flips(host, *pieces, flips)
         if not str(field.device).startswith("cpu"):
             field = wp.array(host, dtype=float, device=field.device)
-    return field, host, labelled
+    return field, host, pieces
 
 
 def count_brick(builder, brick: Brick, device: str, flips: Flips) -> np.ndarray:
@@ -472,7 +482,7 @@ def mesh_brick(
     from scaffold.geometry.mesh import Mesh
     from scaffold.meshing.marching_cubes import marching_cubes
 
-    field, host, labelled = _cleaned_field(builder, brick, device, flips)
+    field, host, pieces = _cleaned_field(builder, brick, device, flips)
     regions = None
     if region_size is not None:
         regions = region_sums(
@@ -481,8 +491,8 @@ def mesh_brick(
         )[0]  # fmt: skip
     labels = None
     if flips is None:
-        labels = summarize_labels(*labelled, brick, None)
-    del labelled
+        labels = summarize_labels(*pieces, host.shape, brick, None)
+    del pieces
     core = host[brick.halo :]
     on_device = mesher in ("warp", "fused")
     mesh = marching_cubes(

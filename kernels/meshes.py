@@ -189,3 +189,38 @@ def edge_pairing(
             edges += 1
     wp.atomic_add(counts, 0, bad)
     wp.atomic_add(counts, 1, edges)
+
+
+@wp.kernel
+def edge_uses(
+    offsets: wp.array(dtype=int),
+    targets: wp.array(dtype=int),
+    z0: int,
+    zw: int,
+    open_edge: wp.array(dtype=wp.uint8),
+    counts: wp.array(dtype=int),
+):
+    """Per vertex ``a = zw + t`` (``z0`` unused: slab launch parameters), each undirected edge
+    ``{a, b}`` taken once, at its first directed edge ``a -> b`` where ``a < b`` or no
+    ``b -> a`` occurs: adds to ``counts`` [undirected edges, edges more than two faces use]
+    and sets ``open_edge`` at the slot of each edge one face uses (``open_edge`` starts 0)."""
+    a = zw + wp.tid()
+    lo = offsets[a]
+    hi = offsets[a + 1]
+    edges = int(0)  # noqa: UP018
+    over = int(0)  # noqa: UP018
+    for m in range(lo, hi):
+        b = targets[m]
+        if _occurrences(targets, lo, m, b) == 0:
+            back = int(0)  # noqa: UP018
+            if b != a:
+                back = _occurrences(targets, offsets[b], offsets[b + 1], a)
+            if a < b or back == 0:
+                edges += 1
+                uses = _occurrences(targets, m, hi, b) + back
+                if uses == 1:
+                    open_edge[m] = wp.uint8(1)
+                if uses > 2:
+                    over += 1
+    wp.atomic_add(counts, 0, edges)
+    wp.atomic_add(counts, 1, over)

@@ -348,6 +348,62 @@ def test_host_mesh_check_agrees_with_the_sorted_check_and_trimesh(case):
     assert got.watertight == (case in ("closed", "fan", "pieces"))
 
 
+@pytest.mark.parametrize(
+    "case", ["closed", "slab", "flipped", "doubled", "degenerate", "fan", "pieces", "empty"]
+)
+def test_edge_uses_and_vertex_pieces_agree_with_sorting_and_trimesh(case):
+    """Edges counted from out-edge lists (no sort) are the sorted count's and trimesh's: the
+    distinct edges, those one face uses, those more than two use; vertex pieces are trimesh's
+    connected components (numbered by their smallest vertex)."""
+    from scaffold.geometry.mesh import _edge_uses_sorted, edge_uses, vertex_pieces
+
+    f = _hollow_balls() if case == "pieces" else _closed_gyroid(40)
+    mesh = marching_cubes(
+        f[:17] if case == "slab" else f, Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape),
+        backend="fused",
+    )  # fmt: skip
+    vertices, faces = mesh.vertices, mesh.faces.astype(np.int64)
+    if case == "flipped":
+        faces[::97] = faces[::97, ::-1]
+    elif case == "doubled":  # edges used three and four times
+        faces = np.concatenate([faces, faces[:4], faces[10:11], faces[10:11]])
+    elif case == "degenerate":  # a face with a repeated corner, and an unused vertex
+        faces = np.concatenate([faces, [[faces[0, 0], faces[0, 0], faces[5, 1]]]])
+        vertices = np.concatenate([vertices, [[9.0, 9.0, 9.0]]]).astype(np.float32)
+    elif case == "fan":  # one vertex with 300 edges: the sorted path
+        cone = trimesh.creation.cone(1.0, 2.0, sections=300)
+        vertices, faces = cone.vertices.astype(np.float32), cone.faces
+    elif case == "empty":
+        faces = faces[:0]
+    m = Mesh(vertices, faces)
+    got, ref = edge_uses(m), _edge_uses_sorted(m)
+    assert (got.edges, got.overused, got.used_vertices) == (
+        ref.edges, ref.overused, ref.used_vertices,
+    )  # fmt: skip
+    np.testing.assert_array_equal(got.open, ref.open.reshape(-1, 2))
+    assert got.open.dtype == np.int64
+    pieces, piece = vertex_pieces(m)
+    used = np.zeros(len(vertices), bool)
+    used[faces.ravel()] = True
+    assert np.all((piece >= 0) == used)
+    if case == "empty":
+        assert got.edges == 0 and pieces == 0
+        return
+    tm = trimesh.Trimesh(vertices, faces, process=False)
+    if case != "degenerate":  # trimesh drops the repeated corner's edge
+        uses = np.bincount(tm.edges_unique_inverse)
+        assert got.edges == len(tm.edges_unique)
+        edges = tm.edges_unique[uses == 1]
+        np.testing.assert_array_equal(got.open, edges[np.lexsort((edges[:, 1], edges[:, 0]))])
+        assert got.overused == int(np.count_nonzero(uses > 2))
+        assert got.euler_number(len(faces)) == tm.euler_number
+    labels = trimesh.graph.connected_component_labels(tm.edges, node_count=len(vertices))
+    np.testing.assert_array_equal(piece[used], np.unique(labels[used], return_inverse=True)[1])
+    assert pieces == len(np.unique(labels[used]))
+    assert (case == "pieces") == (pieces > 1)
+    assert (case in ("slab", "doubled", "degenerate")) == (got.overused > 0 or len(got.open) > 0)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("case", ["closed", "islands", "opened", "flipped"])
 def test_device_mesh_check_and_measures_are_the_hosts(case, device):

@@ -228,7 +228,8 @@ def test_brick_cleanup_equals_remove_islands(rows, keep):
     assert ndimage.label(whole <= 0)[1] == (1 if not keep else 1 + islands.count)
 
 
-def test_seams_close_and_file_is_watertight(tmp_path):
+def test_seams_close_and_file_is_watertight(tmp_path, monkeypatch):
+    import scaffold.geometry.mesh as meshes
     from scaffold.io.mesh import stl_stream
 
     lattice = Lattice(surface="schwarz-p", kind="sheet", porosity=0.7, cell_size=2.0)
@@ -248,6 +249,13 @@ def test_seams_close_and_file_is_watertight(tmp_path):
     mesh = trimesh.load(path)
     assert mesh.is_watertight and mesh.body_count == 1
     assert mesh.euler_number == sum(s.euler for s in seams)
+    # the same seams from a sort of every brick's edge keys (the reference)
+    monkeypatch.setattr(meshes, "edge_uses", meshes._edge_uses_sorted)
+    for b, got in zip(bricks, seams, strict=True):
+        ref = brick_seams(b.mesh, z(b.brick.z0), z(b.brick.z1))
+        np.testing.assert_array_equal(got.bottom, ref.bottom)
+        np.testing.assert_array_equal(got.top, ref.top)
+        assert (got.stray, got.overused, got.euler) == (ref.stray, ref.overused, ref.euler)
 
 
 def test_memory_bounded_by_the_brick(tmp_path):

@@ -737,8 +737,7 @@ class MeshStitch:
 
     def add(self, result: BrickResult) -> Mesh:
         """Measure one brick's mesh (the next in order); returns it moved to ``origin``."""
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
+        from scaffold.geometry.mesh import vertex_pieces
 
         mesh, b = result.mesh, result.brick
         seams = brick_seams(mesh, self._z(b.z0), self._z(b.z1))
@@ -750,17 +749,10 @@ class MeshStitch:
         self.euler += seams.euler
         self.triangles += len(mesh.faces)
         # bodies: the brick's pieces, joined to the previous brick's through the bottom plane
-        f = np.asarray(mesh.faces, np.int64)
-        nv = len(mesh.vertices)
-        used = np.zeros(nv, bool)
-        used[f.ravel()] = True
-        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-        graph = coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), (nv, nv))
-        _, comp = connected_components(graph, directed=False)
-        _, comp = np.unique(comp[used], return_inverse=True)  # pieces of used vertices only
-        full = np.full(nv, -1, np.int64)
-        full[used] = comp + self._pieces
-        self._pieces += int(comp.max()) + 1 if len(comp) else 0
+        pieces, piece = vertex_pieces(mesh)
+        full = np.where(piece >= 0, piece + self._pieces, -1)
+        used = piece >= 0
+        self._pieces += pieces
         z = mesh.vertices[:, 2]
         keys = _vertex_keys(mesh.vertices)
         bottom = np.flatnonzero(used & (z == self._z(b.z0))) if b.z0 > 0 else np.zeros(0, int)
@@ -872,27 +864,20 @@ def _edge_keys(mesh: Mesh, edges: np.ndarray) -> np.ndarray:
 
 
 def brick_seams(mesh: Mesh, z_bottom: float, z_top: float) -> Seams:
-    """Open edges of one brick's mesh, sorted by plane, and its Euler characteristic."""
-    f = mesh.faces
-    if len(f) == 0:
-        empty = np.zeros(0, np.dtype((np.void, 24)))
-        return Seams(empty, empty, 0, 0, 0)
-    nv = len(mesh.vertices)
-    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
-    und = np.minimum(a, b) * nv + np.maximum(a, b)
-    keys, counts = np.unique(und, return_counts=True)
-    used = np.unique(f)
-    euler = len(used) - len(keys) + len(f)
-    open_keys = keys[counts == 1]
-    edges = np.stack([open_keys // nv, open_keys % nv], 1)
-    z = mesh.vertices[edges][:, :, 2]
+    """Open edges of one brick's mesh, sorted by plane, and its Euler characteristic (edges
+    counted without sorting them, :func:`~scaffold.geometry.mesh.edge_uses`; only the few
+    open edges get sorted keys)."""
+    from scaffold.geometry.mesh import edge_uses
+
+    uses = edge_uses(mesh)
+    z = mesh.vertices[uses.open][:, :, 2]
     on_bottom = (z == np.float32(z_bottom)).all(1)
     on_top = (z == np.float32(z_top)).all(1)
     stray = int(np.count_nonzero(~(on_bottom | on_top)))
     return Seams(
-        _edge_keys(mesh, edges[on_bottom]),
-        _edge_keys(mesh, edges[on_top]),
+        _edge_keys(mesh, uses.open[on_bottom]),
+        _edge_keys(mesh, uses.open[on_top]),
         stray,
-        int(np.count_nonzero(counts > 2)),
-        int(euler),
+        uses.overused,
+        uses.euler_number(len(mesh.faces)),
     )

@@ -1,7 +1,8 @@
 """Indexed triangle meshes: the :class:`Mesh` type, welding triangle soup into one
 (:func:`weld_vertices`), its measures (area, signed volume) and its checks
-(:func:`check_mesh`: watertight, Euler number, bodies; :func:`self_intersections`), on the
-host or where the mesh lives (Warp kernels of :mod:`kernels.components` and
+(:func:`check_mesh`: watertight, Euler number, bodies; :func:`self_intersections`; the edges
+by their number of faces, :func:`edge_uses`, and each vertex's piece, :func:`vertex_pieces`, for
+meshes measured piece by piece), on the host or where the mesh lives (Warp kernels of :mod:`kernels.components` and
 :mod:`kernels.meshes`).
 """
 
@@ -252,25 +253,73 @@ def _check_mesh_sorted(mesh: Mesh) -> MeshCheck:
     return MeshCheck(watertight=watertight, euler_number=euler, bodies=int(n_components))
 
 
+def _out_edges(faces, nv: int):
+    """Each vertex's outgoing edges, as lists (a count, a prefix sum, a fill; Warp CPU passes):
+    (out-degrees (V,) int32 ndarray, offsets (V + 1,) and targets (3F,) Warp int arrays); the
+    targets of vertex ``a`` are ``targets[offsets[a] : offsets[a + 1]]``."""
+    from kernels.meshes import out_degrees, out_neighbours
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nf = faces.shape[0]
+    degree = wp.zeros(nv, dtype=int, device="cpu")
+    wp.launch(out_degrees, dim=(nf, 3), inputs=[faces], outputs=[degree], device="cpu")
+    deg = degree.numpy().copy()
+    offsets = np.zeros(nv + 1, np.int32)
+    np.cumsum(deg, out=offsets[1:])
+    offsets = wp.array(offsets, dtype=int, device="cpu")
+    targets = wp.empty(3 * nf, dtype=int, device="cpu")
+    degree.zero_()
+    wp.launch(
+        out_neighbours, dim=(nf, 3), inputs=[faces, offsets, degree], outputs=[targets],
+        device="cpu",
+    )  # fmt: skip
+    return deg, offsets, targets
+
+
+def _per_vertex(kernel, offsets, targets, outputs: list, counts: int) -> np.ndarray:
+    """``kernel(offsets, targets, a, a, *outputs, sums)`` over the vertices in ranges over the
+    cores, each range with its own ``counts`` sums (the lists are read-only, and each vertex
+    writes only its own slots of ``outputs``); returns the sums added up."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scaffold.runtime.device import usable_cores, warp
+
+    wp = warp()
+    nv = offsets.shape[0] - 1
+    bounds = np.linspace(0, nv, min(usable_cores(), max(1, nv // 4096)) + 1).astype(int)
+    parts = [wp.zeros(counts, dtype=int, device="cpu") for _ in bounds[1:]]
+    wp.load_module(kernel.module, device="cpu")
+
+    def run(t):
+        a, b = int(bounds[t]), int(bounds[t + 1])
+        wp.launch(
+            kernel, dim=b - a, inputs=[offsets, targets, a, a], outputs=[*outputs, parts[t]],
+            device="cpu",
+        )  # fmt: skip
+
+    with ThreadPoolExecutor(len(parts)) as workers:
+        list(workers.map(run, range(len(parts))))
+    return sum(p.numpy() for p in parts)
+
+
 def _check_mesh_host_warp(mesh: Mesh) -> MeshCheck:
     """:func:`check_mesh` on the host in Warp CPU passes, linear in the faces (no sort): each
-    vertex's outgoing edges are gathered (a count, a prefix sum, a fill), then every directed
-    edge ``a -> b`` must be the only one from ``a`` to ``b`` and ``b -> a`` must occur exactly
-    once (vertices in z slabs over the cores); the undirected edges are counted on the way.
+    vertex's outgoing edges are gathered (:func:`_out_edges`), then every directed edge
+    ``a -> b`` must be the only one from ``a`` to ``b`` and ``b -> a`` must occur exactly
+    once (vertices in ranges over the cores); the undirected edges are counted on the way.
     Bodies by union-find, beside it."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from kernels.meshes import edge_pairing, out_degrees, out_neighbours
-    from scaffold.runtime.device import usable_cores, warp
+    from kernels.meshes import edge_pairing
+    from scaffold.runtime.device import warp
 
     wp = warp()
     faces = mesh._host_warp[1]
     nf, nv = faces.shape[0], len(mesh.vertices)
     if nf == 0:
         return MeshCheck(False, 0, 0)
-    degree = wp.zeros(nv, dtype=int, device="cpu")
-    wp.launch(out_degrees, dim=(nf, 3), inputs=[faces], outputs=[degree], device="cpu")
-    deg = degree.numpy()
+    deg, offsets, targets = _out_edges(faces, nv)
     if deg.max() > MAX_PAIRING_DEGREE:
         return _check_mesh_sorted(mesh)
     used = deg > 0  # each corner of a face starts one of its directed edges
@@ -281,34 +330,112 @@ def _check_mesh_host_warp(mesh: Mesh) -> MeshCheck:
 
     with ThreadPoolExecutor(1) as pool:
         bodies = pool.submit(components)
-        offsets = np.zeros(nv + 1, np.int32)
-        np.cumsum(deg, out=offsets[1:])
-        offsets = wp.array(offsets, dtype=int, device="cpu")
-        targets = wp.empty(3 * nf, dtype=int, device="cpu")
-        degree.zero_()
-        wp.launch(
-            out_neighbours, dim=(nf, 3), inputs=[faces, offsets, degree], outputs=[targets],
-            device="cpu",
-        )  # fmt: skip
-        # vertices in ranges over the cores, each with its own counts (read-only lists)
-        bounds = np.linspace(0, nv, min(usable_cores(), max(1, nv // 4096)) + 1).astype(int)
-        parts = [wp.zeros(2, dtype=int, device="cpu") for _ in bounds[1:]]
-        wp.load_module(edge_pairing.module, device="cpu")
-
-        def pair(t):
-            a, b = int(bounds[t]), int(bounds[t + 1])
-            wp.launch(
-                edge_pairing, dim=b - a, inputs=[offsets, targets, a, a], outputs=[parts[t]],
-                device="cpu",
-            )  # fmt: skip
-
-        with ThreadPoolExecutor(len(parts)) as workers:
-            list(workers.map(pair, range(len(parts))))
-        bad, edges = (int(v) for v in sum(p.numpy() for p in parts))
+        bad, edges = (int(v) for v in _per_vertex(edge_pairing, offsets, targets, [], 2))
         used_vertices, n_bodies = bodies.result()
     return MeshCheck(
         watertight=bad == 0, euler_number=used_vertices - edges + nf, bodies=int(n_bodies)
     )
+
+
+@dataclass(frozen=True)
+class EdgeUses:
+    """A mesh's undirected edges by the number of faces that use them.
+
+    Attributes
+    ----------
+    edges : int
+        Distinct undirected edges.
+    open : (K, 2) int64
+        The edges one face uses (a boundary), as vertex pairs ``(low, high)``, sorted.
+    overused : int
+        Edges more than two faces use.
+    used_vertices : int
+        Vertices some face uses.
+    """
+
+    edges: int
+    open: np.ndarray
+    overused: int
+    used_vertices: int
+
+    def euler_number(self, faces: int) -> int:
+        """V - E + F of the mesh (``faces`` faces; used vertices only)."""
+        return self.used_vertices - self.edges + faces
+
+
+def edge_uses(mesh: Mesh) -> EdgeUses:
+    """:class:`EdgeUses` of a host mesh, whatever its winding: linear in the faces (Warp CPU
+    passes over each vertex's outgoing edges, :func:`_out_edges`), by one sort of the ``3F``
+    undirected edge keys for meshes past int32 indices or with wide fans."""
+    from kernels.meshes import edge_uses as edge_uses_kernel
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nf, nv = len(mesh.faces), len(mesh.vertices)
+    if nf == 0:
+        return EdgeUses(0, np.zeros((0, 2), np.int64), 0, 0)
+    if not (nv < 2**31 and 3 * nf < 2**31):
+        return _edge_uses_sorted(mesh)
+    faces = mesh._host_warp[1]
+    deg, offsets, targets = _out_edges(faces, nv)
+    if deg.max() > MAX_PAIRING_DEGREE:
+        return _edge_uses_sorted(mesh)
+    slots = wp.zeros(3 * nf, dtype=wp.uint8, device="cpu")
+    edges, over = (int(v) for v in _per_vertex(edge_uses_kernel, offsets, targets, [slots], 2))
+    at = np.flatnonzero(slots.numpy())
+    a = np.searchsorted(offsets.numpy(), at, side="right") - 1  # the slot's vertex
+    b = targets.numpy()[at]
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], 1).astype(np.int64)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return EdgeUses(edges, pairs, over, int(np.count_nonzero(deg)))
+
+
+def _edge_uses_sorted(mesh: Mesh) -> EdgeUses:
+    """:func:`edge_uses` by one NumPy sort of the undirected edge keys (the reference)."""
+    f = np.asarray(mesh.faces, np.int64)
+    nv = len(mesh.vertices)
+    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
+    keys, counts = np.unique(np.minimum(a, b) * nv + np.maximum(a, b), return_counts=True)
+    open_keys = keys[counts == 1]
+    return EdgeUses(
+        edges=len(keys),
+        open=np.stack([open_keys // nv, open_keys % nv], 1),
+        overused=int(np.count_nonzero(counts > 2)),
+        used_vertices=len(np.unique(f)),
+    )
+
+
+def vertex_pieces(mesh: Mesh) -> tuple[int, np.ndarray]:
+    """Connected pieces of a host mesh's edge graph: (pieces, (V,) int64 each vertex's piece,
+    numbered from 0 in the order of their smallest vertex, -1 where no face uses it). By
+    union-find over the faces' edges in a Warp CPU pass; SciPy past int32 indices."""
+    nv = len(mesh.vertices)
+    used = np.zeros(nv, bool)
+    used[np.asarray(mesh.faces).ravel()] = True
+    if nv >= 2**31:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        f = np.asarray(mesh.faces, np.int64)
+        graph = coo_matrix(
+            (np.ones(2 * len(f), np.int8), (f[:, :2].ravel(), f[:, 1:].ravel())), shape=(nv, nv)
+        )
+        # SciPy numbers components in the order of their smallest vertex too
+        _, number = np.unique(connected_components(graph, directed=False)[1][used],
+                              return_inverse=True)  # fmt: skip
+        piece = np.full(nv, -1, np.int64)
+        piece[used] = number
+        return int(number.max(initial=-1)) + 1, piece
+    from kernels import components as cc
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    parent = _union_find_faces(mesh._host_warp[1], nv)
+    wp.launch(cc.flatten_kernel, dim=nv, outputs=[parent], device="cpu")
+    root = parent.numpy()
+    first = used & (root == np.arange(nv))  # a piece's root is its smallest vertex
+    number = np.cumsum(first) - 1
+    return int(number[-1]) + 1 if nv else 0, np.where(used, number[root], -1)
 
 
 def _check_mesh_device(points, faces) -> MeshCheck:
@@ -369,6 +496,22 @@ def host_warp_arrays(vertices: np.ndarray, faces: np.ndarray):
     )
 
 
+def _union_find_faces(faces, nv: int):
+    """(V,) Warp int parents after union-find over the edges of ``faces`` (F, 3) int32 (a Warp
+    array): roots stay roots and are each piece's smallest vertex."""
+    from kernels import components as cc
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    dev = faces.device
+    parent = wp.empty(nv, dtype=int, device=dev)
+    wp.launch(cc.iota_kernel, dim=nv, outputs=[parent], device=dev)
+    wp.launch(
+        cc.unite_faces_kernel, dim=faces.shape[0], inputs=[faces], outputs=[parent], device=dev
+    )
+    return parent
+
+
 def _bodies_union_find(faces, used) -> tuple[int, int]:
     """(used vertices, connected pieces among them), by union-find over the faces' edges;
     ``faces`` (F, 3) int32 and ``used`` (V,) uint8 Warp arrays on one device."""
@@ -378,11 +521,7 @@ def _bodies_union_find(faces, used) -> tuple[int, int]:
     wp = warp()
     dev = faces.device
     nv = used.shape[0]
-    parent = wp.empty(nv, dtype=int, device=dev)
-    wp.launch(cc.iota_kernel, dim=nv, outputs=[parent], device=dev)
-    wp.launch(
-        cc.unite_faces_kernel, dim=faces.shape[0], inputs=[faces], outputs=[parent], device=dev
-    )
+    parent = _union_find_faces(faces, nv)
     counts = wp.zeros(2, dtype=int, device=dev)  # roots stay roots: no flatten needed
     wp.launch(cc.count_roots_kernel, dim=nv, inputs=[parent, used], outputs=[counts], device=dev)
     used_vertices, bodies = (int(v) for v in counts.numpy())

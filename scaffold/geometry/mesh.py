@@ -1,9 +1,9 @@
 """Indexed triangle meshes: the :class:`Mesh` type, welding triangle soup into one
 (:func:`weld_vertices`), its measures (area, signed volume) and its checks
 (:func:`check_mesh`: watertight, Euler number, bodies; :func:`self_intersections`; the edges
-by their number of faces, :func:`edge_uses`, and each vertex's piece, :func:`vertex_pieces`, for
-meshes measured piece by piece), on the host or where the mesh lives (Warp kernels of :mod:`kernels.components` and
-:mod:`kernels.meshes`).
+by their number of faces, :func:`edge_uses`, and each vertex's piece, :func:`vertex_pieces`,
+for meshes measured piece by piece), on the host or where the mesh lives (Warp kernels of
+:mod:`kernels.components` and :mod:`kernels.meshes`).
 """
 
 from __future__ import annotations

@@ -85,7 +85,7 @@ def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
         def add(mesh: Mesh) -> None:
             for start in range(0, len(mesh.faces), 1 << 20):
                 part = Mesh(mesh.vertices, mesh.faces[start : start + (1 << 20)])
-                fh.write(stl_records(part).tobytes())
+                fh.write(memoryview(stl_records(part)).cast("B"))  # the bytes, not a copy
             total[0] += len(mesh.faces)
 
         yield add

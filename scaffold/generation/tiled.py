@@ -574,8 +574,9 @@ def iter_tiled(
     t_calibrate = time.perf_counter() - t0
     pool = ThreadPoolExecutor(len(devs)) if client is None and len(devs) > 1 else None
 
-    def run(fn, chosen, extras, **kwargs):
-        """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order."""
+    def run(fn, chosen, extras, *, ahead: bool = False, **kwargs):
+        """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order;
+        on one device, ``ahead`` works out the next result while the caller uses this one."""
         if client is not None:
             shared = client.scatter(builder, broadcast=True, hash=False)
             futures = client.map(
@@ -592,7 +593,9 @@ def iter_tiled(
             return fn(b, extra, builder=builder, device=devs[b.index % len(devs)], **kwargs)
 
         pairs = list(zip(chosen, extras, strict=True))
-        return pool.map(call, pairs) if pool is not None else map(call, pairs)
+        if pool is not None:
+            return pool.map(call, pairs)
+        return _one_ahead(call, pairs) if ahead else map(call, pairs)
 
     try:
         t1 = time.perf_counter()
@@ -611,7 +614,8 @@ def iter_tiled(
         kept = LabelJoin()
         t2 = time.perf_counter()
         flips = [None] * len(bricks) if cleanup is None else cleanup.flips
-        tasks = run(_mesh_task, bricks, flips, mesher=mesher, region_size=region_size)
+        # the caller stitches and writes each mesh while the next brick is meshed
+        tasks = run(_mesh_task, bricks, flips, ahead=True, mesher=mesher, region_size=region_size)
         for done, result in enumerate(tasks, start=1):
             regions = regions + result.regions
             if result.labels is not None:
@@ -648,6 +652,22 @@ def iter_tiled(
             "mesh_pass": time.perf_counter() - t2,
         },
     }
+
+
+def _one_ahead(fn, items: list) -> Iterator:
+    """``fn`` over ``items`` in order, each result worked out in a thread while the caller
+    uses the previous one (two in flight at most)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as worker:
+        pending = worker.submit(fn, items[0]) if items else None
+        for item in items[1:]:
+            done = pending.result()
+            pending = worker.submit(fn, item)
+            yield done
+            del done
+        if pending is not None:
+            yield pending.result()
 
 
 def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, correct_regions: bool):

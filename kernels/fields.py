@@ -446,6 +446,45 @@ class PhaseRuns:
     ends: wp.array(dtype=int)
 
 
+@wp.kernel
+def gap_runs_kernel(
+    runs: PhaseRuns,
+    nx: int,
+    z0: int,
+    zw: int,
+    first: wp.array2d(dtype=int),
+    emit: int,
+    counts: wp.array2d(dtype=int),
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+):
+    """The other phase's runs of each (z, y) row of ``nx`` nodes: the gaps between ``runs``
+    (the rows of the two phases alternate), with ``emit`` and the outputs as in
+    :func:`phase_runs_kernel`. ``z0`` is unused (slab launch parameters)."""
+    t, j = wp.tid()
+    i = t + zw
+    r0 = runs.first[i, j]
+    n = int(0)  # noqa: UP018
+    out = int(0)  # noqa: UP018
+    if emit != 0:
+        out = first[i, j]
+    x = int(0)  # noqa: UP018 -- the end of the run before
+    for r in range(r0, r0 + runs.counts[i, j]):
+        if runs.starts[r] > x:
+            if emit != 0:
+                starts[out + n] = x
+                ends[out + n] = runs.starts[r]
+            n += 1
+        x = runs.ends[r]
+    if x < nx:
+        if emit != 0:
+            starts[out + n] = x
+            ends[out + n] = nx
+        n += 1
+    if emit == 0:
+        counts[i, j] = n
+
+
 @wp.func
 def find_root(parent: wp.array(dtype=int), r: int) -> int:
     """Root of run ``r``, halving the path (each visited run then points to its grandparent)."""

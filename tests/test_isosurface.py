@@ -275,10 +275,16 @@ def _contacts_brute(f: np.ndarray, flagged: np.ndarray):
 @pytest.mark.parametrize("threads", [1, 2, 5])
 @pytest.mark.parametrize("case", ["noise-0", "noise-1", "smooth", "hollow", "thin", "tiny"])
 def test_runs_give_scipys_labels_and_contacts(case, threads):
-    """Runs expanded to labels are SciPy's label volumes; the contacts between solid and void
-    pieces are the brute-force node pairs' (flagged void pieces only marked); the distinct
+    """Runs expanded to labels are SciPy's label volumes (the void's runs found as the gaps
+    between the solid's are the ones found from the field); the contacts between solid and
+    void pieces are the brute-force node pairs' (flagged void pieces only marked); the distinct
     pairs equal ``np.unique(..., axis=0)``."""
-    from scaffold.fields.islands import phase_pieces, piece_contacts, unique_pairs
+    from scaffold.fields.islands import (
+        phase_pieces,
+        piece_contacts,
+        solid_and_void_pieces,
+        unique_pairs,
+    )
 
     rng = np.random.default_rng(7)
     if case == "hollow":
@@ -292,7 +298,11 @@ def test_runs_give_scipys_labels_and_contacts(case, threads):
         f = _noise(3, shape=(37, 26, 45))
     else:
         f = rng.standard_normal((13, 9, 21)).astype(np.float32) + float(case[-1]) * 0.3
-    solid, void = phase_pieces(f, 1, threads=threads), phase_pieces(f, 0, threads=threads)
+    solid, void = solid_and_void_pieces(f, threads=threads)
+    for got, phase in ((solid, 1), (void, 0)):
+        ref = phase_pieces(f, phase, threads=threads)
+        for name in ("first", "counts", "starts", "ends", "root"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
     s_labels, v_labels = solid.labels(), void.labels()
     nz, _, nx = f.shape
     flagged = rng.random(int(v_labels.max(initial=0))) < 0.4

@@ -179,19 +179,44 @@ def phase_pieces(field: np.ndarray, phase: int, *, threads: int | None = None) -
     order, so pieces come in the order SciPy's ``ndimage.label`` numbers them.
     """
     from kernels import fields as kf
-    from scaffold.fields.solid import launch_z, z_slabs
+
+    runs = _find_runs(kf.phase_runs_kernel, [_field_view(field), phase], field.shape, threads)
+    return _join_runs(*runs, threads)
+
+
+def solid_and_void_pieces(
+    field: np.ndarray, *, threads: int | None = None
+) -> tuple[PhasePieces, PhasePieces]:
+    """:func:`phase_pieces` of both phases of a field: the void's runs are the gaps between
+    the solid's (the field is read once, not twice)."""
+    from kernels import fields as kf
+
+    solid = _find_runs(kf.phase_runs_kernel, [_field_view(field), 1], field.shape, threads)
+    gaps = [_phase_runs(*solid[:2], *solid[3:5]), int(field.shape[2])]
+    void = _find_runs(kf.gap_runs_kernel, gaps, field.shape, threads)
+    return _join_runs(*solid, threads), _join_runs(*void, threads)
+
+
+def _field_view(field: np.ndarray):
+    from scaffold.runtime.device import warp
+
+    data = np.ascontiguousarray(field, dtype=np.float32)
+    return warp().array(data, dtype=float, device="cpu", copy=False)
+
+
+def _find_runs(kernel, head: list, shape, threads):
+    """One phase's runs from ``kernel(*head, z0, zw, first, emit, counts, starts, ends)``
+    (:func:`kernels.fields.phase_runs_kernel` or :func:`~kernels.fields.gap_runs_kernel`):
+    their number per row, then (from the rows' prefix sums) the runs; as (first, counts Warp
+    arrays, counts ndarray, starts, ends Warp arrays, number of runs)."""
+    from scaffold.fields.solid import launch_z
     from scaffold.runtime.device import warp
 
     wp = warp()
-    nz, ny, _ = field.shape
-    data = np.ascontiguousarray(field, dtype=np.float32)
-    f = wp.array(data, dtype=float, device="cpu", copy=False)
+    nz, ny, _ = shape
     counts = wp.zeros((nz, ny), dtype=int, device="cpu")
     none = wp.empty(0, dtype=int, device="cpu")
-    launch_z(
-        kf.phase_runs_kernel, (nz, ny), [f, phase], [counts, 0], [counts, none, none], "cpu",
-        threads=threads,
-    )  # fmt: skip
+    launch_z(kernel, (nz, ny), head, [counts, 0], [counts, none, none], "cpu", threads=threads)
     c = counts.numpy()
     first = np.zeros(nz * ny, np.int64)
     np.cumsum(c.ravel()[:-1], out=first[1:])
@@ -201,10 +226,18 @@ def phase_pieces(field: np.ndarray, phase: int, *, threads: int | None = None) -
     first = wp.array(first.astype(np.int32).reshape(nz, ny), dtype=int, device="cpu")
     starts = wp.empty(max(runs, 1), dtype=int, device="cpu")
     ends = wp.empty(max(runs, 1), dtype=int, device="cpu")
-    launch_z(
-        kf.phase_runs_kernel, (nz, ny), [f, phase], [first, 1], [counts, starts, ends], "cpu",
-        threads=threads,
-    )  # fmt: skip
+    launch_z(kernel, (nz, ny), head, [first, 1], [counts, starts, ends], "cpu", threads=threads)
+    return first, counts, c, starts, ends, runs
+
+
+def _join_runs(first, counts, c, starts, ends, runs: int, threads) -> PhasePieces:
+    """:class:`PhasePieces` of :func:`_find_runs`' runs, joined by union-find."""
+    from kernels import fields as kf
+    from scaffold.fields.solid import launch_z, z_slabs
+    from scaffold.runtime.device import warp
+
+    wp = warp()
+    nz = c.shape[0]
     parent = wp.array(np.arange(max(runs, 1), dtype=np.int32), dtype=int, device="cpu")
     head = [_phase_runs(first, counts, starts, ends)]
     launch_z(kf.unite_runs_kernel, (nz,), head, [], [parent], "cpu", threads=threads)

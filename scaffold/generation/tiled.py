@@ -106,9 +106,9 @@ def plan_bricks(grid: Grid, *, max_memory: float, workers: int = 1) -> list[Bric
 def _pieces(host: np.ndarray, threads: int | None = None):
     """(solid, void) :class:`~scaffold.fields.islands.PhasePieces` of a brick's host field:
     6-connected pieces as runs along x, numbered as SciPy's ``ndimage.label`` numbers them."""
-    from scaffold.fields.islands import phase_pieces
+    from scaffold.fields.islands import solid_and_void_pieces
 
-    return phase_pieces(host, 1, threads=threads), phase_pieces(host, 0, threads=threads)
+    return solid_and_void_pieces(host, threads=threads)
 
 
 def _brick_field(builder, brick: Brick, device: str):

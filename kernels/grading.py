@@ -180,8 +180,10 @@ def region_porosity_kernel(domain: str):
     a handful of addresses at 1024^3, 2.8 s on an H100). Parameters: ``field``, ``origin``,
     ``spacing``, ``z0, zw`` (grid z index and ``field`` row of the launch's first row),
     ``pmap, pmap_origin, pmap_inv`` (target porosity), ``region_size: vec3``, ``regions: vec3i``
-    (x, y, z counts), ``size``, ``mesh``; output ``sums``. Fractions per node as in
-    ``kernels.fields.porosity_counts_kernel``.
+    (x, y, z counts), ``size``, ``mesh``, ``whole`` (int); outputs ``sums`` and ``totals``
+    (2,) float64. Fractions per node as in ``kernels.fields.porosity_counts_kernel``; with
+    ``whole`` 1, ``totals`` also gets that kernel's ``[domain volume, solid volume]`` of the
+    rows, bitwise (every node's solid fraction, in its order), so one pass gives both.
     """
     from kernels.fields import central_slope, smooth_fraction
 
@@ -202,7 +204,9 @@ def region_porosity_kernel(domain: str):
         size: wp.vec3,
         mesh: wp.uint64,
         shell: float,
+        whole: int,
         sums: wp.array2d(dtype=wp.float64),
+        totals: wp.array(dtype=wp.float64),
     ):
         t, j = wp.tid()
         i = t + zw
@@ -211,10 +215,17 @@ def region_porosity_kernel(domain: str):
         inside_sum = wp.float64(0.0)
         solid_sum = wp.float64(0.0)
         target_sum = wp.float64(0.0)
+        inside_row = wp.float64(0.0)
+        solid_row = wp.float64(0.0)
         for k in range(field.shape[2]):
             p = node_position(t + z0, j, k, origin, spacing)
             d = wp.static(sdf)(p, size, mesh)
             inside = smooth_fraction(d, 1.0, h)
+            solid = float(0.0)  # noqa: UP018 (a Warp float the branch may reassign)
+            if whole != 0 or inside > 0.0:
+                solid = smooth_fraction(field[i, j, k], central_slope(field, i, j, k, h), h)
+                inside_row += wp.float64(inside)
+                solid_row += wp.float64(solid)
             if inside > 0.0:
                 rx = wp.clamp(int(wp.floor(p[0] / region_size[0])), 0, regions[0] - 1)
                 ry = wp.clamp(int(wp.floor(p[1] / region_size[1])), 0, regions[1] - 1)
@@ -229,7 +240,6 @@ def region_porosity_kernel(domain: str):
                     inside_sum = wp.float64(0.0)
                     solid_sum = wp.float64(0.0)
                     target_sum = wp.float64(0.0)
-                solid = smooth_fraction(field[i, j, k], central_slope(field, i, j, k, h), h)
                 target = sample_map(pmap, p, pmap_origin, pmap_inv)
                 if shell > 0.0 and p[2] > shell and p[2] < size[2] - shell and -d < shell:
                     target = 0.0  # the dense skin
@@ -240,5 +250,8 @@ def region_porosity_kernel(domain: str):
             wp.atomic_add(sums, run, 0, inside_sum)
             wp.atomic_add(sums, run, 1, solid_sum)
             wp.atomic_add(sums, run, 2, target_sum)
+        if whole != 0:
+            wp.atomic_add(totals, 0, inside_row)
+            wp.atomic_add(totals, 1, solid_row)
 
     return region_porosity

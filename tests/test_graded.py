@@ -244,3 +244,45 @@ def test_gallery_script_writes_png(tmp_path):
     finally:
         sys.argv = argv
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+DESIGNS = {
+    "uniform-box": (Lattice(surface="gyroid", porosity=0.7, cell_size=1.25), Domain.box(4, 4, 5)),
+    "graded-sphere": (
+        Lattice(surface="gyroid", porosity="linear:z:0.5:0.8", cell_size=1.5),
+        Domain.sphere(5),
+    ),
+    "shelled-cylinder": (
+        Lattice(surface="schwarz-d", porosity=0.7, cell_size=2.0),
+        Domain.cylinder(5, 4, shell=0.4),
+    ),
+}
+
+
+@pytest.mark.parametrize("design", list(DESIGNS))
+def test_one_pass_gives_region_and_voxel_sums_bitwise(design, device):
+    """The region pass's whole-field totals are voxel_porosity's volumes and its regions
+    region_sums', bit for bit, on a whole grid and on bricks of it (halo rows, owned rows)."""
+    from scaffold.fields.solid import (
+        region_and_voxel_sums,
+        region_grid,
+        region_sums,
+        voxel_porosity,
+    )
+    from scaffold.generation.generate import default_region_size, make_builder
+
+    lattice, domain = DESIGNS[design]
+    grid = Grid.covering(domain, nodes=64)
+    rs, _ = region_grid(domain, default_region_size(lattice, domain))
+    builder = make_builder(lattice, domain, grid, region_size=rs)
+    field = builder.evaluate(device)
+    for z0, row0, rows in [(0, 0, None), (0, 0, 30), (31, 1, 20)]:
+        part = field[z0 - row0 :] if z0 else field
+        kw = dict(z0=z0, row0=row0, rows=rows)
+        regions, volumes = region_and_voxel_sums(part, domain, grid, builder.target, rs, **kw)
+        ref = region_sums(part, domain, grid, builder.target, rs, **kw)[0]
+        np.testing.assert_array_equal(regions, ref)
+        assert volumes == voxel_porosity(part, domain, grid, **kw)
+        counts, regions = builder.counts_and_regions(part, rs, **kw)
+        np.testing.assert_array_equal(counts, builder.counts(part, **kw))
+        np.testing.assert_array_equal(regions, ref)

@@ -719,25 +719,54 @@ def region_sums(
     """Per region ``[domain, solid, target x domain]`` volumes in voxels ``(R, 3)``, the region
     size (mm) and the region counts (x, y, z), of ``field`` (for a brick: ``rows`` rows from
     its row ``row0``, which is grid row ``z0``, as in :func:`voxel_porosity`)."""
+    sums, _, rs, counts = _region_pass(field, domain, grid, target, region_size, z0, row0, rows)
+    return sums, rs, counts
+
+
+def region_and_voxel_sums(
+    field,
+    domain: Domain,
+    grid: Grid,
+    target,
+    region_size,
+    *,
+    z0: int = 0,
+    row0: int = 0,
+    rows: int | None = None,
+) -> tuple[np.ndarray, VoxelPorosity]:
+    """:func:`region_sums`' ``(R, 3)`` volumes and :func:`voxel_porosity`'s, both bitwise, from
+    one pass over the field (parameters as theirs)."""
+    sums, totals, _, _ = _region_pass(
+        field, domain, grid, target, region_size, z0, row0, rows, whole=True
+    )
+    return sums, VoxelPorosity(inside=float(totals[0]), solid=float(totals[1]))
+
+
+def _region_pass(field, domain, grid, target, region_size, z0, row0, rows, *, whole=False):
+    """(region sums, whole-field totals or zeros, region size, region counts): one launch of
+    :func:`kernels.grading.region_porosity_kernel` in z slabs (the slabs :func:`voxel_porosity`
+    uses, so the totals add up in its order)."""
     from kernels.grading import region_porosity_kernel
 
     wp = warp()
     dev = field.device
     rs, counts = region_grid(domain, region_size)
     sums = wp.zeros((counts[0] * counts[1] * counts[2], 3), dtype=wp.float64, device=dev)
+    totals = wp.zeros(2, dtype=wp.float64, device=dev)
     size, mesh = _domain_args(domain, dev, grid, (z0 - row0, z0 - row0 + field.shape[0] - 1))
     launch_z(
         region_porosity_kernel(_domain_name(domain)),
         (field.shape[0] - row0 if rows is None else rows, field.shape[1]),
         [field, _vec3(grid.origin), _vec3((grid.voxel,) * 3)],
-        [*map_args(target, dev), _vec3(rs), wp.vec3i(*counts), size, mesh, float(domain.shell)],
-        [sums],
+        [*map_args(target, dev), _vec3(rs), wp.vec3i(*counts), size, mesh, float(domain.shell),
+         int(whole)],
+        [sums, totals],
         dev,
         private=True,
         z0=z0,
         row0=row0,
-    )
-    return sums.numpy(), rs, counts
+    )  # fmt: skip
+    return sums.numpy(), totals.numpy(), rs, counts
 
 
 def region_grid(domain: Domain, region_size) -> tuple[tuple, tuple]:

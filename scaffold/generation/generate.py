@@ -188,6 +188,18 @@ class UniformBuilder:
         c = voxel_porosity(field, self.domain, self.grid, z0=z0, row0=row0, rows=rows)
         return np.array([c.inside, c.solid])
 
+    def counts_and_regions(
+        self, field, region_size, *, z0: int = 0, row0: int = 0, rows: int | None = None
+    ):
+        """(:meth:`counts`, :func:`scaffold.fields.solid.region_sums`' volumes per
+        ``region_size`` region), both bitwise, from one pass over ``field``."""
+        from scaffold.fields.solid import region_and_voxel_sums
+
+        regions, c = region_and_voxel_sums(
+            field, self.domain, self.grid, self.target, region_size, z0=z0, row0=row0, rows=rows
+        )
+        return np.array([c.inside, c.solid]), regions
+
     def achieved(self, sums) -> float:
         """Voxel porosity from the (summed) :meth:`counts`."""
         inside, solid = (float(v) for v in sums)
@@ -287,6 +299,21 @@ class GradedBuilder:
             field, self.domain, self.grid, self.target, self.region_size, z0=z0, row0=row0,
             rows=rows,
         )[0]  # fmt: skip
+
+    def counts_and_regions(
+        self, field, region_size, *, z0: int = 0, row0: int = 0, rows: int | None = None
+    ):
+        """(:meth:`counts`, the volumes per ``region_size`` region): one pass where those are
+        the builder's own regions (the counts are then the region volumes)."""
+        from scaffold.fields.solid import region_grid, region_sums
+
+        counts = self.counts(field, z0=z0, row0=row0, rows=rows)
+        if region_grid(self.domain, region_size) == region_grid(self.domain, self.region_size):
+            return counts, counts
+        regions = region_sums(
+            field, self.domain, self.grid, self.target, region_size, z0=z0, row0=row0, rows=rows
+        )[0]
+        return counts, regions
 
     def achieved(self, sums) -> float:
         """Voxel porosity from the (summed) :meth:`counts`; sets ``regions`` and the

@@ -119,9 +119,13 @@ def _brick_field(builder, brick: Brick, device: str):
     return builder.evaluate(device, out=out, z0=brick.e0)
 
 
-def _brick_counts(builder, field, brick: Brick) -> np.ndarray:
-    """The builder's additive counts of the rows the brick owns (its halo gives the slope)."""
-    return builder.counts(field, z0=brick.z0, row0=brick.halo, rows=brick.owned)
+def _brick_counts(builder, field, brick: Brick, region_size=None):
+    """The builder's additive counts of the rows the brick owns (its halo gives the slope), and
+    their volumes per porosity region of ``region_size`` mm (None: not counted)."""
+    rows = dict(z0=brick.z0, row0=brick.halo, rows=brick.owned)
+    if region_size is None:
+        return builder.counts(field, **rows), None
+    return builder.counts_and_regions(field, region_size, **rows)
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,9 @@ class BrickLabels:
     pairs : (K, 2) int64
         Distinct face-adjacent (solid label, void label) pairs, for the void labels not on the
         border (the ties a removed piece makes between pores).
+    regions : (R, 3) float64, optional
+        Per porosity region ``[domain, solid, target x domain]`` volumes (voxels) of the raw
+        field's owned rows, from the pass that counts them.
     """
 
     counts: np.ndarray
@@ -164,6 +171,7 @@ class BrickLabels:
     void_outside: np.ndarray | None = None
     solid_outside: np.ndarray | None = None
     pairs: np.ndarray | None = None
+    regions: np.ndarray | None = None
 
 
 def _on_border(pieces, labels: np.ndarray, n: int, shape, brick: Brick) -> np.ndarray:
@@ -173,7 +181,7 @@ def _on_border(pieces, labels: np.ndarray, n: int, shape, brick: Brick) -> np.nd
     return flags[1:]
 
 
-def summarize_labels(solid, void, shape, brick: Brick, counts) -> BrickLabels:
+def summarize_labels(solid, void, shape, brick: Brick, counts, regions=None) -> BrickLabels:
     """:class:`BrickLabels` of a brick's solid and void pieces (:class:`~scaffold.fields.islands.
     PhasePieces` over its evaluated rows, ``shape`` (z, y, x) nodes): SciPy's labels, found
     from the runs (contacts between pieces by :func:`~scaffold.fields.islands.piece_contacts`)."""
@@ -206,17 +214,21 @@ def summarize_labels(solid, void, shape, brick: Brick, counts) -> BrickLabels:
         void_outside=void_outside,
         solid_outside=_on_border(solid, s_labels, ns, shape, brick) | near[1:],
         pairs=pairs,
+        regions=regions,
     )
 
 
-def label_brick(builder, brick: Brick, device: str, *, labels: bool = True) -> BrickLabels:
-    """First pass over one brick: field, counts before cleanup, and (``labels``) its labels."""
+def label_brick(
+    builder, brick: Brick, device: str, *, labels: bool = True, region_size=None
+) -> BrickLabels:
+    """First pass over one brick: field, counts before cleanup (and volumes per porosity
+    region of ``region_size`` mm), and (``labels``) its labels."""
     field = _brick_field(builder, brick, device)
-    counts = _brick_counts(builder, field, brick)
+    counts, regions = _brick_counts(builder, field, brick, region_size)
     if not labels:
-        return BrickLabels(counts)
+        return BrickLabels(counts, regions=regions)
     host = field.numpy()
-    return summarize_labels(*_pieces(host), host.shape, brick, counts)
+    return summarize_labels(*_pieces(host), host.shape, brick, counts, regions)
 
 
 @dataclass(frozen=True)
@@ -425,10 +437,11 @@ def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None):
     return field, host, pieces
 
 
-def count_brick(builder, brick: Brick, device: str, flips: Flips) -> np.ndarray:
-    """One brick's counts after the cleanup."""
+def count_brick(builder, brick: Brick, device: str, flips: Flips, region_size=None):
+    """One brick's counts after the cleanup, and its volumes per porosity region (None
+    without ``region_size``)."""
     field, _, _ = _cleaned_field(builder, brick, device, flips)
-    return _brick_counts(builder, field, brick)
+    return _brick_counts(builder, field, brick, region_size)
 
 
 def _level_task(brick: Brick, extra, *, builder, device: str, levels):
@@ -438,14 +451,14 @@ def _level_task(brick: Brick, extra, *, builder, device: str, levels):
     return builder.level_counts(terms, levels, row0=brick.halo, rows=brick.owned)
 
 
-def _label_task(brick: Brick, extra, *, builder, device: str, labels: bool):
+def _label_task(brick: Brick, extra, *, builder, device: str, labels: bool, region_size):
     """First-pass task (module level, so Dask can ship it)."""
-    return label_brick(builder, brick, device, labels=labels)
+    return label_brick(builder, brick, device, labels=labels, region_size=region_size)
 
 
-def _count_task(brick: Brick, flips, *, builder, device: str):
-    """Recount task: one brick's counts after the cleanup."""
-    return count_brick(builder, brick, device, flips)
+def _count_task(brick: Brick, flips, *, builder, device: str, region_size):
+    """Recount task: one brick's counts (and region volumes) after the cleanup."""
+    return count_brick(builder, brick, device, flips, region_size)
 
 
 def _mesh_task(brick: Brick, flips, *, builder, device: str, mesher, region_size):
@@ -599,12 +612,13 @@ def iter_tiled(
 
     try:
         t1 = time.perf_counter()
-        achieved, iterations, cleanup = settle_tiled(
+        achieved, iterations, cleanup, brick_regions = settle_tiled(
             builder,
             bricks,
             run,
             keep_islands=keep_islands,
             correct_regions=correct_regions,
+            region_size=region_size,
         )
         t_settle = time.perf_counter() - t1
         if achieved >= 1.0:
@@ -614,15 +628,17 @@ def iter_tiled(
         kept = LabelJoin()
         t2 = time.perf_counter()
         flips = [None] * len(bricks) if cleanup is None else cleanup.flips
-        # the caller stitches and writes each mesh while the next brick is meshed
-        tasks = run(_mesh_task, bricks, flips, ahead=True, mesher=mesher, region_size=region_size)
+        # the caller stitches and writes each mesh while the next brick is meshed; the region
+        # volumes are the last settle round's (the same fields, counted in the same pass)
+        tasks = run(_mesh_task, bricks, flips, ahead=True, mesher=mesher, region_size=None)
         for done, result in enumerate(tasks, start=1):
-            regions = regions + result.regions
+            brick_volumes = brick_regions[result.brick.index]
+            regions = regions + brick_volumes
             if result.labels is not None:
                 kept.add(result.labels)
             if progress is not None:
                 progress(done, len(bricks))
-            yield BrickResult(result.brick, result.mesh, result.regions)
+            yield BrickResult(result.brick, result.mesh, brick_volumes)
         if cleanup is None:
             cleanup = kept.cleanup(keep=True)
         del kept
@@ -670,7 +686,15 @@ def _one_ahead(fn, items: list) -> Iterator:
             yield pending.result()
 
 
-def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, correct_regions: bool):
+def settle_tiled(
+    builder,
+    bricks: list[Brick],
+    run,
+    *,
+    keep_islands: bool,
+    correct_regions: bool,
+    region_size=None,
+):
     """:func:`scaffold.generation.generate.settle` brick by brick: each round labels every brick,
     decides the cleanup over the whole grid, recounts the bricks it changes and corrects the level
     (a uniform design's first correction solved from passes over the bricks' field terms, as
@@ -678,7 +702,9 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
 
     ``run(fn, bricks, extras, **kwargs)`` maps a task over bricks in order (threads, devices or
     Dask). Returns (achieved porosity, level corrections, the final :class:`Cleanup`, or None
-    where islands are kept: they are counted in the mesh pass).
+    where islands are kept: they are counted in the mesh pass; and each brick's volumes per
+    porosity region of ``region_size`` mm in the final round, counted in the same pass as the
+    porosity: the mesh pass's field is that round's, cleaned).
     """
     from scaffold.generation.generate import (
         MAX_LEVEL_CORRECTIONS,
@@ -698,9 +724,13 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
 
     while True:
         join = LabelJoin()
-        counts = []
-        for r in run(_label_task, bricks, none, labels=not keep_islands):
+        counts, regions = [], []
+        labelled = run(
+            _label_task, bricks, none, labels=not keep_islands, region_size=region_size
+        )
+        for r in labelled:
             counts.append(r.counts)
+            regions.append(r.regions)
             if not keep_islands:
                 join.add(r)
         cleanup = None
@@ -708,9 +738,12 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
             cleanup = join.cleanup()
             del join
             dirty = [b for b in bricks if cleanup.flips[b.index].any]
-            recounted = run(_count_task, dirty, [cleanup.flips[b.index] for b in dirty])
-            for b, c in zip(dirty, recounted, strict=True):
-                counts[b.index] = c
+            recounted = run(
+                _count_task, dirty, [cleanup.flips[b.index] for b in dirty],
+                region_size=region_size,
+            )  # fmt: skip
+            for b, (c, v) in zip(dirty, recounted, strict=True):
+                counts[b.index], regions[b.index] = c, v
         total = counts[0]
         for c in counts[1:]:
             total = total + c
@@ -719,7 +752,7 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
             correct_regions and region_error(builder) > REGION_TOLERANCE
         )
         if converged or iterations == MAX_LEVEL_CORRECTIONS:
-            return achieved, iterations, cleanup
+            return achieved, iterations, cleanup, regions
         if hasattr(builder, "solve_level") and not builder.level_passes:
             builder.solve_level(counts_at)  # uniform: as untiled, from the bricks' terms
         else:

@@ -127,27 +127,48 @@ def stl_rows(
         rows[t, 9 + i] = c[i]
 
 
+@wp.func
+def _stored_edge(faces: wp.array2d(dtype=wp.int32), t: int, s: int, low: int) -> wp.vec2i:
+    """Side ``s`` of face ``t`` as (the vertex that stores it, the one it leads to): the
+    directed edge ``a -> b`` at ``a`` (``low`` 0), or the undirected ``{a, b}`` at the lower
+    of the two (``low`` 1)."""
+    a = faces[t, s]
+    b = faces[t, (s + 1) % 3]
+    if low != 0:
+        return wp.vec2i(wp.min(a, b), wp.max(a, b))
+    return wp.vec2i(a, b)
+
+
 @wp.kernel
-def out_degrees(faces: wp.array2d(dtype=wp.int32), degree: wp.array(dtype=int)):
-    """Directed edges leaving each vertex (``a -> b`` for each side of each face)."""
-    t, s = wp.tid()
-    wp.atomic_add(degree, faces[t, s], 1)
+def out_degrees(
+    faces: wp.array2d(dtype=wp.int32),
+    low: int,
+    degree: wp.array(dtype=int),
+    used: wp.array(dtype=wp.uint8),
+):
+    """Edges each vertex stores (:func:`_stored_edge`, one per side of each face), and the
+    vertices the faces use. One thread per face."""
+    t = wp.tid()
+    for s in range(3):
+        wp.atomic_add(degree, _stored_edge(faces, t, s, low)[0], 1)
+        used[faces[t, s]] = wp.uint8(1)
 
 
 @wp.kernel
 def out_neighbours(
     faces: wp.array2d(dtype=wp.int32),
+    low: int,
     offsets: wp.array(dtype=int),
     fill: wp.array(dtype=int),
     targets: wp.array(dtype=int),
 ):
-    """Each directed edge ``a -> b`` stored as ``b`` in ``a``'s slice of ``targets``
-    (from ``offsets[a]``; ``fill`` counts the slots taken)."""
-    t, s = wp.tid()
-    a = faces[t, s]
-    b = faces[t, (s + 1) % 3]
-    slot = wp.atomic_add(fill, a, 1)
-    targets[offsets[a] + slot] = b
+    """Each stored edge (:func:`_stored_edge`) ``a -> b`` as ``b`` in ``a``'s slice of
+    ``targets`` (from ``offsets[a]``; ``fill`` counts the slots taken). One thread per face."""
+    t = wp.tid()
+    for s in range(3):
+        e = _stored_edge(faces, t, s, low)
+        slot = wp.atomic_add(fill, e[0], 1)
+        targets[offsets[e[0]] + slot] = e[1]
 
 
 @wp.func
@@ -200,10 +221,10 @@ def edge_uses(
     open_edge: wp.array(dtype=wp.uint8),
     counts: wp.array(dtype=int),
 ):
-    """Per vertex ``a = zw + t`` (``z0`` unused: slab launch parameters), each undirected edge
-    ``{a, b}`` taken once, at its first directed edge ``a -> b`` where ``a < b`` or no
-    ``b -> a`` occurs: adds to ``counts`` [undirected edges, edges more than two faces use]
-    and sets ``open_edge`` at the slot of each edge one face uses (``open_edge`` starts 0)."""
+    """Per vertex ``a = zw + t`` (``z0`` unused: slab launch parameters) of undirected edge
+    lists (each use of an edge ``{a, b}``, ``a <= b``, stored as ``b`` at ``a``): adds to
+    ``counts`` [distinct edges, edges more than two faces use] and sets ``open_edge`` at the
+    first slot of each edge one face uses (``open_edge`` starts 0)."""
     a = zw + wp.tid()
     lo = offsets[a]
     hi = offsets[a + 1]
@@ -212,15 +233,11 @@ def edge_uses(
     for m in range(lo, hi):
         b = targets[m]
         if _occurrences(targets, lo, m, b) == 0:
-            back = int(0)  # noqa: UP018
-            if b != a:
-                back = _occurrences(targets, offsets[b], offsets[b + 1], a)
-            if a < b or back == 0:
-                edges += 1
-                uses = _occurrences(targets, m, hi, b) + back
-                if uses == 1:
-                    open_edge[m] = wp.uint8(1)
-                if uses > 2:
-                    over += 1
+            edges += 1
+            uses = _occurrences(targets, m, hi, b)
+            if uses == 1:
+                open_edge[m] = wp.uint8(1)
+            if uses > 2:
+                over += 1
     wp.atomic_add(counts, 0, edges)
     wp.atomic_add(counts, 1, over)

@@ -725,9 +725,7 @@ def settle_tiled(
     while True:
         join = LabelJoin()
         counts, regions = [], []
-        labelled = run(
-            _label_task, bricks, none, labels=not keep_islands, region_size=region_size
-        )
+        labelled = run(_label_task, bricks, none, labels=not keep_islands, region_size=region_size)
         for r in labelled:
             counts.append(r.counts)
             regions.append(r.regions)
@@ -790,10 +788,11 @@ class MeshStitch:
 
     def add(self, result: BrickResult) -> Mesh:
         """Measure one brick's mesh (the next in order); returns it moved to ``origin``."""
-        from scaffold.geometry.mesh import vertex_pieces
+        from scaffold.geometry.mesh import edge_uses, vertex_pieces
 
         mesh, b = result.mesh, result.brick
-        seams = brick_seams(mesh, self._z(b.z0), self._z(b.z1))
+        uses = edge_uses(mesh)
+        seams = _seams(mesh, uses, self._z(b.z0), self._z(b.z1))
         if self._prev_top is not None and not np.array_equal(self._prev_top, seams.bottom):
             self.closed = False
         if seams.stray or seams.overused:
@@ -802,9 +801,9 @@ class MeshStitch:
         self.euler += seams.euler
         self.triangles += len(mesh.faces)
         # bodies: the brick's pieces, joined to the previous brick's through the bottom plane
-        pieces, piece = vertex_pieces(mesh)
-        full = np.where(piece >= 0, piece + self._pieces, -1)
-        used = piece >= 0
+        pieces, piece = vertex_pieces(mesh, uses.used)
+        full = np.where(uses.used, piece + self._pieces, -1)
+        used = uses.used
         self._pieces += pieces
         z = mesh.vertices[:, 2]
         keys = _vertex_keys(mesh.vertices)
@@ -922,7 +921,11 @@ def brick_seams(mesh: Mesh, z_bottom: float, z_top: float) -> Seams:
     open edges get sorted keys)."""
     from scaffold.geometry.mesh import edge_uses
 
-    uses = edge_uses(mesh)
+    return _seams(mesh, edge_uses(mesh), z_bottom, z_top)
+
+
+def _seams(mesh: Mesh, uses, z_bottom: float, z_top: float) -> Seams:
+    """:func:`brick_seams` from the mesh's :class:`~scaffold.geometry.mesh.EdgeUses`."""
     z = mesh.vertices[uses.open][:, :, 2]
     on_bottom = (z == np.float32(z_bottom)).all(1)
     on_top = (z == np.float32(z_top)).all(1)

@@ -253,17 +253,20 @@ def _check_mesh_sorted(mesh: Mesh) -> MeshCheck:
     return MeshCheck(watertight=watertight, euler_number=euler, bodies=int(n_components))
 
 
-def _out_edges(faces, nv: int):
-    """Each vertex's outgoing edges, as lists (a count, a prefix sum, a fill; Warp CPU passes):
-    (out-degrees (V,) int32 ndarray, offsets (V + 1,) and targets (3F,) Warp int arrays); the
-    targets of vertex ``a`` are ``targets[offsets[a] : offsets[a + 1]]``."""
+def _edge_lists(faces, nv: int, *, undirected: bool = False):
+    """The edges each vertex stores, as lists (a count, a prefix sum, a fill; Warp CPU passes):
+    each directed edge ``a -> b`` as ``b`` at ``a``, or (``undirected``) each use of an edge
+    ``{a, b}`` as the higher vertex at the lower. Returns (list lengths (V,) int32 ndarray,
+    the vertices the faces use (V,) bool, offsets (V + 1,) and targets (3F,) Warp int
+    arrays); the targets of vertex ``a`` are ``targets[offsets[a] : offsets[a + 1]]``."""
     from kernels.meshes import out_degrees, out_neighbours
     from scaffold.runtime.device import warp
 
     wp = warp()
-    nf = faces.shape[0]
+    nf, low = faces.shape[0], int(undirected)
     degree = wp.zeros(nv, dtype=int, device="cpu")
-    wp.launch(out_degrees, dim=(nf, 3), inputs=[faces], outputs=[degree], device="cpu")
+    used = wp.zeros(nv, dtype=wp.uint8, device="cpu")
+    wp.launch(out_degrees, dim=nf, inputs=[faces, low], outputs=[degree, used], device="cpu")
     deg = degree.numpy().copy()
     offsets = np.zeros(nv + 1, np.int32)
     np.cumsum(deg, out=offsets[1:])
@@ -271,41 +274,37 @@ def _out_edges(faces, nv: int):
     targets = wp.empty(3 * nf, dtype=int, device="cpu")
     degree.zero_()
     wp.launch(
-        out_neighbours, dim=(nf, 3), inputs=[faces, offsets, degree], outputs=[targets],
+        out_neighbours, dim=nf, inputs=[faces, low, offsets, degree], outputs=[targets],
         device="cpu",
     )  # fmt: skip
-    return deg, offsets, targets
+    return deg, used.numpy().view(bool), offsets, targets
 
 
 def _per_vertex(kernel, offsets, targets, outputs: list, counts: int) -> np.ndarray:
     """``kernel(offsets, targets, a, a, *outputs, sums)`` over the vertices in ranges over the
-    cores, each range with its own ``counts`` sums (the lists are read-only, and each vertex
-    writes only its own slots of ``outputs``); returns the sums added up."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from scaffold.runtime.device import usable_cores, warp
+    cores (:func:`~scaffold.runtime.device.split_launch`), each range with its own ``counts``
+    sums (the lists are read-only, and each vertex writes only its own slots of ``outputs``);
+    returns the sums added up."""
+    from scaffold.runtime.device import split_launch, warp
 
     wp = warp()
     nv = offsets.shape[0] - 1
-    bounds = np.linspace(0, nv, min(usable_cores(), max(1, nv // 4096)) + 1).astype(int)
-    parts = [wp.zeros(counts, dtype=int, device="cpu") for _ in bounds[1:]]
-    wp.load_module(kernel.module, device="cpu")
+    parts = {}
 
-    def run(t):
-        a, b = int(bounds[t]), int(bounds[t + 1])
+    def run(lo: int, hi: int) -> None:
+        parts[lo] = wp.zeros(counts, dtype=int, device="cpu")
         wp.launch(
-            kernel, dim=b - a, inputs=[offsets, targets, a, a], outputs=[*outputs, parts[t]],
+            kernel, dim=hi - lo, inputs=[offsets, targets, lo, lo], outputs=[*outputs, parts[lo]],
             device="cpu",
         )  # fmt: skip
 
-    with ThreadPoolExecutor(len(parts)) as workers:
-        list(workers.map(run, range(len(parts))))
-    return sum(p.numpy() for p in parts)
+    split_launch(run, nv, kernel, "cpu", most=max(1, nv // 4096))
+    return sum(p.numpy() for p in parts.values())
 
 
 def _check_mesh_host_warp(mesh: Mesh) -> MeshCheck:
     """:func:`check_mesh` on the host in Warp CPU passes, linear in the faces (no sort): each
-    vertex's outgoing edges are gathered (:func:`_out_edges`), then every directed edge
+    vertex's outgoing edges are gathered (:func:`_edge_lists`), then every directed edge
     ``a -> b`` must be the only one from ``a`` to ``b`` and ``b -> a`` must occur exactly
     once (vertices in ranges over the cores); the undirected edges are counted on the way.
     Bodies by union-find, beside it."""
@@ -319,10 +318,9 @@ def _check_mesh_host_warp(mesh: Mesh) -> MeshCheck:
     nf, nv = faces.shape[0], len(mesh.vertices)
     if nf == 0:
         return MeshCheck(False, 0, 0)
-    deg, offsets, targets = _out_edges(faces, nv)
+    deg, used, offsets, targets = _edge_lists(faces, nv)
     if deg.max() > MAX_PAIRING_DEGREE:
         return _check_mesh_sorted(mesh)
-    used = deg > 0  # each corner of a face starts one of its directed edges
 
     def components():
         flags = wp.array(used.view(np.uint8), dtype=wp.uint8, device="cpu")
@@ -349,14 +347,18 @@ class EdgeUses:
         The edges one face uses (a boundary), as vertex pairs ``(low, high)``, sorted.
     overused : int
         Edges more than two faces use.
-    used_vertices : int
-        Vertices some face uses.
+    used : (V,) bool
+        The vertices some face uses.
     """
 
     edges: int
     open: np.ndarray
     overused: int
-    used_vertices: int
+    used: np.ndarray
+
+    @property
+    def used_vertices(self) -> int:
+        return int(np.count_nonzero(self.used))
 
     def euler_number(self, faces: int) -> int:
         """V - E + F of the mesh (``faces`` faces; used vertices only)."""
@@ -365,29 +367,29 @@ class EdgeUses:
 
 def edge_uses(mesh: Mesh) -> EdgeUses:
     """:class:`EdgeUses` of a host mesh, whatever its winding: linear in the faces (Warp CPU
-    passes over each vertex's outgoing edges, :func:`_out_edges`), by one sort of the ``3F``
-    undirected edge keys for meshes past int32 indices or with wide fans."""
+    passes over each vertex's list of the edges to higher vertices, :func:`_edge_lists`), by
+    one sort of the ``3F`` undirected edge keys for meshes past int32 indices or with wide
+    fans."""
     from kernels.meshes import edge_uses as edge_uses_kernel
     from scaffold.runtime.device import warp
 
     wp = warp()
     nf, nv = len(mesh.faces), len(mesh.vertices)
     if nf == 0:
-        return EdgeUses(0, np.zeros((0, 2), np.int64), 0, 0)
+        return EdgeUses(0, np.zeros((0, 2), np.int64), 0, np.zeros(nv, bool))
     if not (nv < 2**31 and 3 * nf < 2**31):
         return _edge_uses_sorted(mesh)
     faces = mesh._host_warp[1]
-    deg, offsets, targets = _out_edges(faces, nv)
+    deg, used, offsets, targets = _edge_lists(faces, nv, undirected=True)
     if deg.max() > MAX_PAIRING_DEGREE:
         return _edge_uses_sorted(mesh)
     slots = wp.zeros(3 * nf, dtype=wp.uint8, device="cpu")
     edges, over = (int(v) for v in _per_vertex(edge_uses_kernel, offsets, targets, [slots], 2))
     at = np.flatnonzero(slots.numpy())
-    a = np.searchsorted(offsets.numpy(), at, side="right") - 1  # the slot's vertex
-    b = targets.numpy()[at]
-    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], 1).astype(np.int64)
-    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-    return EdgeUses(edges, pairs, over, int(np.count_nonzero(deg)))
+    low = np.searchsorted(offsets.numpy(), at, side="right") - 1  # the slot's vertex
+    pairs = np.stack([low, targets.numpy()[at]], 1).astype(np.int64)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    return EdgeUses(edges, pairs[order], over, used)
 
 
 def _edge_uses_sorted(mesh: Mesh) -> EdgeUses:
@@ -397,21 +399,25 @@ def _edge_uses_sorted(mesh: Mesh) -> EdgeUses:
     a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
     keys, counts = np.unique(np.minimum(a, b) * nv + np.maximum(a, b), return_counts=True)
     open_keys = keys[counts == 1]
+    used = np.zeros(nv, bool)
+    used[a] = True
     return EdgeUses(
         edges=len(keys),
         open=np.stack([open_keys // nv, open_keys % nv], 1),
         overused=int(np.count_nonzero(counts > 2)),
-        used_vertices=len(np.unique(f)),
+        used=used,
     )
 
 
-def vertex_pieces(mesh: Mesh) -> tuple[int, np.ndarray]:
+def vertex_pieces(mesh: Mesh, used: np.ndarray | None = None) -> tuple[int, np.ndarray]:
     """Connected pieces of a host mesh's edge graph: (pieces, (V,) int64 each vertex's piece,
     numbered from 0 in the order of their smallest vertex, -1 where no face uses it). By
-    union-find over the faces' edges in a Warp CPU pass; SciPy past int32 indices."""
+    union-find over the faces' edges in a Warp CPU pass; SciPy past int32 indices. ``used``
+    (V,) bool: the vertices the faces use, where known (:class:`EdgeUses`)."""
     nv = len(mesh.vertices)
-    used = np.zeros(nv, bool)
-    used[np.asarray(mesh.faces).ravel()] = True
+    if used is None:
+        used = np.zeros(nv, bool)
+        used[np.asarray(mesh.faces).ravel()] = True
     if nv >= 2**31:
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components

@@ -33,8 +33,9 @@ def _unit_normals(tri: np.ndarray) -> np.ndarray:
 
 
 def stl_records(mesh: Mesh) -> np.ndarray:
-    """Binary-STL records (normal, three corners, attribute) of ``mesh``: one Warp CPU pass
-    fills the 12 floats of every record (about 6x NumPy's gathers and cross products)."""
+    """Binary-STL records (normal, three corners, attribute) of ``mesh``: Warp CPU passes over
+    ranges of the faces (one per core) fill the 12 floats of every record in place (about 6x
+    NumPy's gathers and cross products)."""
     rec = np.zeros(len(mesh.faces), dtype=STL_RECORD)
     if len(mesh.faces) == 0:
         return rec
@@ -45,15 +46,23 @@ def stl_records(mesh: Mesh) -> np.ndarray:
         return rec
     from kernels.meshes import stl_rows
     from scaffold.geometry.mesh import host_warp_arrays
-    from scaffold.runtime.device import warp
+    from scaffold.runtime.device import split_launch, warp
 
     wp = warp()
     points, faces = host_warp_arrays(mesh.vertices, mesh.faces)
-    rows = wp.empty((len(mesh.faces), 12), dtype=float, device="cpu")
-    wp.launch(stl_rows, dim=len(mesh.faces), inputs=[points, faces], outputs=[rows], device="cpu")
-    # the records' 12 floats as an unaligned (F, 12) view: one strided copy
-    floats = np.ndarray((len(rec), 12), dtype="<f4", buffer=rec, strides=(STL_RECORD.itemsize, 4))
-    floats[:] = rows.numpy()
+    # the records' 12 floats as an unaligned (F, 12) view the kernel writes into
+    rows = wp.array(
+        ptr=rec.ctypes.data, shape=(len(rec), 12), strides=(STL_RECORD.itemsize, 4), dtype=float,
+        device="cpu",
+    )  # fmt: skip
+
+    def part(lo: int, hi: int) -> None:
+        wp.launch(
+            stl_rows, dim=hi - lo, inputs=[points, faces[lo:hi]], outputs=[rows[lo:hi]],
+            device="cpu",
+        )  # fmt: skip
+
+    split_launch(part, len(rec), stl_rows, "cpu", most=max(1, len(rec) // 65536))
     return rec
 
 

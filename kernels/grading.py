@@ -33,7 +33,11 @@ def _map_coords(m_shape: wp.vec3i, p: wp.vec3, origin: wp.vec3, inv_voxel: wp.ve
 
 @wp.func
 def sample_map(m: wp.array3d(dtype=Any), p: wp.vec3, origin: wp.vec3, inv_voxel: wp.vec3):
-    """Trilinear sample of a map (scalar or vector values) at ``p`` (mm), clamped to its extent."""
+    """Trilinear sample of a map (scalar or vector values) at ``p`` (mm), clamped to its extent.
+    A one-value map is that value (what the interpolation gives it, bitwise: every weight is
+    0 or 1)."""
+    if m.shape[0] == 1 and m.shape[1] == 1 and m.shape[2] == 1:
+        return m[0, 0, 0]
     u = _map_coords(wp.vec3i(m.shape[0], m.shape[1], m.shape[2]), p, origin, inv_voxel)
     x0 = wp.min(int(wp.floor(u[0])), m.shape[2] - 1)
     y0 = wp.min(int(wp.floor(u[1])), m.shape[1] - 1)

@@ -237,6 +237,13 @@ def unite_faces_kernel(faces: wp.array2d(dtype=wp.int32), parent: wp.array(dtype
 
 
 @wp.kernel
+def unite_edges_kernel(edges: wp.array2d(dtype=int), parent: wp.array(dtype=int)):
+    """The two ends of each edge ``(E, 2)`` of a graph joined."""
+    e = wp.tid()
+    unite(parent, edges[e, 0], edges[e, 1])
+
+
+@wp.kernel
 def count_roots_kernel(
     parent: wp.array(dtype=int), used: wp.array(dtype=wp.uint8), counts: wp.array(dtype=int)
 ):

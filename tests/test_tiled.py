@@ -329,3 +329,22 @@ def test_several_devices_write_the_same_file(tmp_path):
         paths.append(path)
         assert summary["devices"] == devices
     assert paths[0].read_bytes() == paths[1].read_bytes()
+
+
+def test_label_graph_components_are_scipys():
+    """Union-find components of the bricks' label graph: SciPy's count and numbering."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from scaffold.generation.tiled import _components
+
+    rng = np.random.default_rng(5)
+    for n, k in [(1, 0), (7, 3), (200, 120), (5000, 4000)]:
+        edges = [rng.integers(0, n, (k // 2, 2)), rng.integers(0, n, (k - k // 2, 2))]
+        e = np.concatenate(edges)
+        graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+        count, labels = connected_components(graph, directed=False)
+        got = _components(n, edges)
+        assert got[0] == count
+        np.testing.assert_array_equal(got[1], labels)
+    assert _components(0, [])[0] == 0

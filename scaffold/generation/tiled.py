@@ -274,13 +274,32 @@ class Cleanup:
 
 
 def _components(n: int, edges: list) -> tuple[int, np.ndarray]:
-    """Connected components of ``n`` nodes joined by ``edges`` (list of (K, 2) int arrays)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    """Connected components of ``n`` nodes joined by ``edges`` (list of (K, 2) int arrays):
+    (count, (n,) int64 each node's component, numbered in the order of their smallest node,
+    as SciPy's ``connected_components`` numbers them), by union-find in one Warp CPU pass."""
+    from kernels import components as cc
+    from scaffold.runtime.device import warp
 
+    wp = warp()
+    if n == 0:
+        return 0, np.zeros(0, np.int64)
     e = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
-    graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
-    return connected_components(graph, directed=False)
+    if n >= 2**31:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+        return connected_components(graph, directed=False)
+    parent = wp.empty(n, dtype=int, device="cpu")
+    wp.launch(cc.iota_kernel, dim=n, outputs=[parent], device="cpu")
+    if len(e):
+        pairs = wp.array(np.ascontiguousarray(e, dtype=np.int32), dtype=int, device="cpu")
+        wp.launch(cc.unite_edges_kernel, dim=len(e), inputs=[pairs], outputs=[parent], device="cpu")
+    wp.launch(cc.flatten_kernel, dim=n, outputs=[parent], device="cpu")
+    root = parent.numpy()
+    first = root == np.arange(n)  # a component's root is its smallest node
+    number = np.cumsum(first) - 1
+    return int(number[-1]) + 1, number[root]
 
 
 def _plane_edges(upper: np.ndarray, ub: int, lower: np.ndarray, lb: int, ln: int) -> np.ndarray:
@@ -516,9 +535,9 @@ def mesh_brick(
         host=core,
     )
     # host arrays only: a brick's result may cross processes (Dask) and frees the GPU's copy;
-    # int64 faces, as the stitching's edge keys and offsets need (the fused mesher's are int32)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    return BrickResult(brick, Mesh(mesh.vertices, faces), regions, labels)
+    # the faces as the mesher made them (the fused mesher's int32 go to Warp and the STL
+    # writer without a copy)
+    return BrickResult(brick, Mesh(mesh.vertices, np.asarray(mesh.faces)), regions, labels)
 
 
 def iter_tiled(

@@ -32,11 +32,14 @@ def _unit_normals(tri: np.ndarray) -> np.ndarray:
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
 
-def stl_records(mesh: Mesh) -> np.ndarray:
+def stl_records(mesh: Mesh, *, out: np.ndarray | None = None) -> np.ndarray:
     """Binary-STL records (normal, three corners, attribute) of ``mesh``: Warp CPU passes over
     ranges of the faces (one per core) fill the 12 floats of every record in place (about 6x
-    NumPy's gathers and cross products)."""
-    rec = np.zeros(len(mesh.faces), dtype=STL_RECORD)
+    NumPy's gathers and cross products). ``out``: (F,) ``STL_RECORD`` records to fill (their
+    attributes left as they are, 0 in a buffer made with ``np.zeros``) instead of new ones."""
+    rec = np.zeros(len(mesh.faces), dtype=STL_RECORD) if out is None else out
+    if len(rec) != len(mesh.faces):
+        raise ValueError(f"{len(rec)} records for {len(mesh.faces)} faces")
     if len(mesh.faces) == 0:
         return rec
     if len(mesh.vertices) >= 2**31:
@@ -90,11 +93,15 @@ def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
         fh.write(stl_header())
         fh.write(np.uint32(0).tobytes())
         total = [0]
+        buffer = []  # one block of records, filled again for each part (no new pages)
 
         def add(mesh: Mesh) -> None:
             for start in range(0, len(mesh.faces), 1 << 20):
                 part = Mesh(mesh.vertices, mesh.faces[start : start + (1 << 20)])
-                fh.write(memoryview(stl_records(part)).cast("B"))  # the bytes, not a copy
+                if not buffer:
+                    buffer.append(np.zeros(1 << 20, dtype=STL_RECORD))
+                rec = stl_records(part, out=buffer[0][: len(part.faces)])
+                fh.write(memoryview(rec).cast("B"))  # the bytes, not a copy
             total[0] += len(mesh.faces)
 
         yield add
@@ -110,9 +117,11 @@ def write_stl(mesh: Mesh, fh) -> None:
     fh.write(stl_header())
     fh.write(np.uint32(len(mesh.faces)).tobytes())
     step = 1 << 20
+    buffer = np.zeros(min(step, len(mesh.faces)), dtype=STL_RECORD)  # filled again per part
     for start in range(0, len(mesh.faces), step):
         part = Mesh(mesh.vertices, mesh.faces[start : start + step])
-        fh.write(memoryview(stl_records(part)).cast("B"))  # the records' bytes, not a copy
+        rec = stl_records(part, out=buffer[: len(part.faces)])
+        fh.write(memoryview(rec).cast("B"))  # the records' bytes, not a copy
 
 
 def write_stl_ascii(mesh: Mesh, fh) -> None:

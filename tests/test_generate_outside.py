@@ -325,11 +325,11 @@ from scaffold.cli import main
 real = m.stl_records
 calls = []
 
-def records(mesh):
+def records(mesh, **kw):
     calls.append(1)
     if len(calls) == 2:
         os.kill(os.getpid(), signal.SIGTERM)
-    return real(mesh)
+    return real(mesh, **kw)
 
 m.stl_records = records
 if "--tiled" not in sys.argv:

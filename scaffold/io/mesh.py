@@ -88,12 +88,17 @@ def _opened(path, outputs: OutputSet | None):
 def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
     """Write a binary STL piece by piece; yields ``add(mesh)``. The triangle count in the header
     is patched at the end; the file appears only when the block finishes (atomic), or with the
-    rest of ``outputs`` (:func:`scaffold.io.files.output_set`) when given."""
-    with _opened(path, outputs) as fh:
+    rest of ``outputs`` (:func:`scaffold.io.files.output_set`) when given. What is written goes
+    to the disk as it comes (``fdatasync`` in a thread beside the writer), so the final sync
+    of a file of gigabytes waits for its last pieces only."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with _opened(path, outputs) as fh, ThreadPoolExecutor(1) as flusher:
         fh.write(stl_header())
         fh.write(np.uint32(0).tobytes())
         total = [0]
         buffer = []  # one block of records, filled again for each part (no new pages)
+        syncing = []
 
         def add(mesh: Mesh) -> None:
             for start in range(0, len(mesh.faces), 1 << 20):
@@ -103,8 +108,15 @@ def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
                 rec = stl_records(part, out=buffer[0][: len(part.faces)])
                 fh.write(memoryview(rec).cast("B"))  # the bytes, not a copy
             total[0] += len(mesh.faces)
+            if not syncing or syncing[-1].done():
+                if syncing:
+                    syncing[-1].result()  # raises what the last sync met
+                fh.flush()
+                syncing[:] = [flusher.submit(os.fdatasync, fh.fileno())]
 
         yield add
+        for pending in syncing:
+            pending.result()
         if total[0] >= 2**32:
             raise ValueError(f"{total[0]:,} triangles do not fit a binary STL (at most 2^32 - 1)")
         fh.seek(80)

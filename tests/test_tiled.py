@@ -348,3 +348,69 @@ def test_label_graph_components_are_scipys():
         assert got[0] == count
         np.testing.assert_array_equal(got[1], labels)
     assert _components(0, [])[0] == 0
+
+
+def _summary_by_nodes(f, brick):
+    """BrickLabels' fields node by node from SciPy's label volumes (np.unique of node pairs)."""
+    from scipy import ndimage
+
+    solid, ns = ndimage.label(f <= 0)
+    void, nv = ndimage.label(f > 0)
+
+    def border(labels, n):
+        faces = [labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
+        faces += [labels[0]] if brick.z0 == 0 else []
+        faces += [labels[-1]] if brick.last else []
+        flags = np.zeros(n + 1, bool)
+        flags[np.concatenate([x.ravel() for x in faces])] = True
+        return flags[1:]
+
+    void_outside = border(void, nv)
+    outside = np.concatenate([[False], void_outside])[void]
+    inner = (void > 0) & ~outside
+    near, pairs = np.zeros(ns + 1, bool), [np.zeros((0, 2), np.int64)]
+    for axis in range(3):
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        for a, b in ((tuple(lo), tuple(hi)), (tuple(hi), tuple(lo))):
+            s = solid[a]
+            near[s[outside[b]]] = True
+            m = inner[b] & (s > 0)
+            pairs.append(np.stack([s[m], void[b][m]], 1).astype(np.int64))
+    own = slice(brick.halo, brick.halo + brick.owned)
+    return {
+        "solid_sizes": np.bincount(solid[own].ravel(), minlength=ns + 1)[1:],
+        "void_sizes": np.bincount(void[own].ravel(), minlength=nv + 1)[1:],
+        "solid_bottom": solid[: brick.halo + 1],
+        "solid_top": solid[-2:],
+        "void_bottom": void[: brick.halo + 1],
+        "void_top": void[-2:],
+        "void_outside": void_outside,
+        "solid_outside": border(solid, ns) | near[1:],
+        "pairs": np.unique(np.concatenate(pairs), axis=0),
+    }
+
+
+@pytest.mark.parametrize("case", ["noise", "smooth", "solid", "void", "phantom"])
+def test_brick_summary_from_runs_is_the_node_by_node_one(case):
+    """A brick's summary found from runs (labels, sizes, shared planes, border and contact
+    flags, solid/pore pairs) equals the one computed node by node from SciPy's labels."""
+    from scaffold.generation.tiled import Brick, _pieces, summarize_labels
+
+    rng = np.random.default_rng(11)
+    f = {
+        "noise": lambda: rng.standard_normal((9, 11, 13)),
+        "smooth": lambda: np.sin(np.mgrid[0:12, 0:10, 0:14].sum(0) * 0.7) + 0.3,
+        "solid": lambda: -np.ones((5, 4, 6)),
+        "void": lambda: np.ones((5, 4, 6)),
+        "phantom": lambda: _phantom()[10:22],
+    }[case]().astype(np.float32)
+    for brick in (
+        Brick(0, 0, len(f) - 1, last=True),
+        Brick(0, 0, len(f) - 1),
+        Brick(3, 5, 5 + len(f) - 2),
+        Brick(3, 5, 5 + len(f) - 2, last=True),
+    ):
+        got = summarize_labels(*_pieces(f), f.shape, brick, None)
+        for name, ref in _summary_by_nodes(f, brick).items():
+            np.testing.assert_array_equal(getattr(got, name), ref, err_msg=name)

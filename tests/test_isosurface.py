@@ -410,6 +410,9 @@ def test_edge_uses_and_vertex_pieces_agree_with_sorting_and_trimesh(case):
     labels = trimesh.graph.connected_component_labels(tm.edges, node_count=len(vertices))
     np.testing.assert_array_equal(piece[used], np.unique(labels[used], return_inverse=True)[1])
     assert pieces == len(np.unique(labels[used]))
+    some = np.random.default_rng(2).integers(0, len(vertices), 50)
+    assert vertex_pieces(m, at=some)[0] == pieces
+    np.testing.assert_array_equal(vertex_pieces(m, used, at=some)[1], piece[some])
     assert (case == "pieces") == (pieces > 1)
     assert (case in ("slab", "doubled", "degenerate")) == (got.overused > 0 or len(got.open) > 0)
 

@@ -820,13 +820,15 @@ class MeshStitch:
         self.euler += seams.euler
         self.triangles += len(mesh.faces)
         # bodies: the brick's pieces, joined to the previous brick's through the bottom plane
-        pieces, piece = vertex_pieces(mesh, uses.used)
-        full = np.where(uses.used, piece + self._pieces, -1)
         used = uses.used
-        self._pieces += pieces
         z = mesh.vertices[:, 2]
         keys = _vertex_keys(mesh.vertices)
         bottom = np.flatnonzero(used & (z == self._z(b.z0))) if b.z0 > 0 else np.zeros(0, int)
+        top = np.flatnonzero(used & (z == self._z(b.z1)))
+        pieces, piece = vertex_pieces(mesh, used, at=np.concatenate([bottom, top]))
+        piece += self._pieces
+        piece_bottom, piece_top = piece[: len(bottom)], piece[len(bottom) :]
+        self._pieces += pieces
         self.vertices += int(len(mesh.vertices)) - len(bottom)
         if len(bottom):
             if self._prev_keys is None:
@@ -837,10 +839,9 @@ class MeshStitch:
                 hit = self._prev_keys[at] == keys[bottom]
                 if not hit.all():
                     self.closed = False
-                self._joins.append(np.stack([self._prev_comp[at[hit]], full[bottom[hit]]], 1))
-        top = np.flatnonzero(used & (z == self._z(b.z1)))
+                self._joins.append(np.stack([self._prev_comp[at[hit]], piece_bottom[hit]], 1))
         order = np.argsort(keys[top], kind="stable")
-        self._prev_keys, self._prev_comp = keys[top][order], full[top][order]
+        self._prev_keys, self._prev_comp = keys[top][order], piece_top[order]
         if any(self.origin):
             mesh = mesh.translated(self.origin)
         self.area += mesh.area_mm2

@@ -409,11 +409,21 @@ def _edge_uses_sorted(mesh: Mesh) -> EdgeUses:
     )
 
 
-def vertex_pieces(mesh: Mesh, used: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+def vertex_pieces(
+    mesh: Mesh, used: np.ndarray | None = None, at: np.ndarray | None = None
+) -> tuple[int, np.ndarray]:
     """Connected pieces of a host mesh's edge graph: (pieces, (V,) int64 each vertex's piece,
     numbered from 0 in the order of their smallest vertex, -1 where no face uses it). By
-    union-find over the faces' edges in a Warp CPU pass; SciPy past int32 indices. ``used``
-    (V,) bool: the vertices the faces use, where known (:class:`EdgeUses`)."""
+    union-find over the faces' edges in a Warp CPU pass; SciPy past int32 indices.
+
+    Parameters
+    ----------
+    used : (V,) bool, optional
+        The vertices the faces use, where known (:class:`EdgeUses`).
+    at : (K,) int, optional
+        Only these vertices' pieces are returned, (K,) int64 (the roots of these alone are
+        looked up).
+    """
     nv = len(mesh.vertices)
     if used is None:
         used = np.zeros(nv, bool)
@@ -431,17 +441,18 @@ def vertex_pieces(mesh: Mesh, used: np.ndarray | None = None) -> tuple[int, np.n
                               return_inverse=True)  # fmt: skip
         piece = np.full(nv, -1, np.int64)
         piece[used] = number
-        return int(number.max(initial=-1)) + 1, piece
-    from kernels import components as cc
-    from scaffold.runtime.device import warp
-
-    wp = warp()
-    parent = _union_find_faces(mesh._host_warp[1], nv)
-    wp.launch(cc.flatten_kernel, dim=nv, outputs=[parent], device="cpu")
-    root = parent.numpy()
-    first = used & (root == np.arange(nv))  # a piece's root is its smallest vertex
-    number = np.cumsum(first) - 1
-    return int(number[-1]) + 1 if nv else 0, np.where(used, number[root], -1)
+        return int(number.max(initial=-1)) + 1, piece if at is None else piece[at]
+    parent = _union_find_faces(mesh._host_warp[1], nv).numpy()
+    roots = np.flatnonzero(used & (parent == np.arange(nv)))  # each piece's smallest vertex
+    chosen = np.arange(nv) if at is None else np.asarray(at, np.int64)
+    root = parent[chosen]
+    while True:  # up to the roots (a union hooks a root under a smaller one)
+        up = parent[root]
+        if np.array_equal(up, root):
+            break
+        root = up
+    piece = np.searchsorted(roots, root).astype(np.int64)
+    return len(roots), np.where(used[chosen], piece, -1)
 
 
 def _check_mesh_device(points, faces) -> MeshCheck:

@@ -12,12 +12,17 @@ Memory is bounded by a brick, not the part, and the result is an untiled run's:
 - *Same cleanup.* Loose solid pieces and closed pores are face-connected components joined across
   bricks (a graph over every brick's labels); as untiled, loose pieces are made void first and
   the pores closed off from the grid's border are found in the void that leaves, so a pore
-  opened by a removed piece stays open.
+  opened by a removed piece stays open. A brick's pieces are runs along x joined by union-find
+  (:func:`~scaffold.fields.islands.solid_and_void_pieces`), numbered as SciPy labels them, and
+  what the decision needs of them (sizes, shared planes, border and contact flags) is read from
+  the runs; the porosity regions are counted in the pass that counts the porosity.
 - *Same triangles.* Each cube belongs to one brick and the mesher turns index units into mm in one
   place, so vertices on a shared plane get bitwise the same coordinates and brick meshes weld
   into one watertight surface; off the planes a mesher interpolates in the brick's local index
   (one float32 ulp). :class:`MeshStitch` measures the joined surface as it streams (vertices,
-  bodies, Euler number, area, volume), so the tiled report holds what an untiled one does.
+  bodies, Euler number, area, volume), so the tiled report holds what an untiled one does; a
+  brick's edges are counted from per-vertex lists, not sorted, and only its open edges (the
+  seams) get sorted keys. On one device the next brick is meshed while one is stitched.
 
 Bricks can run on several devices at once (one worker thread per device), or as tasks on a Dask
 cluster; either way they are consumed in order, so the output file is the same.
@@ -566,7 +571,8 @@ def iter_tiled(
     devices : list of str, optional
         Run bricks on several devices at once (one worker each), e.g. every CUDA device.
     max_memory : float [bytes]
-        Budget for one brick in flight (each device / worker holds one).
+        Budget for one brick in flight (each device / worker holds one; on one device the mesh
+        pass meshes a brick while the caller holds the mesh before it).
     keep_islands : bool
         Keep loose solid pieces and closed pores (they are still counted).
     region_size : float or (3,) float [mm], optional

@@ -414,3 +414,19 @@ def test_brick_summary_from_runs_is_the_node_by_node_one(case):
         got = summarize_labels(*_pieces(f), f.shape, brick, None)
         for name, ref in _summary_by_nodes(f, brick).items():
             np.testing.assert_array_equal(getattr(got, name), ref, err_msg=name)
+
+
+def test_field_buffers_give_back_what_fits():
+    """A handed-back array is given out again for its shape and device only, a few at most."""
+    from scaffold.generation.tiled import FieldBuffers
+
+    buffers = FieldBuffers(most=2)
+    a = buffers.take((3, 4, 5), "cpu")
+    assert a.shape == (3, 4, 5) and a.numpy().dtype == np.float32
+    buffers.give(a)
+    assert buffers.take((3, 4, 6), "cpu") is not a
+    assert buffers.take((3, 4, 5), "cpu") is a
+    arrays = [buffers.take((2, 2, 2), "cpu") for _ in range(3)]
+    for x in arrays:
+        buffers.give(x)
+    assert [buffers.take((2, 2, 2), "cpu") for _ in range(3)][:2] == arrays[:2]

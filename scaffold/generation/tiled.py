@@ -116,12 +116,49 @@ def _pieces(host: np.ndarray, threads: int | None = None):
     return solid_and_void_pieces(host, threads=threads)
 
 
-def _brick_field(builder, brick: Brick, device: str):
+class FieldBuffers:
+    """Host arrays for bricks' fields: a task done with its field hands the array back and the
+    next brick of that shape is evaluated into it, so a run does not take (and fault in) fresh
+    pages for every brick. Shared by the threads of one run; keeps ``most`` arrays."""
+
+    def __init__(self, most: int = 2):
+        import threading
+
+        self._free: list = []
+        self._most = most
+        self._lock = threading.Lock()
+
+    def take(self, shape: tuple, device: str):
+        """A float32 Warp array of ``shape`` on ``device``: one handed back, or a new one."""
+        from scaffold.runtime.device import warp
+
+        with self._lock:
+            for n, a in enumerate(self._free):
+                if a.shape == tuple(shape) and str(a.device) == str(device):
+                    return self._free.pop(n)
+        return warp().empty(shape, dtype=float, device=device)
+
+    def give(self, array) -> None:
+        """Hand ``array`` back (nothing may use it afterwards)."""
+        with self._lock:
+            if len(self._free) < self._most:
+                self._free.append(array)
+
+
+def _brick_field(builder, brick: Brick, device: str, buffers: FieldBuffers | None = None):
     from scaffold.runtime.device import warp
 
-    wp = warp()
-    out = wp.empty((brick.rows + brick.halo, *builder.grid.shape[1:]), dtype=float, device=device)
+    shape = (brick.rows + brick.halo, *builder.grid.shape[1:])
+    if buffers is not None and str(device).startswith("cpu"):
+        out = buffers.take(shape, device)
+    else:
+        out = warp().empty(shape, dtype=float, device=device)
     return builder.evaluate(device, out=out, z0=brick.e0)
+
+
+def _hand_back(buffers: FieldBuffers | None, field, device: str) -> None:
+    if buffers is not None and str(device).startswith("cpu"):
+        buffers.give(field)
 
 
 def _brick_counts(builder, field, brick: Brick, region_size=None):
@@ -224,16 +261,24 @@ def summarize_labels(solid, void, shape, brick: Brick, counts, regions=None) -> 
 
 
 def label_brick(
-    builder, brick: Brick, device: str, *, labels: bool = True, region_size=None
+    builder,
+    brick: Brick,
+    device: str,
+    *,
+    labels: bool = True,
+    region_size=None,
+    buffers: FieldBuffers | None = None,
 ) -> BrickLabels:
     """First pass over one brick: field, counts before cleanup (and volumes per porosity
     region of ``region_size`` mm), and (``labels``) its labels."""
-    field = _brick_field(builder, brick, device)
+    field = _brick_field(builder, brick, device, buffers)
     counts, regions = _brick_counts(builder, field, brick, region_size)
-    if not labels:
-        return BrickLabels(counts, regions=regions)
-    host = field.numpy()
-    return summarize_labels(*_pieces(host), host.shape, brick, counts, regions)
+    summary = BrickLabels(counts, regions=regions)
+    if labels:
+        host = field.numpy()
+        summary = summarize_labels(*_pieces(host), host.shape, brick, counts, regions)
+    _hand_back(buffers, field, device)
+    return summary
 
 
 @dataclass(frozen=True)
@@ -443,13 +488,13 @@ def apply_flips(host: np.ndarray, solid, void, flips: Flips) -> bool:
     return True
 
 
-def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None):
+def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None, buffers=None):
     """A brick's field with the cleanup applied: (field on the device, host copy, its pieces
     before the cleanup where they were needed: ``flips`` None (only counted) or any flip)."""
     from scaffold.runtime.device import warp
 
     wp = warp()
-    field = _brick_field(builder, brick, device)
+    field = _brick_field(builder, brick, device, buffers)
     host = field.numpy()
     pieces = None
     if flips is None or flips.any:
@@ -461,33 +506,43 @@ def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None):
     return field, host, pieces
 
 
-def count_brick(builder, brick: Brick, device: str, flips: Flips, region_size=None):
+def count_brick(
+    builder, brick: Brick, device: str, flips: Flips, region_size=None, *, buffers=None
+):
     """One brick's counts after the cleanup, and its volumes per porosity region (None
     without ``region_size``)."""
-    field, _, _ = _cleaned_field(builder, brick, device, flips)
-    return _brick_counts(builder, field, brick, region_size)
+    field, _, _ = _cleaned_field(builder, brick, device, flips, buffers)
+    counts = _brick_counts(builder, field, brick, region_size)
+    _hand_back(buffers, field, device)
+    return counts
 
 
-def _level_task(brick: Brick, extra, *, builder, device: str, levels):
+def _level_task(brick: Brick, extra, *, builder, device: str, levels, buffers=None):
     """Level-search task: one brick's owned volumes at several levels, from the field's two
     terms (:meth:`~scaffold.generation.generate.UniformBuilder.level_counts`)."""
     terms = builder.terms(device, rows=brick.rows + brick.halo, z0=brick.e0)
     return builder.level_counts(terms, levels, row0=brick.halo, rows=brick.owned)
 
 
-def _label_task(brick: Brick, extra, *, builder, device: str, labels: bool, region_size):
+def _label_task(
+    brick: Brick, extra, *, builder, device: str, labels: bool, region_size, buffers=None
+):
     """First-pass task (module level, so Dask can ship it)."""
-    return label_brick(builder, brick, device, labels=labels, region_size=region_size)
+    return label_brick(
+        builder, brick, device, labels=labels, region_size=region_size, buffers=buffers
+    )
 
 
-def _count_task(brick: Brick, flips, *, builder, device: str, region_size):
+def _count_task(brick: Brick, flips, *, builder, device: str, region_size, buffers=None):
     """Recount task: one brick's counts (and region volumes) after the cleanup."""
-    return count_brick(builder, brick, device, flips, region_size)
+    return count_brick(builder, brick, device, flips, region_size, buffers=buffers)
 
 
-def _mesh_task(brick: Brick, flips, *, builder, device: str, mesher, region_size):
+def _mesh_task(brick: Brick, flips, *, builder, device: str, mesher, region_size, buffers=None):
     """Last-pass task: clean and mesh one brick."""
-    return mesh_brick(builder, brick, device, flips, mesher=mesher, region_size=region_size)
+    return mesh_brick(
+        builder, brick, device, flips, mesher=mesher, region_size=region_size, buffers=buffers
+    )
 
 
 @dataclass(frozen=True)
@@ -512,6 +567,7 @@ def mesh_brick(
     *,
     mesher: str | None = None,
     region_size=None,
+    buffers: FieldBuffers | None = None,
 ) -> BrickResult:
     """Last pass for one brick: field, cleanup (``flips``; None: islands kept and their labels
     returned), per-region counts (when ``region_size`` is given, mm), marching cubes."""
@@ -519,7 +575,7 @@ def mesh_brick(
     from scaffold.geometry.mesh import Mesh
     from scaffold.meshing.marching_cubes import marching_cubes
 
-    field, host, pieces = _cleaned_field(builder, brick, device, flips)
+    field, host, pieces = _cleaned_field(builder, brick, device, flips, buffers)
     regions = None
     if region_size is not None:
         regions = region_sums(
@@ -539,6 +595,8 @@ def mesh_brick(
         z0=brick.z0,
         host=core,
     )
+    del core, host
+    _hand_back(buffers, field, device)
     # host arrays only: a brick's result may cross processes (Dask) and frees the GPU's copy;
     # the faces as the mesher made them (the fused mesher's int32 go to Warp and the STL
     # writer without a copy)
@@ -611,6 +669,7 @@ def iter_tiled(
     )
     t_calibrate = time.perf_counter() - t0
     pool = ThreadPoolExecutor(len(devs)) if client is None and len(devs) > 1 else None
+    buffers = FieldBuffers(most=max(2, len(devs)))  # the fields of the bricks in flight here
 
     def run(fn, chosen, extras, *, ahead: bool = False, **kwargs):
         """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order;
@@ -628,7 +687,8 @@ def iter_tiled(
 
         def call(pair):
             b, extra = pair
-            return fn(b, extra, builder=builder, device=devs[b.index % len(devs)], **kwargs)
+            device = devs[b.index % len(devs)]
+            return fn(b, extra, builder=builder, device=device, buffers=buffers, **kwargs)
 
         pairs = list(zip(chosen, extras, strict=True))
         if pool is not None:

@@ -429,4 +429,5 @@ def test_field_buffers_give_back_what_fits():
     arrays = [buffers.take((2, 2, 2), "cpu") for _ in range(3)]
     for x in arrays:
         buffers.give(x)
-    assert [buffers.take((2, 2, 2), "cpu") for _ in range(3)][:2] == arrays[:2]
+    again = [buffers.take((2, 2, 2), "cpu") for _ in range(3)]
+    assert again[0] is arrays[1] and again[1] is arrays[2] and again[2] is not arrays[0]

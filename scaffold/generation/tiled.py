@@ -139,10 +139,11 @@ class FieldBuffers:
         return warp().empty(shape, dtype=float, device=device)
 
     def give(self, array) -> None:
-        """Hand ``array`` back (nothing may use it afterwards)."""
+        """Hand ``array`` back (nothing may use it afterwards); the oldest one kept is let go
+        past ``most`` (the first brick's, of another shape, goes first)."""
         with self._lock:
-            if len(self._free) < self._most:
-                self._free.append(array)
+            self._free.append(array)
+            del self._free[: -self._most]
 
 
 def _brick_field(builder, brick: Brick, device: str, buffers: FieldBuffers | None = None):

@@ -670,7 +670,7 @@ def iter_tiled(
     )
     t_calibrate = time.perf_counter() - t0
     pool = ThreadPoolExecutor(len(devs)) if client is None and len(devs) > 1 else None
-    buffers = FieldBuffers(most=max(2, len(devs)))  # the fields of the bricks in flight here
+    buffers = FieldBuffers(most=len(devs))  # one field in flight per worker
 
     def run(fn, chosen, extras, *, ahead: bool = False, **kwargs):
         """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order;

@@ -250,6 +250,78 @@ def test_host_cleanup_by_runs_is_scipys(case, keep, threads):
         assert ref.count >= 1 and (case != "hollow" or ref.cavities == 1)
 
 
+def _contacts_brute(f: np.ndarray, flagged: np.ndarray):
+    """SciPy's labels of both phases, and node by node over the six face neighbours: the solid
+    labels next to a void label ``flagged`` (bool over labels 1..), and ``np.unique`` of the
+    (solid, void) label pairs of the other face-adjacent nodes."""
+    from scipy import ndimage
+
+    solid, ns = ndimage.label(f <= 0)
+    void, _ = ndimage.label(f > 0)
+    flags = np.concatenate([[False], flagged])
+    near, pairs = np.zeros(ns + 1, bool), []
+    for axis in range(3):
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        for a, b in ((tuple(lo), tuple(hi)), (tuple(hi), tuple(lo))):
+            s, v = solid[a], void[b]
+            touch = (s > 0) & (v > 0)
+            near[s[touch & flags[v]]] = True
+            inner = touch & ~flags[v]
+            pairs.append(np.stack([s[inner], v[inner]], 1).astype(np.int64))
+    return solid, void, near[1:], np.unique(np.concatenate(pairs), axis=0)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 5])
+@pytest.mark.parametrize("case", ["noise-0", "noise-1", "smooth", "hollow", "thin", "tiny"])
+def test_runs_give_scipys_labels_and_contacts(case, threads):
+    """Runs expanded to labels are SciPy's label volumes (the void's runs found as the gaps
+    between the solid's are the ones found from the field); the contacts between solid and
+    void pieces are the brute-force node pairs' (flagged void pieces only marked); the distinct
+    pairs equal ``np.unique(..., axis=0)``."""
+    from scaffold.fields.islands import (
+        phase_pieces,
+        piece_contacts,
+        solid_and_void_pieces,
+        unique_pairs,
+    )
+
+    rng = np.random.default_rng(7)
+    if case == "hollow":
+        f = _hollow_balls()
+    elif case == "thin":
+        f = _noise(4, shape=(11, 3, 29), shift=0.3)
+        f[:, :, ::4] = -1.0
+    elif case == "tiny":
+        f = rng.standard_normal((2, 1, 3)).astype(np.float32)
+    elif case == "smooth":
+        f = _noise(3, shape=(37, 26, 45))
+    else:
+        f = rng.standard_normal((13, 9, 21)).astype(np.float32) + float(case[-1]) * 0.3
+    solid, void = solid_and_void_pieces(f, threads=threads)
+    for got, phase in ((solid, 1), (void, 0)):
+        ref = phase_pieces(f, phase, threads=threads)
+        for name in ("first", "counts", "starts", "ends", "root"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
+    s_labels, v_labels = solid.labels(), void.labels()
+    nz, _, nx = f.shape
+    flagged = rng.random(int(v_labels.max(initial=0))) < 0.4
+    ref_solid, ref_void, ref_near, ref_pairs = _contacts_brute(f, flagged)
+    np.testing.assert_array_equal(solid.label_rows(s_labels, 0, nz, nx), ref_solid)
+    np.testing.assert_array_equal(void.label_rows(v_labels, 0, nz, nx), ref_void)
+    np.testing.assert_array_equal(void.label_rows(v_labels, 1, nz, nx), ref_void[1:])
+    near, pairs = piece_contacts(solid, void, flagged[v_labels - 1], threads=threads)
+    got_near = np.zeros(len(ref_near) + 1, bool)
+    got_near[s_labels[near]] = True
+    np.testing.assert_array_equal(got_near[1:], ref_near)
+    np.testing.assert_array_equal(pairs, ref_pairs)
+    assert pairs.dtype == np.int64 and pairs.shape[1] == 2
+    a, b = rng.integers(0, 40, 500), rng.integers(0, 9, 500)
+    np.testing.assert_array_equal(
+        unique_pairs(a, b, 8), np.unique(np.stack([a, b], 1).astype(np.int64), axis=0)
+    )
+
+
 @pytest.mark.parametrize("case", ["closed", "opened", "flipped", "doubled", "fan", "pieces"])
 def test_host_mesh_check_agrees_with_the_sorted_check_and_trimesh(case):
     """The linear host check (out-edge lists, pairing in z slabs) and the sorted one agree,
@@ -284,6 +356,65 @@ def test_host_mesh_check_agrees_with_the_sorted_check_and_trimesh(case):
     assert got.euler_number == tm.euler_number
     assert got.bodies == tm.body_count
     assert got.watertight == (case in ("closed", "fan", "pieces"))
+
+
+@pytest.mark.parametrize(
+    "case", ["closed", "slab", "flipped", "doubled", "degenerate", "fan", "pieces", "empty"]
+)
+def test_edge_uses_and_vertex_pieces_agree_with_sorting_and_trimesh(case):
+    """Edges counted from out-edge lists (no sort) are the sorted count's and trimesh's: the
+    distinct edges, those one face uses, those more than two use; vertex pieces are trimesh's
+    connected components (numbered by their smallest vertex)."""
+    from scaffold.geometry.mesh import _edge_uses_sorted, edge_uses, vertex_pieces
+
+    f = _hollow_balls() if case == "pieces" else _closed_gyroid(40)
+    mesh = marching_cubes(
+        f[:17] if case == "slab" else f, Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape),
+        backend="fused",
+    )  # fmt: skip
+    vertices, faces = mesh.vertices, mesh.faces.astype(np.int64)
+    if case == "flipped":
+        faces[::97] = faces[::97, ::-1]
+    elif case == "doubled":  # edges used three and four times
+        faces = np.concatenate([faces, faces[:4], faces[10:11], faces[10:11]])
+    elif case == "degenerate":  # a face with a repeated corner, and an unused vertex
+        faces = np.concatenate([faces, [[faces[0, 0], faces[0, 0], faces[5, 1]]]])
+        vertices = np.concatenate([vertices, [[9.0, 9.0, 9.0]]]).astype(np.float32)
+    elif case == "fan":  # one vertex with 300 edges: the sorted path
+        cone = trimesh.creation.cone(1.0, 2.0, sections=300)
+        vertices, faces = cone.vertices.astype(np.float32), cone.faces
+    elif case == "empty":
+        faces = faces[:0]
+    m = Mesh(vertices, faces)
+    got, ref = edge_uses(m), _edge_uses_sorted(m)
+    assert (got.edges, got.overused, got.used_vertices) == (
+        ref.edges, ref.overused, ref.used_vertices,
+    )  # fmt: skip
+    np.testing.assert_array_equal(got.open, ref.open.reshape(-1, 2))
+    assert got.open.dtype == np.int64
+    pieces, piece = vertex_pieces(m)
+    used = np.zeros(len(vertices), bool)
+    used[faces.ravel()] = True
+    assert np.all((piece >= 0) == used)
+    if case == "empty":
+        assert got.edges == 0 and pieces == 0
+        return
+    tm = trimesh.Trimesh(vertices, faces, process=False)
+    if case != "degenerate":  # trimesh drops the repeated corner's edge
+        uses = np.bincount(tm.edges_unique_inverse)
+        assert got.edges == len(tm.edges_unique)
+        edges = tm.edges_unique[uses == 1]
+        np.testing.assert_array_equal(got.open, edges[np.lexsort((edges[:, 1], edges[:, 0]))])
+        assert got.overused == int(np.count_nonzero(uses > 2))
+        assert got.euler_number(len(faces)) == tm.euler_number
+    labels = trimesh.graph.connected_component_labels(tm.edges, node_count=len(vertices))
+    np.testing.assert_array_equal(piece[used], np.unique(labels[used], return_inverse=True)[1])
+    assert pieces == len(np.unique(labels[used]))
+    some = np.random.default_rng(2).integers(0, len(vertices), 50)
+    assert vertex_pieces(m, at=some)[0] == pieces
+    np.testing.assert_array_equal(vertex_pieces(m, used, at=some)[1], piece[some])
+    assert (case == "pieces") == (pieces > 1)
+    assert (case in ("slab", "doubled", "degenerate")) == (got.overused > 0 or len(got.open) > 0)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -202,7 +202,7 @@ def test_brick_cleanup_equals_remove_islands(rows, keep):
     from scipy import ndimage
 
     from scaffold.fields.islands import remove_islands
-    from scaffold.generation.tiled import LabelJoin, _label, apply_flips, summarize_labels
+    from scaffold.generation.tiled import LabelJoin, _pieces, apply_flips, summarize_labels
 
     f = _phantom()
     grid = Grid(origin=(0.0, 0.0, 0.0), voxel=0.1, shape=f.shape)
@@ -215,20 +215,21 @@ def test_brick_cleanup_equals_remove_islands(rows, keep):
     join, pieces = LabelJoin(), []
     for b in bricks:
         extent = f[b.e0 : b.z1 + 1].copy()
-        labelled = _label(extent)
-        join.add(summarize_labels(*labelled, b, None))
+        labelled = _pieces(extent)
+        join.add(summarize_labels(*labelled, extent.shape, b, None))
         pieces.append((b, extent, labelled))
     cleanup = join.cleanup(keep=keep)
     assert (cleanup.count, cleanup.cavities) == (islands.count, islands.cavities)
     assert cleanup.loose_nodes * 0.1**3 == pytest.approx(islands.volume_mm3)
     assert cleanup.cavity_nodes * 0.1**3 == pytest.approx(islands.cavity_volume_mm3)
-    for b, extent, (solid, _, void, _) in pieces:
+    for b, extent, (solid, void) in pieces:
         apply_flips(extent, solid, void, cleanup.flips[b.index])
         np.testing.assert_array_equal(extent, whole[b.e0 : b.z1 + 1])  # halo rows too
     assert ndimage.label(whole <= 0)[1] == (1 if not keep else 1 + islands.count)
 
 
-def test_seams_close_and_file_is_watertight(tmp_path):
+def test_seams_close_and_file_is_watertight(tmp_path, monkeypatch):
+    import scaffold.geometry.mesh as meshes
     from scaffold.io.mesh import stl_stream
 
     lattice = Lattice(surface="schwarz-p", kind="sheet", porosity=0.7, cell_size=2.0)
@@ -248,6 +249,13 @@ def test_seams_close_and_file_is_watertight(tmp_path):
     mesh = trimesh.load(path)
     assert mesh.is_watertight and mesh.body_count == 1
     assert mesh.euler_number == sum(s.euler for s in seams)
+    # the same seams from a sort of every brick's edge keys (the reference)
+    monkeypatch.setattr(meshes, "edge_uses", meshes._edge_uses_sorted)
+    for b, got in zip(bricks, seams, strict=True):
+        ref = brick_seams(b.mesh, z(b.brick.z0), z(b.brick.z1))
+        np.testing.assert_array_equal(got.bottom, ref.bottom)
+        np.testing.assert_array_equal(got.top, ref.top)
+        assert (got.stray, got.overused, got.euler) == (ref.stray, ref.overused, ref.euler)
 
 
 def test_memory_bounded_by_the_brick(tmp_path):
@@ -321,3 +329,105 @@ def test_several_devices_write_the_same_file(tmp_path):
         paths.append(path)
         assert summary["devices"] == devices
     assert paths[0].read_bytes() == paths[1].read_bytes()
+
+
+def test_label_graph_components_are_scipys():
+    """Union-find components of the bricks' label graph: SciPy's count and numbering."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from scaffold.generation.tiled import _components
+
+    rng = np.random.default_rng(5)
+    for n, k in [(1, 0), (7, 3), (200, 120), (5000, 4000)]:
+        edges = [rng.integers(0, n, (k // 2, 2)), rng.integers(0, n, (k - k // 2, 2))]
+        e = np.concatenate(edges)
+        graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+        count, labels = connected_components(graph, directed=False)
+        got = _components(n, edges)
+        assert got[0] == count
+        np.testing.assert_array_equal(got[1], labels)
+    assert _components(0, [])[0] == 0
+
+
+def _summary_by_nodes(f, brick):
+    """BrickLabels' fields node by node from SciPy's label volumes (np.unique of node pairs)."""
+    from scipy import ndimage
+
+    solid, ns = ndimage.label(f <= 0)
+    void, nv = ndimage.label(f > 0)
+
+    def border(labels, n):
+        faces = [labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
+        faces += [labels[0]] if brick.z0 == 0 else []
+        faces += [labels[-1]] if brick.last else []
+        flags = np.zeros(n + 1, bool)
+        flags[np.concatenate([x.ravel() for x in faces])] = True
+        return flags[1:]
+
+    void_outside = border(void, nv)
+    outside = np.concatenate([[False], void_outside])[void]
+    inner = (void > 0) & ~outside
+    near, pairs = np.zeros(ns + 1, bool), [np.zeros((0, 2), np.int64)]
+    for axis in range(3):
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        for a, b in ((tuple(lo), tuple(hi)), (tuple(hi), tuple(lo))):
+            s = solid[a]
+            near[s[outside[b]]] = True
+            m = inner[b] & (s > 0)
+            pairs.append(np.stack([s[m], void[b][m]], 1).astype(np.int64))
+    own = slice(brick.halo, brick.halo + brick.owned)
+    return {
+        "solid_sizes": np.bincount(solid[own].ravel(), minlength=ns + 1)[1:],
+        "void_sizes": np.bincount(void[own].ravel(), minlength=nv + 1)[1:],
+        "solid_bottom": solid[: brick.halo + 1],
+        "solid_top": solid[-2:],
+        "void_bottom": void[: brick.halo + 1],
+        "void_top": void[-2:],
+        "void_outside": void_outside,
+        "solid_outside": border(solid, ns) | near[1:],
+        "pairs": np.unique(np.concatenate(pairs), axis=0),
+    }
+
+
+@pytest.mark.parametrize("case", ["noise", "smooth", "solid", "void", "phantom"])
+def test_brick_summary_from_runs_is_the_node_by_node_one(case):
+    """A brick's summary found from runs (labels, sizes, shared planes, border and contact
+    flags, solid/pore pairs) equals the one computed node by node from SciPy's labels."""
+    from scaffold.generation.tiled import Brick, _pieces, summarize_labels
+
+    rng = np.random.default_rng(11)
+    f = {
+        "noise": lambda: rng.standard_normal((9, 11, 13)),
+        "smooth": lambda: np.sin(np.mgrid[0:12, 0:10, 0:14].sum(0) * 0.7) + 0.3,
+        "solid": lambda: -np.ones((5, 4, 6)),
+        "void": lambda: np.ones((5, 4, 6)),
+        "phantom": lambda: _phantom()[10:22],
+    }[case]().astype(np.float32)
+    for brick in (
+        Brick(0, 0, len(f) - 1, last=True),
+        Brick(0, 0, len(f) - 1),
+        Brick(3, 5, 5 + len(f) - 2),
+        Brick(3, 5, 5 + len(f) - 2, last=True),
+    ):
+        got = summarize_labels(*_pieces(f), f.shape, brick, None)
+        for name, ref in _summary_by_nodes(f, brick).items():
+            np.testing.assert_array_equal(getattr(got, name), ref, err_msg=name)
+
+
+def test_field_buffers_give_back_what_fits():
+    """A handed-back array is given out again for its shape and device only, a few at most."""
+    from scaffold.generation.tiled import FieldBuffers
+
+    buffers = FieldBuffers(most=2)
+    a = buffers.take((3, 4, 5), "cpu")
+    assert a.shape == (3, 4, 5) and a.numpy().dtype == np.float32
+    buffers.give(a)
+    assert buffers.take((3, 4, 6), "cpu") is not a
+    assert buffers.take((3, 4, 5), "cpu") is a
+    arrays = [buffers.take((2, 2, 2), "cpu") for _ in range(3)]
+    for x in arrays:
+        buffers.give(x)
+    again = [buffers.take((2, 2, 2), "cpu") for _ in range(3)]
+    assert again[0] is arrays[1] and again[1] is arrays[2] and again[2] is not arrays[0]

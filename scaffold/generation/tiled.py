@@ -12,12 +12,17 @@ Memory is bounded by a brick, not the part, and the result is an untiled run's:
 - *Same cleanup.* Loose solid pieces and closed pores are face-connected components joined across
   bricks (a graph over every brick's labels); as untiled, loose pieces are made void first and
   the pores closed off from the grid's border are found in the void that leaves, so a pore
-  opened by a removed piece stays open.
+  opened by a removed piece stays open. A brick's pieces are runs along x joined by union-find
+  (:func:`~scaffold.fields.islands.solid_and_void_pieces`), numbered as SciPy labels them, and
+  what the decision needs of them (sizes, shared planes, border and contact flags) is read from
+  the runs; the porosity regions are counted in the pass that counts the porosity.
 - *Same triangles.* Each cube belongs to one brick and the mesher turns index units into mm in one
   place, so vertices on a shared plane get bitwise the same coordinates and brick meshes weld
   into one watertight surface; off the planes a mesher interpolates in the brick's local index
   (one float32 ulp). :class:`MeshStitch` measures the joined surface as it streams (vertices,
-  bodies, Euler number, area, volume), so the tiled report holds what an untiled one does.
+  bodies, Euler number, area, volume), so the tiled report holds what an untiled one does; a
+  brick's edges are counted from per-vertex lists, not sorted, and only its open edges (the
+  seams) get sorted keys. On one device the next brick is meshed while one is stitched.
 
 Bricks can run on several devices at once (one worker thread per device), or as tasks on a Dask
 cluster; either way they are consumed in order, so the output file is the same.
@@ -103,25 +108,67 @@ def plan_bricks(grid: Grid, *, max_memory: float, workers: int = 1) -> list[Bric
     return bricks
 
 
-def _label(host: np.ndarray):
-    from scipy import ndimage
+def _pieces(host: np.ndarray, threads: int | None = None):
+    """(solid, void) :class:`~scaffold.fields.islands.PhasePieces` of a brick's host field:
+    6-connected pieces as runs along x, numbered as SciPy's ``ndimage.label`` numbers them."""
+    from scaffold.fields.islands import solid_and_void_pieces
 
-    solid, ns = ndimage.label(host <= 0)
-    void, nv = ndimage.label(host > 0)
-    return solid, ns, void, nv
+    return solid_and_void_pieces(host, threads=threads)
 
 
-def _brick_field(builder, brick: Brick, device: str):
+class FieldBuffers:
+    """Host arrays for bricks' fields: a task done with its field hands the array back and the
+    next brick of that shape is evaluated into it, so a run does not take (and fault in) fresh
+    pages for every brick. Shared by the threads of one run; keeps ``most`` arrays."""
+
+    def __init__(self, most: int = 2):
+        import threading
+
+        self._free: list = []
+        self._most = most
+        self._lock = threading.Lock()
+
+    def take(self, shape: tuple, device: str):
+        """A float32 Warp array of ``shape`` on ``device``: one handed back, or a new one."""
+        from scaffold.runtime.device import warp
+
+        with self._lock:
+            for n, a in enumerate(self._free):
+                if a.shape == tuple(shape) and str(a.device) == str(device):
+                    return self._free.pop(n)
+        return warp().empty(shape, dtype=float, device=device)
+
+    def give(self, array) -> None:
+        """Hand ``array`` back (nothing may use it afterwards); the oldest one kept is let go
+        past ``most`` (the first brick's, of another shape, goes first)."""
+        with self._lock:
+            self._free.append(array)
+            del self._free[: -self._most]
+
+
+def _brick_field(builder, brick: Brick, device: str, buffers: FieldBuffers | None = None):
     from scaffold.runtime.device import warp
 
-    wp = warp()
-    out = wp.empty((brick.rows + brick.halo, *builder.grid.shape[1:]), dtype=float, device=device)
+    shape = (brick.rows + brick.halo, *builder.grid.shape[1:])
+    if buffers is not None and str(device).startswith("cpu"):
+        out = buffers.take(shape, device)
+    else:
+        out = warp().empty(shape, dtype=float, device=device)
     return builder.evaluate(device, out=out, z0=brick.e0)
 
 
-def _brick_counts(builder, field, brick: Brick) -> np.ndarray:
-    """The builder's additive counts of the rows the brick owns (its halo gives the slope)."""
-    return builder.counts(field, z0=brick.z0, row0=brick.halo, rows=brick.owned)
+def _hand_back(buffers: FieldBuffers | None, field, device: str) -> None:
+    if buffers is not None and str(device).startswith("cpu"):
+        buffers.give(field)
+
+
+def _brick_counts(builder, field, brick: Brick, region_size=None):
+    """The builder's additive counts of the rows the brick owns (its halo gives the slope), and
+    their volumes per porosity region of ``region_size`` mm (None: not counted)."""
+    rows = dict(z0=brick.z0, row0=brick.halo, rows=brick.owned)
+    if region_size is None:
+        return builder.counts(field, **rows), None
+    return builder.counts_and_regions(field, region_size, **rows)
 
 
 @dataclass(frozen=True)
@@ -129,7 +176,9 @@ class BrickLabels:
     """First-pass summary of one brick: its counts before cleanup and its labels' ties.
 
     Labels are SciPy's face-connected components of the brick's solid (``field <= 0``) and void,
-    over its evaluated rows (halo included); arrays over labels are indexed ``label - 1``.
+    over its evaluated rows (halo included), numbered as ``ndimage.label`` numbers them but
+    found as runs along x (:func:`~scaffold.fields.islands.phase_pieces`); arrays over labels
+    are indexed ``label - 1``.
 
     Attributes
     ----------
@@ -150,6 +199,9 @@ class BrickLabels:
     pairs : (K, 2) int64
         Distinct face-adjacent (solid label, void label) pairs, for the void labels not on the
         border (the ties a removed piece makes between pores).
+    regions : (R, 3) float64, optional
+        Per porosity region ``[domain, solid, target x domain]`` volumes (voxels) of the raw
+        field's owned rows, from the pass that counts them.
     """
 
     counts: np.ndarray
@@ -162,60 +214,72 @@ class BrickLabels:
     void_outside: np.ndarray | None = None
     solid_outside: np.ndarray | None = None
     pairs: np.ndarray | None = None
+    regions: np.ndarray | None = None
 
 
-def _on_border(labels: np.ndarray, n: int, brick: Brick) -> np.ndarray:
+def _on_border(pieces, labels: np.ndarray, n: int, shape, brick: Brick) -> np.ndarray:
     """(n,) bool: labels on the grid's border (x and y faces; z faces of the end bricks)."""
-    faces = [labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
-    if brick.z0 == 0:
-        faces.append(labels[0])
-    if brick.last:
-        faces.append(labels[-1])
     flags = np.zeros(n + 1, bool)
-    flags[np.concatenate([f.ravel() for f in faces])] = True
+    flags[labels[pieces.on_border(shape[2], front=brick.z0 == 0, back=brick.last)]] = True
     return flags[1:]
 
 
-def summarize_labels(solid, ns: int, void, nv: int, brick: Brick, counts) -> BrickLabels:
-    """:class:`BrickLabels` of a brick's solid and void labels (over its evaluated rows)."""
-    own = slice(brick.halo, brick.halo + brick.owned)
-    void_outside = _on_border(void, nv, brick)
-    outside_node = np.concatenate([[False], void_outside])[void]
-    inner_node = (void > 0) & ~outside_node
+def summarize_labels(solid, void, shape, brick: Brick, counts, regions=None) -> BrickLabels:
+    """:class:`BrickLabels` of a brick's solid and void pieces (:class:`~scaffold.fields.islands.
+    PhasePieces` over its evaluated rows, ``shape`` (z, y, x) nodes): SciPy's labels, found
+    from the runs (contacts between pieces by :func:`~scaffold.fields.islands.piece_contacts`)."""
+    from scaffold.fields.islands import piece_contacts
+
+    nz, _, nx = shape
+    s_labels, v_labels = solid.labels(), void.labels()
+    ns, nv = int(s_labels.max(initial=0)), int(v_labels.max(initial=0))
+    void_outside = _on_border(void, v_labels, nv, shape, brick)
+    near_runs, pairs = piece_contacts(solid, void, void_outside[v_labels - 1])
     near = np.zeros(ns + 1, bool)
-    pairs = []
-    for axis in range(3):
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-        for a, b in ((tuple(lo), tuple(hi)), (tuple(hi), tuple(lo))):
-            s = solid[a]
-            near[s[outside_node[b]]] = True
-            m = inner_node[b] & (s > 0)
-            if m.any():
-                pairs.append(np.stack([s[m], void[b][m]], 1).astype(np.int64))
-    pairs = np.unique(np.concatenate(pairs), axis=0) if pairs else np.zeros((0, 2), np.int64)
+    near[s_labels[near_runs]] = True
+    own0, own1 = brick.halo, brick.halo + brick.owned
+
+    def sizes(pieces, labels, n):
+        """Nodes per label in the owned rows (a contiguous range of runs)."""
+        r0 = pieces.first[own0, 0]
+        r1 = pieces.first[own1, 0] if own1 < nz else len(labels)
+        lengths = pieces.lengths[r0:r1]
+        return np.bincount(labels[r0:r1], weights=lengths, minlength=n + 1)[1:].astype(np.int64)
+
     return BrickLabels(
         counts=counts,
-        solid_sizes=np.bincount(solid[own].ravel(), minlength=ns + 1)[1:],
-        void_sizes=np.bincount(void[own].ravel(), minlength=nv + 1)[1:],
-        solid_bottom=solid[: brick.halo + 1].copy(),
-        solid_top=solid[-2:].copy(),
-        void_bottom=void[: brick.halo + 1].copy(),
-        void_top=void[-2:].copy(),
+        solid_sizes=sizes(solid, s_labels, ns),
+        void_sizes=sizes(void, v_labels, nv),
+        solid_bottom=solid.label_rows(s_labels, 0, brick.halo + 1, nx),
+        solid_top=solid.label_rows(s_labels, nz - 2, nz, nx),
+        void_bottom=void.label_rows(v_labels, 0, brick.halo + 1, nx),
+        void_top=void.label_rows(v_labels, nz - 2, nz, nx),
         void_outside=void_outside,
-        solid_outside=_on_border(solid, ns, brick) | near[1:],
+        solid_outside=_on_border(solid, s_labels, ns, shape, brick) | near[1:],
         pairs=pairs,
+        regions=regions,
     )
 
 
-def label_brick(builder, brick: Brick, device: str, *, labels: bool = True) -> BrickLabels:
-    """First pass over one brick: field, counts before cleanup, and (``labels``) its labels."""
-    field = _brick_field(builder, brick, device)
-    counts = _brick_counts(builder, field, brick)
-    if not labels:
-        return BrickLabels(counts)
-    return summarize_labels(*_label(field.numpy()), brick, counts)
+def label_brick(
+    builder,
+    brick: Brick,
+    device: str,
+    *,
+    labels: bool = True,
+    region_size=None,
+    buffers: FieldBuffers | None = None,
+) -> BrickLabels:
+    """First pass over one brick: field, counts before cleanup (and volumes per porosity
+    region of ``region_size`` mm), and (``labels``) its labels."""
+    field = _brick_field(builder, brick, device, buffers)
+    counts, regions = _brick_counts(builder, field, brick, region_size)
+    summary = BrickLabels(counts, regions=regions)
+    if labels:
+        host = field.numpy()
+        summary = summarize_labels(*_pieces(host), host.shape, brick, counts, regions)
+    _hand_back(buffers, field, device)
+    return summary
 
 
 @dataclass(frozen=True)
@@ -261,22 +325,42 @@ class Cleanup:
 
 
 def _components(n: int, edges: list) -> tuple[int, np.ndarray]:
-    """Connected components of ``n`` nodes joined by ``edges`` (list of (K, 2) int arrays)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    """Connected components of ``n`` nodes joined by ``edges`` (list of (K, 2) int arrays):
+    (count, (n,) int64 each node's component, numbered in the order of their smallest node,
+    as SciPy's ``connected_components`` numbers them), by union-find in one Warp CPU pass."""
+    from kernels import components as cc
+    from scaffold.runtime.device import warp
 
+    wp = warp()
+    if n == 0:
+        return 0, np.zeros(0, np.int64)
     e = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
-    graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
-    return connected_components(graph, directed=False)
+    if n >= 2**31:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+        return connected_components(graph, directed=False)
+    parent = wp.empty(n, dtype=int, device="cpu")
+    wp.launch(cc.iota_kernel, dim=n, outputs=[parent], device="cpu")
+    if len(e):
+        pairs = wp.array(np.ascontiguousarray(e, dtype=np.int32), dtype=int, device="cpu")
+        wp.launch(cc.unite_edges_kernel, dim=len(e), inputs=[pairs], outputs=[parent], device="cpu")
+    wp.launch(cc.flatten_kernel, dim=n, outputs=[parent], device="cpu")
+    root = parent.numpy()
+    first = root == np.arange(n)  # a component's root is its smallest node
+    number = np.cumsum(first) - 1
+    return int(number[-1]) + 1, number[root]
 
 
-def _plane_edges(upper: np.ndarray, ub: int, lower: np.ndarray, lb: int) -> np.ndarray:
-    """Label pairs meeting on shared rows (``upper``'s top, ``lower``'s bottom) as global
-    indices: label ``l`` (from 1) of a brick whose labels start at index ``base`` is
-    ``base + l - 1``."""
+def _plane_edges(upper: np.ndarray, ub: int, lower: np.ndarray, lb: int, ln: int) -> np.ndarray:
+    """Label pairs meeting on shared rows (``upper``'s top, ``lower``'s bottom, whose labels
+    go up to ``ln``) as global indices: label ``l`` (from 1) of a brick whose labels start at
+    index ``base`` is ``base + l - 1``."""
+    from scaffold.fields.islands import unique_pairs
+
     both = (upper > 0) & (lower > 0)
-    pairs = np.unique(np.stack([upper[both], lower[both]], 1).astype(np.int64), axis=0)
-    return pairs + np.array([ub - 1, lb - 1])
+    return unique_pairs(upper[both], lower[both], ln) + np.array([ub - 1, lb - 1])
 
 
 class LabelJoin:
@@ -300,8 +384,8 @@ class LabelJoin:
             p, ps, pv = self._prev
             rows = min(len(p.solid_top), len(r.solid_bottom))
             up, lo = slice(len(p.solid_top) - rows, None), slice(None, rows)
-            self.s_edges.append(_plane_edges(p.solid_top[up], ps, r.solid_bottom[lo], self.ns))
-            self.v_edges.append(_plane_edges(p.void_top[up], pv, r.void_bottom[lo], self.nv))
+            self.s_edges.append(_plane_edges(p.solid_top[up], ps, r.solid_bottom[lo], self.ns, ns))
+            self.v_edges.append(_plane_edges(p.void_top[up], pv, r.void_bottom[lo], self.nv, nv))
         self._prev = (r, self.ns, self.nv)
         self.kept.append(
             BrickLabels(
@@ -389,58 +473,77 @@ def _decide(results: list[BrickLabels], s_edges, v_edges, *, keep: bool) -> Clea
 
 
 def apply_flips(host: np.ndarray, solid, void, flips: Flips) -> bool:
-    """Flip a brick's field in place as untiled cleanup does; whether anything changed."""
+    """Flip a brick's field in place as untiled cleanup does (``solid``, ``void``: its
+    :class:`~scaffold.fields.islands.PhasePieces` before any flip); whether anything changed."""
+    from scaffold.fields.islands import set_runs
+
     if not flips.any:
         return False
-    remove = np.concatenate([[False], flips.remove])[solid]
-    fill = (
-        np.concatenate([[False], flips.refill])[solid] | np.concatenate([[False], flips.fill])[void]
-    )
-    host[remove] = np.maximum(np.abs(host[remove]), 1e-6)
-    host[fill] = -np.maximum(np.abs(host[fill]), 1e-6)
+    for pieces, flip, sign in (
+        (solid, flips.remove, 1.0),
+        (solid, flips.refill, -1.0),
+        (void, flips.fill, -1.0),
+    ):
+        if flip.any():
+            set_runs(host, pieces, flip[pieces.labels() - 1], sign)
     return True
 
 
-def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None):
-    """A brick's field with the cleanup applied: (field on the device, host copy, labels)."""
+def _cleaned_field(builder, brick: Brick, device: str, flips: Flips | None, buffers=None):
+    """A brick's field with the cleanup applied: (field on the device, host copy, its pieces
+    before the cleanup where they were needed: ``flips`` None (only counted) or any flip)."""
     from scaffold.runtime.device import warp
 
     wp = warp()
-    field = _brick_field(builder, brick, device)
+    field = _brick_field(builder, brick, device, buffers)
     host = field.numpy()
-    labelled = _label(host)
-    if flips is not None and apply_flips(host, labelled[0], labelled[2], flips):
+    pieces = None
+    if flips is None or flips.any:
+        pieces = _pieces(host)
+    if flips is not None and flips.any:
+        apply_flips(host, *pieces, flips)
         if not str(field.device).startswith("cpu"):
             field = wp.array(host, dtype=float, device=field.device)
-    return field, host, labelled
+    return field, host, pieces
 
 
-def count_brick(builder, brick: Brick, device: str, flips: Flips) -> np.ndarray:
-    """One brick's counts after the cleanup."""
-    field, _, _ = _cleaned_field(builder, brick, device, flips)
-    return _brick_counts(builder, field, brick)
+def count_brick(
+    builder, brick: Brick, device: str, flips: Flips, region_size=None, *, buffers=None
+):
+    """One brick's counts after the cleanup, and its volumes per porosity region (None
+    without ``region_size``)."""
+    field, _, _ = _cleaned_field(builder, brick, device, flips, buffers)
+    counts = _brick_counts(builder, field, brick, region_size)
+    _hand_back(buffers, field, device)
+    return counts
 
 
-def _level_task(brick: Brick, extra, *, builder, device: str, levels):
+def _level_task(brick: Brick, extra, *, builder, device: str, levels, buffers=None):
     """Level-search task: one brick's owned volumes at several levels, from the field's two
     terms (:meth:`~scaffold.generation.generate.UniformBuilder.level_counts`)."""
     terms = builder.terms(device, rows=brick.rows + brick.halo, z0=brick.e0)
     return builder.level_counts(terms, levels, row0=brick.halo, rows=brick.owned)
 
 
-def _label_task(brick: Brick, extra, *, builder, device: str, labels: bool):
+def _label_task(
+    brick: Brick, extra, *, builder, device: str, labels: bool, region_size, buffers=None
+):
     """First-pass task (module level, so Dask can ship it)."""
-    return label_brick(builder, brick, device, labels=labels)
+    return label_brick(
+        builder, brick, device, labels=labels, region_size=region_size, buffers=buffers
+    )
 
 
-def _count_task(brick: Brick, flips, *, builder, device: str):
-    """Recount task: one brick's counts after the cleanup."""
-    return count_brick(builder, brick, device, flips)
+def _count_task(brick: Brick, flips, *, builder, device: str, region_size, buffers=None):
+    """Recount task: one brick's counts (and region volumes) after the cleanup."""
+    return count_brick(builder, brick, device, flips, region_size, buffers=buffers)
 
 
-def _mesh_task(brick: Brick, flips, *, builder, device: str, mesher, region_size):
+def _mesh_task(brick: Brick, flips, *, builder, device: str, mesher, region_size, buffers=None):
     """Last-pass task: clean and mesh one brick."""
-    return mesh_brick(builder, brick, device, flips, mesher=mesher, region_size=region_size)
+    return mesh_brick(
+        builder, brick, device, flips, mesher=mesher, region_size=region_size, buffers=buffers
+    )
 
 
 @dataclass(frozen=True)
@@ -465,6 +568,7 @@ def mesh_brick(
     *,
     mesher: str | None = None,
     region_size=None,
+    buffers: FieldBuffers | None = None,
 ) -> BrickResult:
     """Last pass for one brick: field, cleanup (``flips``; None: islands kept and their labels
     returned), per-region counts (when ``region_size`` is given, mm), marching cubes."""
@@ -472,7 +576,7 @@ def mesh_brick(
     from scaffold.geometry.mesh import Mesh
     from scaffold.meshing.marching_cubes import marching_cubes
 
-    field, host, labelled = _cleaned_field(builder, brick, device, flips)
+    field, host, pieces = _cleaned_field(builder, brick, device, flips, buffers)
     regions = None
     if region_size is not None:
         regions = region_sums(
@@ -481,8 +585,8 @@ def mesh_brick(
         )[0]  # fmt: skip
     labels = None
     if flips is None:
-        labels = summarize_labels(*labelled, brick, None)
-    del labelled
+        labels = summarize_labels(*pieces, host.shape, brick, None)
+    del pieces
     core = host[brick.halo :]
     on_device = mesher in ("warp", "fused")
     mesh = marching_cubes(
@@ -492,10 +596,12 @@ def mesh_brick(
         z0=brick.z0,
         host=core,
     )
+    del core, host
+    _hand_back(buffers, field, device)
     # host arrays only: a brick's result may cross processes (Dask) and frees the GPU's copy;
-    # int64 faces, as the stitching's edge keys and offsets need (the fused mesher's are int32)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    return BrickResult(brick, Mesh(mesh.vertices, faces), regions, labels)
+    # the faces as the mesher made them (the fused mesher's int32 go to Warp and the STL
+    # writer without a copy)
+    return BrickResult(brick, Mesh(mesh.vertices, np.asarray(mesh.faces)), regions, labels)
 
 
 def iter_tiled(
@@ -524,7 +630,8 @@ def iter_tiled(
     devices : list of str, optional
         Run bricks on several devices at once (one worker each), e.g. every CUDA device.
     max_memory : float [bytes]
-        Budget for one brick in flight (each device / worker holds one).
+        Budget for one brick in flight (each device / worker holds one; on one device the mesh
+        pass meshes a brick while the caller holds the mesh before it).
     keep_islands : bool
         Keep loose solid pieces and closed pores (they are still counted).
     region_size : float or (3,) float [mm], optional
@@ -563,9 +670,11 @@ def iter_tiled(
     )
     t_calibrate = time.perf_counter() - t0
     pool = ThreadPoolExecutor(len(devs)) if client is None and len(devs) > 1 else None
+    buffers = FieldBuffers(most=len(devs))  # one field in flight per worker
 
-    def run(fn, chosen, extras, **kwargs):
-        """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order."""
+    def run(fn, chosen, extras, *, ahead: bool = False, **kwargs):
+        """``fn(brick, extra, builder=, device=, **kwargs)`` over ``chosen``, results in order;
+        on one device, ``ahead`` works out the next result while the caller uses this one."""
         if client is not None:
             shared = client.scatter(builder, broadcast=True, hash=False)
             futures = client.map(
@@ -579,19 +688,23 @@ def iter_tiled(
 
         def call(pair):
             b, extra = pair
-            return fn(b, extra, builder=builder, device=devs[b.index % len(devs)], **kwargs)
+            device = devs[b.index % len(devs)]
+            return fn(b, extra, builder=builder, device=device, buffers=buffers, **kwargs)
 
         pairs = list(zip(chosen, extras, strict=True))
-        return pool.map(call, pairs) if pool is not None else map(call, pairs)
+        if pool is not None:
+            return pool.map(call, pairs)
+        return _one_ahead(call, pairs) if ahead else map(call, pairs)
 
     try:
         t1 = time.perf_counter()
-        achieved, iterations, cleanup = settle_tiled(
+        achieved, iterations, cleanup, brick_regions = settle_tiled(
             builder,
             bricks,
             run,
             keep_islands=keep_islands,
             correct_regions=correct_regions,
+            region_size=region_size,
         )
         t_settle = time.perf_counter() - t1
         if achieved >= 1.0:
@@ -601,14 +714,17 @@ def iter_tiled(
         kept = LabelJoin()
         t2 = time.perf_counter()
         flips = [None] * len(bricks) if cleanup is None else cleanup.flips
-        tasks = run(_mesh_task, bricks, flips, mesher=mesher, region_size=region_size)
+        # the caller stitches and writes each mesh while the next brick is meshed; the region
+        # volumes are the last settle round's (the same fields, counted in the same pass)
+        tasks = run(_mesh_task, bricks, flips, ahead=True, mesher=mesher, region_size=None)
         for done, result in enumerate(tasks, start=1):
-            regions = regions + result.regions
+            brick_volumes = brick_regions[result.brick.index]
+            regions = regions + brick_volumes
             if result.labels is not None:
                 kept.add(result.labels)
             if progress is not None:
                 progress(done, len(bricks))
-            yield BrickResult(result.brick, result.mesh, result.regions)
+            yield BrickResult(result.brick, result.mesh, brick_volumes)
         if cleanup is None:
             cleanup = kept.cleanup(keep=True)
         del kept
@@ -640,7 +756,31 @@ def iter_tiled(
     }
 
 
-def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, correct_regions: bool):
+def _one_ahead(fn, items: list) -> Iterator:
+    """``fn`` over ``items`` in order, each result worked out in a thread while the caller
+    uses the previous one (two in flight at most)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as worker:
+        pending = worker.submit(fn, items[0]) if items else None
+        for item in items[1:]:
+            done = pending.result()
+            pending = worker.submit(fn, item)
+            yield done
+            del done
+        if pending is not None:
+            yield pending.result()
+
+
+def settle_tiled(
+    builder,
+    bricks: list[Brick],
+    run,
+    *,
+    keep_islands: bool,
+    correct_regions: bool,
+    region_size=None,
+):
     """:func:`scaffold.generation.generate.settle` brick by brick: each round labels every brick,
     decides the cleanup over the whole grid, recounts the bricks it changes and corrects the level
     (a uniform design's first correction solved from passes over the bricks' field terms, as
@@ -648,7 +788,9 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
 
     ``run(fn, bricks, extras, **kwargs)`` maps a task over bricks in order (threads, devices or
     Dask). Returns (achieved porosity, level corrections, the final :class:`Cleanup`, or None
-    where islands are kept: they are counted in the mesh pass).
+    where islands are kept: they are counted in the mesh pass; and each brick's volumes per
+    porosity region of ``region_size`` mm in the final round, counted in the same pass as the
+    porosity: the mesh pass's field is that round's, cleaned).
     """
     from scaffold.generation.generate import (
         MAX_LEVEL_CORRECTIONS,
@@ -668,9 +810,11 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
 
     while True:
         join = LabelJoin()
-        counts = []
-        for r in run(_label_task, bricks, none, labels=not keep_islands):
+        counts, regions = [], []
+        labelled = run(_label_task, bricks, none, labels=not keep_islands, region_size=region_size)
+        for r in labelled:
             counts.append(r.counts)
+            regions.append(r.regions)
             if not keep_islands:
                 join.add(r)
         cleanup = None
@@ -678,9 +822,12 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
             cleanup = join.cleanup()
             del join
             dirty = [b for b in bricks if cleanup.flips[b.index].any]
-            recounted = run(_count_task, dirty, [cleanup.flips[b.index] for b in dirty])
-            for b, c in zip(dirty, recounted, strict=True):
-                counts[b.index] = c
+            recounted = run(
+                _count_task, dirty, [cleanup.flips[b.index] for b in dirty],
+                region_size=region_size,
+            )  # fmt: skip
+            for b, (c, v) in zip(dirty, recounted, strict=True):
+                counts[b.index], regions[b.index] = c, v
         total = counts[0]
         for c in counts[1:]:
             total = total + c
@@ -689,7 +836,7 @@ def settle_tiled(builder, bricks: list[Brick], run, *, keep_islands: bool, corre
             correct_regions and region_error(builder) > REGION_TOLERANCE
         )
         if converged or iterations == MAX_LEVEL_CORRECTIONS:
-            return achieved, iterations, cleanup
+            return achieved, iterations, cleanup, regions
         if hasattr(builder, "solve_level") and not builder.level_passes:
             builder.solve_level(counts_at)  # uniform: as untiled, from the bricks' terms
         else:
@@ -727,11 +874,11 @@ class MeshStitch:
 
     def add(self, result: BrickResult) -> Mesh:
         """Measure one brick's mesh (the next in order); returns it moved to ``origin``."""
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
+        from scaffold.geometry.mesh import edge_uses, vertex_pieces
 
         mesh, b = result.mesh, result.brick
-        seams = brick_seams(mesh, self._z(b.z0), self._z(b.z1))
+        uses = edge_uses(mesh)
+        seams = _seams(mesh, uses, self._z(b.z0), self._z(b.z1))
         if self._prev_top is not None and not np.array_equal(self._prev_top, seams.bottom):
             self.closed = False
         if seams.stray or seams.overused:
@@ -740,20 +887,15 @@ class MeshStitch:
         self.euler += seams.euler
         self.triangles += len(mesh.faces)
         # bodies: the brick's pieces, joined to the previous brick's through the bottom plane
-        f = np.asarray(mesh.faces, np.int64)
-        nv = len(mesh.vertices)
-        used = np.zeros(nv, bool)
-        used[f.ravel()] = True
-        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-        graph = coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), (nv, nv))
-        _, comp = connected_components(graph, directed=False)
-        _, comp = np.unique(comp[used], return_inverse=True)  # pieces of used vertices only
-        full = np.full(nv, -1, np.int64)
-        full[used] = comp + self._pieces
-        self._pieces += int(comp.max()) + 1 if len(comp) else 0
+        used = uses.used
         z = mesh.vertices[:, 2]
         keys = _vertex_keys(mesh.vertices)
         bottom = np.flatnonzero(used & (z == self._z(b.z0))) if b.z0 > 0 else np.zeros(0, int)
+        top = np.flatnonzero(used & (z == self._z(b.z1)))
+        pieces, piece = vertex_pieces(mesh, used, at=np.concatenate([bottom, top]))
+        piece += self._pieces
+        piece_bottom, piece_top = piece[: len(bottom)], piece[len(bottom) :]
+        self._pieces += pieces
         self.vertices += int(len(mesh.vertices)) - len(bottom)
         if len(bottom):
             if self._prev_keys is None:
@@ -764,10 +906,9 @@ class MeshStitch:
                 hit = self._prev_keys[at] == keys[bottom]
                 if not hit.all():
                     self.closed = False
-                self._joins.append(np.stack([self._prev_comp[at[hit]], full[bottom[hit]]], 1))
-        top = np.flatnonzero(used & (z == self._z(b.z1)))
+                self._joins.append(np.stack([self._prev_comp[at[hit]], piece_bottom[hit]], 1))
         order = np.argsort(keys[top], kind="stable")
-        self._prev_keys, self._prev_comp = keys[top][order], full[top][order]
+        self._prev_keys, self._prev_comp = keys[top][order], piece_top[order]
         if any(self.origin):
             mesh = mesh.translated(self.origin)
         self.area += mesh.area_mm2
@@ -862,27 +1003,24 @@ def _edge_keys(mesh: Mesh, edges: np.ndarray) -> np.ndarray:
 
 
 def brick_seams(mesh: Mesh, z_bottom: float, z_top: float) -> Seams:
-    """Open edges of one brick's mesh, sorted by plane, and its Euler characteristic."""
-    f = mesh.faces
-    if len(f) == 0:
-        empty = np.zeros(0, np.dtype((np.void, 24)))
-        return Seams(empty, empty, 0, 0, 0)
-    nv = len(mesh.vertices)
-    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
-    und = np.minimum(a, b) * nv + np.maximum(a, b)
-    keys, counts = np.unique(und, return_counts=True)
-    used = np.unique(f)
-    euler = len(used) - len(keys) + len(f)
-    open_keys = keys[counts == 1]
-    edges = np.stack([open_keys // nv, open_keys % nv], 1)
-    z = mesh.vertices[edges][:, :, 2]
+    """Open edges of one brick's mesh, sorted by plane, and its Euler characteristic (edges
+    counted without sorting them, :func:`~scaffold.geometry.mesh.edge_uses`; only the few
+    open edges get sorted keys)."""
+    from scaffold.geometry.mesh import edge_uses
+
+    return _seams(mesh, edge_uses(mesh), z_bottom, z_top)
+
+
+def _seams(mesh: Mesh, uses, z_bottom: float, z_top: float) -> Seams:
+    """:func:`brick_seams` from the mesh's :class:`~scaffold.geometry.mesh.EdgeUses`."""
+    z = mesh.vertices[uses.open][:, :, 2]
     on_bottom = (z == np.float32(z_bottom)).all(1)
     on_top = (z == np.float32(z_top)).all(1)
     stray = int(np.count_nonzero(~(on_bottom | on_top)))
     return Seams(
-        _edge_keys(mesh, edges[on_bottom]),
-        _edge_keys(mesh, edges[on_top]),
+        _edge_keys(mesh, uses.open[on_bottom]),
+        _edge_keys(mesh, uses.open[on_top]),
         stray,
-        int(np.count_nonzero(counts > 2)),
-        int(euler),
+        uses.overused,
+        uses.euler_number(len(mesh.faces)),
     )

@@ -32,10 +32,14 @@ def _unit_normals(tri: np.ndarray) -> np.ndarray:
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
 
-def stl_records(mesh: Mesh) -> np.ndarray:
-    """Binary-STL records (normal, three corners, attribute) of ``mesh``: one Warp CPU pass
-    fills the 12 floats of every record (about 6x NumPy's gathers and cross products)."""
-    rec = np.zeros(len(mesh.faces), dtype=STL_RECORD)
+def stl_records(mesh: Mesh, *, out: np.ndarray | None = None) -> np.ndarray:
+    """Binary-STL records (normal, three corners, attribute) of ``mesh``: Warp CPU passes over
+    ranges of the faces (one per core) fill the 12 floats of every record in place (about 6x
+    NumPy's gathers and cross products). ``out``: (F,) ``STL_RECORD`` records to fill (their
+    attributes left as they are, 0 in a buffer made with ``np.zeros``) instead of new ones."""
+    rec = np.zeros(len(mesh.faces), dtype=STL_RECORD) if out is None else out
+    if len(rec) != len(mesh.faces):
+        raise ValueError(f"{len(rec)} records for {len(mesh.faces)} faces")
     if len(mesh.faces) == 0:
         return rec
     if len(mesh.vertices) >= 2**31:
@@ -45,15 +49,23 @@ def stl_records(mesh: Mesh) -> np.ndarray:
         return rec
     from kernels.meshes import stl_rows
     from scaffold.geometry.mesh import host_warp_arrays
-    from scaffold.runtime.device import warp
+    from scaffold.runtime.device import split_launch, warp
 
     wp = warp()
     points, faces = host_warp_arrays(mesh.vertices, mesh.faces)
-    rows = wp.empty((len(mesh.faces), 12), dtype=float, device="cpu")
-    wp.launch(stl_rows, dim=len(mesh.faces), inputs=[points, faces], outputs=[rows], device="cpu")
-    # the records' 12 floats as an unaligned (F, 12) view: one strided copy
-    floats = np.ndarray((len(rec), 12), dtype="<f4", buffer=rec, strides=(STL_RECORD.itemsize, 4))
-    floats[:] = rows.numpy()
+    # the records' 12 floats as an unaligned (F, 12) view the kernel writes into
+    rows = wp.array(
+        ptr=rec.ctypes.data, shape=(len(rec), 12), strides=(STL_RECORD.itemsize, 4), dtype=float,
+        device="cpu",
+    )  # fmt: skip
+
+    def part(lo: int, hi: int) -> None:
+        wp.launch(
+            stl_rows, dim=hi - lo, inputs=[points, faces[lo:hi]], outputs=[rows[lo:hi]],
+            device="cpu",
+        )  # fmt: skip
+
+    split_launch(part, len(rec), stl_rows, "cpu", most=max(1, len(rec) // 65536))
     return rec
 
 
@@ -76,19 +88,35 @@ def _opened(path, outputs: OutputSet | None):
 def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
     """Write a binary STL piece by piece; yields ``add(mesh)``. The triangle count in the header
     is patched at the end; the file appears only when the block finishes (atomic), or with the
-    rest of ``outputs`` (:func:`scaffold.io.files.output_set`) when given."""
-    with _opened(path, outputs) as fh:
+    rest of ``outputs`` (:func:`scaffold.io.files.output_set`) when given. What is written goes
+    to the disk as it comes (``fdatasync`` in a thread beside the writer), so the final sync
+    of a file of gigabytes waits for its last pieces only."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with _opened(path, outputs) as fh, ThreadPoolExecutor(1) as flusher:
         fh.write(stl_header())
         fh.write(np.uint32(0).tobytes())
         total = [0]
+        buffer = []  # one block of records, filled again for each part (no new pages)
+        syncing = []
 
         def add(mesh: Mesh) -> None:
             for start in range(0, len(mesh.faces), 1 << 20):
                 part = Mesh(mesh.vertices, mesh.faces[start : start + (1 << 20)])
-                fh.write(stl_records(part).tobytes())
+                if not buffer:
+                    buffer.append(np.zeros(1 << 20, dtype=STL_RECORD))
+                rec = stl_records(part, out=buffer[0][: len(part.faces)])
+                fh.write(memoryview(rec).cast("B"))  # the bytes, not a copy
             total[0] += len(mesh.faces)
+            if not syncing or syncing[-1].done():
+                if syncing:
+                    syncing[-1].result()  # raises what the last sync met
+                fh.flush()
+                syncing[:] = [flusher.submit(os.fdatasync, fh.fileno())]
 
         yield add
+        for pending in syncing:
+            pending.result()
         if total[0] >= 2**32:
             raise ValueError(f"{total[0]:,} triangles do not fit a binary STL (at most 2^32 - 1)")
         fh.seek(80)
@@ -101,9 +129,11 @@ def write_stl(mesh: Mesh, fh) -> None:
     fh.write(stl_header())
     fh.write(np.uint32(len(mesh.faces)).tobytes())
     step = 1 << 20
+    buffer = np.zeros(min(step, len(mesh.faces)), dtype=STL_RECORD)  # filled again per part
     for start in range(0, len(mesh.faces), step):
         part = Mesh(mesh.vertices, mesh.faces[start : start + step])
-        fh.write(memoryview(stl_records(part)).cast("B"))  # the records' bytes, not a copy
+        rec = stl_records(part, out=buffer[: len(part.faces)])
+        fh.write(memoryview(rec).cast("B"))  # the records' bytes, not a copy
 
 
 def write_stl_ascii(mesh: Mesh, fh) -> None:

@@ -320,6 +320,8 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
 
     from kernels.imaging import paint_spheres_sorted
 
+    if not len(radii):
+        return
     wp = warp()
     nz = target.shape[0]
     free_w, links_w = paint_free_blocks(target)
@@ -328,8 +330,6 @@ def _paint_sorted_cpu(centres, radii, target, vox, radius_map) -> None:
     slabs = max(1, min(os.cpu_count() or 1, PAINT_THREADS, -(-nz // (4 * b))))
     per_slab = -(-nz // slabs)  # ceil
     step = -(-per_slab // b) * b  # slab height, rounded up to a multiple of the block
-    if not len(radii):
-        return
     # every slab walks all the spheres (the kernel clips each to its planes and skips those
     # that do not reach them): cheaper than selecting and copying each slab's
     centres_w = wp.array(np.ascontiguousarray(centres, dtype=np.int32), dtype=wp.vec3i,

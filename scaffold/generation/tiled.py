@@ -409,14 +409,6 @@ class LabelJoin:
         return _decide(self.kept, self.s_edges, self.v_edges, keep=keep)
 
 
-def find_cleanup(results, *, keep: bool = False) -> Cleanup:
-    """:class:`Cleanup` of the bricks' :class:`BrickLabels` (an iterable, in brick order)."""
-    join = LabelJoin()
-    for r in results:
-        join.add(r)
-    return join.cleanup(keep=keep)
-
-
 def _decide(results: list[BrickLabels], s_edges, v_edges, *, keep: bool) -> Cleanup:
     ns = [len(r.solid_sizes) for r in results]
     nv = [len(r.void_sizes) for r in results]

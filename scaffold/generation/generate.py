@@ -500,7 +500,6 @@ def generate(
     -------
     Result
     """
-    from scaffold.fields.solid import region_porosity
     from scaffold.geometry.mesh import check_mesh
     from scaffold.meshing.marching_cubes import default_mesher, marching_cubes
     from scaffold.runtime.device import resolve_device, warp
@@ -525,15 +524,16 @@ def generate(
 
     t = stage("field")
     wp = warp()
-    settled = settle(builder, dev, keep_islands=keep_islands, correct_regions=correct_regions)
-    field_arr, host, islands, achieved, iterations = settled
+    settled = settle(
+        builder, dev, region_size, keep_islands=keep_islands, correct_regions=correct_regions
+    )
+    field_arr, host, islands, achieved, iterations, regions = settled
     wp.synchronize_device(dev)
     timings["islands"] = builder.islands_time
     timings["field"] = time.perf_counter() - t - timings["islands"]
     if achieved >= 1.0:
         raise ValueError("the design has no solid inside the domain; make the domain larger")
     check_porosity_met(builder, achieved, iterations)
-    regions = region_porosity(field_arr, domain, grid, builder.target, region_size)
 
     t = stage("mesh")
     if host is None and (mesher or default_mesher(dev)) != "fused":
@@ -634,11 +634,19 @@ def _labels_on_device(device) -> bool:
     return LABEL_ON_DEVICE and str(device).startswith("cuda")
 
 
-def settle(builder, device: str, *, keep_islands: bool = False, correct_regions: bool = False):
+def settle(
+    builder,
+    device: str,
+    region_size,
+    *,
+    keep_islands: bool = False,
+    correct_regions: bool = False,
+):
     """Evaluate, clean and correct until the voxel porosity meets the target.
 
     Each round evaluates the field, removes loose pieces and fills closed pores (so the
-    correction sees the final solid) and measures the porosity, until within tolerance or
+    correction sees the final solid) and measures the porosity with the porosity per
+    ``region_size`` (mm) region in the same pass, until within tolerance or
     ``MAX_LEVEL_CORRECTIONS``. Where a uniform design's calibrated level misses, the level is
     solved on the grid from one evaluation of the field's two terms (:func:`solve_level`: the
     raw field's voxel porosity on target to 1e-8) and the field formed from them at it.
@@ -654,8 +662,11 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
     islands : Islands
     achieved : float
     iterations : int
+    regions : RegionPorosity
+        The final field's porosity per ``region_size`` region (the report's).
     """
     from scaffold.fields.islands import remove_islands
+    from scaffold.fields.solid import RegionPorosity, region_grid
     from scaffold.runtime.device import warp
 
     wp = warp()
@@ -680,12 +691,16 @@ def settle(builder, device: str, *, keep_islands: bool = False, correct_regions:
             if moved and (islands.count or islands.cavities) and islands.removed:
                 field_arr = wp.array(host, dtype=float, device=device)
         builder.islands_time += time.perf_counter() - t_islands
-        achieved = builder.measure(field_arr)
+        sums, region_sums = builder.counts_and_regions(field_arr, region_size)
+        achieved = builder.achieved(sums)
         converged = abs(achieved - builder.target_mean) <= POROSITY_TOLERANCE and not (
             correct_regions and _region_error(builder) > REGION_TOLERANCE
         )
         if converged or iterations == MAX_LEVEL_CORRECTIONS:
-            return field_arr, host, islands, achieved, iterations
+            regions = RegionPorosity.from_sums(
+                np.asarray(region_sums), *region_grid(builder.domain, region_size)
+            )
+            return field_arr, host, islands, achieved, iterations, regions
         if hasattr(builder, "solve_level") and not builder.level_passes:
             # uniform and off target: the level from one evaluation of the field's terms, and
             # the field formed at it

@@ -84,39 +84,70 @@ def _opened(path, outputs: OutputSet | None):
             yield fh
 
 
+class _SyncBehind:
+    """Send what is written to ``fh`` to the disk as it comes: after each :meth:`wrote`, an
+    ``fdatasync`` in a thread beside the writer once the previous one is done, so the writer
+    never waits for the disk and the final sync of a big file waits for its last pieces only.
+    ``fh`` without a file descriptor (an in-memory buffer) is not synced."""
+
+    def __init__(self, fh, pool):
+        self.fh, self.pool, self.pending = fh, pool, None
+        try:
+            self.fd = fh.fileno()
+        except (AttributeError, OSError, ValueError):
+            self.fd = None
+
+    def wrote(self) -> None:
+        if self.fd is None:
+            return
+        if self.pending is None or self.pending.done():
+            if self.pending is not None:
+                self.pending.result()  # raises what the last sync met
+            self.fh.flush()
+            self.pending = self.pool.submit(os.fdatasync, self.fd)
+
+    def finish(self) -> None:
+        if self.pending is not None:
+            self.pending.result()
+
+
+def _write_records(mesh: Mesh, fh, buffer: list, sync: _SyncBehind) -> None:
+    """``mesh``'s binary-STL records in parts of 2^20 faces: one block of records (kept in
+    ``buffer``, filled again for each part, so no new pages) written as bytes, not copied."""
+    step = 1 << 20
+    if buffer and len(buffer[0]) < min(step, len(mesh.faces)):
+        buffer.clear()  # a bigger part than the block made for an earlier one
+    for start in range(0, len(mesh.faces), step):
+        part = Mesh(mesh.vertices, mesh.faces[start : start + step])
+        if not buffer:
+            buffer.append(np.zeros(min(step, len(mesh.faces)), dtype=STL_RECORD))
+        rec = stl_records(part, out=buffer[0][: len(part.faces)])
+        fh.write(memoryview(rec).cast("B"))
+        sync.wrote()
+
+
 @contextlib.contextmanager
 def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
     """Write a binary STL piece by piece; yields ``add(mesh)``. The triangle count in the header
     is patched at the end; the file appears only when the block finishes (atomic), or with the
     rest of ``outputs`` (:func:`scaffold.io.files.output_set`) when given. What is written goes
-    to the disk as it comes (``fdatasync`` in a thread beside the writer), so the final sync
-    of a file of gigabytes waits for its last pieces only."""
+    to the disk as it comes (:class:`_SyncBehind`), so the final sync of a file of gigabytes
+    waits for its last pieces only."""
     from concurrent.futures import ThreadPoolExecutor
 
     with _opened(path, outputs) as fh, ThreadPoolExecutor(1) as flusher:
         fh.write(stl_header())
         fh.write(np.uint32(0).tobytes())
         total = [0]
-        buffer = []  # one block of records, filled again for each part (no new pages)
-        syncing = []
+        buffer = [np.zeros(1 << 20, dtype=STL_RECORD)]  # pages touched only as parts use them
+        sync = _SyncBehind(fh, flusher)
 
         def add(mesh: Mesh) -> None:
-            for start in range(0, len(mesh.faces), 1 << 20):
-                part = Mesh(mesh.vertices, mesh.faces[start : start + (1 << 20)])
-                if not buffer:
-                    buffer.append(np.zeros(1 << 20, dtype=STL_RECORD))
-                rec = stl_records(part, out=buffer[0][: len(part.faces)])
-                fh.write(memoryview(rec).cast("B"))  # the bytes, not a copy
+            _write_records(mesh, fh, buffer, sync)
             total[0] += len(mesh.faces)
-            if not syncing or syncing[-1].done():
-                if syncing:
-                    syncing[-1].result()  # raises what the last sync met
-                fh.flush()
-                syncing[:] = [flusher.submit(os.fdatasync, fh.fileno())]
 
         yield add
-        for pending in syncing:
-            pending.result()
+        sync.finish()
         if total[0] >= 2**32:
             raise ValueError(f"{total[0]:,} triangles do not fit a binary STL (at most 2^32 - 1)")
         fh.seek(80)
@@ -125,15 +156,15 @@ def stl_stream(path: str | os.PathLike, *, outputs: OutputSet | None = None):
 
 
 def write_stl(mesh: Mesh, fh) -> None:
-    """Binary STL."""
+    """Binary STL, sent to the disk as it is written (:class:`_SyncBehind`)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     fh.write(stl_header())
     fh.write(np.uint32(len(mesh.faces)).tobytes())
-    step = 1 << 20
-    buffer = np.zeros(min(step, len(mesh.faces)), dtype=STL_RECORD)  # filled again per part
-    for start in range(0, len(mesh.faces), step):
-        part = Mesh(mesh.vertices, mesh.faces[start : start + step])
-        rec = stl_records(part, out=buffer[: len(part.faces)])
-        fh.write(memoryview(rec).cast("B"))  # the records' bytes, not a copy
+    with ThreadPoolExecutor(1) as flusher:
+        sync = _SyncBehind(fh, flusher)
+        _write_records(mesh, fh, [], sync)
+        sync.finish()
 
 
 def write_stl_ascii(mesh: Mesh, fh) -> None:

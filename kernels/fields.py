@@ -11,7 +11,7 @@ import math
 import warp as wp
 
 from kernels.domains import DOMAINS
-from kernels.surfaces import KINDS, SURFACES
+from kernels.surfaces import KINDS, SEPARABLE, SURFACES, axis_terms
 
 TWO_PI = 2.0 * math.pi
 
@@ -58,6 +58,23 @@ def sweep_end(rows: bool):
     return _row_end if rows else _node_end
 
 
+@wp.kernel
+def axis_table_kernel(
+    origin: wp.vec3, spacing: wp.vec3, inv_cell: wp.vec3, table: wp.array(dtype=wp.vec4)
+):
+    """``table[k]``: :func:`kernels.surfaces.axis_terms` of grid column ``k``'s ``X = 2 pi x /
+    a``, computed as the grid kernels compute it (so bitwise their values)."""
+    k = wp.tid()
+    q = wp.cw_mul(node_position(0, 0, k, origin, spacing), inv_cell) * TWO_PI
+    table[k] = axis_terms(q[0])
+
+
+def sweeps_table(surface: str, rows: bool) -> bool:
+    """Whether a grid kernel of ``surface`` reads the x terms from :func:`axis_table_kernel`'s
+    table: on the CPU's rows (``rows``) for a separable surface."""
+    return rows and surface in SEPARABLE
+
+
 @functools.cache
 def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False):
     """Kernel writing the solid function ``max(kind(phi(q), level), sdf * sdf_scale)``.
@@ -66,18 +83,22 @@ def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False)
     index of the launch's first row), ``zw: int`` (row of ``field`` it is written to: ``z0``
     for a whole-grid array, 0 for a brick's own array), ``inv_cell: vec3 [1/mm]``,
     ``level: float``, ``terms: array2d``, ``size: vec3 [mm]`` (domain), ``mesh:
-    uint64``, ``sdf_scale: float [1/mm]``; output ``field: array3d float32 [z, y, x]``.
+    uint64``, ``sdf_scale: float [1/mm]``, ``xaxis: array vec4`` (:func:`axis_table_kernel`
+    of the grid's columns where :func:`sweeps_table`, else unread); output ``field: array3d
+    float32 [z, y, x]``.
     Values within ``1e-3 * sdf_scale * h`` of zero are set to that (void), so no mesh vertex
     lands on a node and no two vertices coincide.
 
     One thread per node, launched over ``field.shape``; with ``rows``, one thread per (z, y)
     row sweeping x, launched over ``(nz, ny, 1)`` (:func:`sweep_end`; the CPU's form: the same
-    values, and the compiler keeps a row's y and z terms out of the sweep, several times fewer
-    sines).
+    values, the row's y and z terms computed once, and a separable surface's x terms read from
+    ``xaxis``, so a node costs a few products instead of its sines).
     """
     surf = SURFACES[surface]
     solid = KINDS[kind]
     sdf = DOMAINS[domain]
+    table = sweeps_table(surface, rows)
+    combine = SEPARABLE.get(surface)
 
     @wp.kernel(module="unique")
     def solid_field(
@@ -91,16 +112,28 @@ def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False)
         size: wp.vec3,
         mesh: wp.uint64,
         sdf_scale: float,
+        xaxis: wp.array(dtype=wp.vec4),
         field: wp.array3d(dtype=float),
     ):
         t, j, k0 = wp.tid()
-        for k in range(k0, wp.static(sweep_end(rows))(k0, field.shape[2])):
-            p = node_position(t + z0, j, k, origin, spacing)
-            q = wp.cw_mul(p, inv_cell) * TWO_PI
-            f = wp.static(solid)(wp.static(surf)(q, terms), level)
-            field[t + zw, j, k] = close_against(
-                f, wp.static(sdf)(p, size, mesh), sdf_scale, spacing[0]
-            )
+        if wp.static(table):
+            q0 = wp.cw_mul(node_position(t + z0, j, 0, origin, spacing), inv_cell) * TWO_PI
+            ay = axis_terms(q0[1])
+            az = axis_terms(q0[2])
+            for k in range(field.shape[2]):
+                p = node_position(t + z0, j, k, origin, spacing)
+                f = wp.static(solid)(wp.static(combine)(xaxis[k], ay, az), level)
+                field[t + zw, j, k] = close_against(
+                    f, wp.static(sdf)(p, size, mesh), sdf_scale, spacing[0]
+                )
+        else:
+            for k in range(k0, wp.static(sweep_end(rows))(k0, field.shape[2])):
+                p = node_position(t + z0, j, k, origin, spacing)
+                q = wp.cw_mul(p, inv_cell) * TWO_PI
+                f = wp.static(solid)(wp.static(surf)(q, terms), level)
+                field[t + zw, j, k] = close_against(
+                    f, wp.static(sdf)(p, size, mesh), sdf_scale, spacing[0]
+                )
 
     return solid_field
 
@@ -210,14 +243,16 @@ def lattice_terms_kernel(surface: str, kind: str, domain: str, rows: bool = Fals
     domain's signed distance (mm), so the solid function at any level can be formed from them.
 
     Parameters: as :func:`solid_field_kernel` without ``level`` and ``sdf_scale`` (``origin``,
-    ``spacing``, ``z0``, ``zw``, ``inv_cell``, ``terms``, ``size``, ``mesh``); outputs
-    ``lattice: array3d float32`` and ``distance: array3d float32 [mm]``. ``lattice - level``
-    is bitwise the solid kind's value at ``level``. ``rows``: one thread per (z, y) row, as
-    :func:`solid_field_kernel`'s.
+    ``spacing``, ``z0``, ``zw``, ``inv_cell``, ``terms``, ``size``, ``mesh``, ``xaxis``);
+    outputs ``lattice: array3d float32`` and ``distance: array3d float32 [mm]``. ``lattice -
+    level`` is bitwise the solid kind's value at ``level``. ``rows``: one thread per (z, y)
+    row, as :func:`solid_field_kernel`'s.
     """
     surf = SURFACES[surface]
     solid = KINDS[kind]
     sdf = DOMAINS[domain]
+    table = sweeps_table(surface, rows)
+    combine = SEPARABLE.get(surface)
 
     @wp.kernel(module="unique")
     def lattice_terms(
@@ -229,15 +264,26 @@ def lattice_terms_kernel(surface: str, kind: str, domain: str, rows: bool = Fals
         terms: wp.array2d(dtype=float),
         size: wp.vec3,
         mesh: wp.uint64,
+        xaxis: wp.array(dtype=wp.vec4),
         lattice: wp.array3d(dtype=float),
         distance: wp.array3d(dtype=float),
     ):
         t, j, k0 = wp.tid()
-        for k in range(k0, wp.static(sweep_end(rows))(k0, lattice.shape[2])):
-            p = node_position(t + z0, j, k, origin, spacing)
-            q = wp.cw_mul(p, inv_cell) * TWO_PI
-            lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
-            distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
+        if wp.static(table):
+            q0 = wp.cw_mul(node_position(t + z0, j, 0, origin, spacing), inv_cell) * TWO_PI
+            ay = axis_terms(q0[1])
+            az = axis_terms(q0[2])
+            for k in range(lattice.shape[2]):
+                p = node_position(t + z0, j, k, origin, spacing)
+                phi = wp.static(combine)(xaxis[k], ay, az)
+                lattice[t + zw, j, k] = wp.static(solid)(phi, 0.0)
+                distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
+        else:
+            for k in range(k0, wp.static(sweep_end(rows))(k0, lattice.shape[2])):
+                p = node_position(t + z0, j, k, origin, spacing)
+                q = wp.cw_mul(p, inv_cell) * TWO_PI
+                lattice[t + zw, j, k] = wp.static(solid)(wp.static(surf)(q, terms), 0.0)
+                distance[t + zw, j, k] = wp.static(sdf)(p, size, mesh)
 
     return lattice_terms
 

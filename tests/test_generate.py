@@ -239,34 +239,44 @@ def test_meshers_agree(mesher):
     assert got["surface_area_mm2"] == pytest.approx(ref["surface_area_mm2"], rel=2e-3)
 
 
-def test_threaded_cpu_launch_is_bitwise_single_launch():
+@pytest.mark.parametrize(
+    "surface, kind", [("gyroid", "network"), ("lidinoid", "sheet"), ("rod", "network"),
+                      ("iwp", "sheet"), ("fischer-koch-s", "network"), ("periodic", "network")],
+)  # fmt: skip
+def test_threaded_cpu_rows_are_bitwise_one_thread_per_node(surface, kind):
+    """The CPU's threaded row sweep (a separable surface's x terms from the column table) is
+    bitwise one launch of a thread per node evaluating the surface's own function."""
     from kernels.fields import solid_field_kernel
     from scaffold.fields.solid import launch_z, solid_field, terms_array
     from scaffold.runtime.device import warp
 
     wp = warp()
-    lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.5)
-    domain = Domain.box(5.0, 5.0, 5.0)
+    terms = ((1.0, 1.0, 1.0, 0.0, 1.0, 0.3), (0.5, 0.0, 2.0, 1.0, 1.0, 0.0))
+    terms = terms if surface == "periodic" else ()
+    lattice = Lattice(surface=surface, kind=kind, porosity=0.5, cell_size=(2.5, 2.0, 1.5),
+                      terms=terms)  # fmt: skip
+    domain = Domain.cylinder(5.0, 4.0)
     grid = Grid.covering(domain, voxel=0.1)
-    threaded = solid_field(lattice, domain, grid, level=-0.5).numpy()
+    threaded = solid_field(lattice, domain, grid, level=0.3).numpy()
     single = wp.empty(grid.shape, dtype=float)
     launch_z(
-        solid_field_kernel("gyroid", "network", "box"),
+        solid_field_kernel(surface, kind, "cylinder"),
         grid.shape,
         [wp.vec3(*grid.origin), wp.vec3(grid.voxel, grid.voxel, grid.voxel)],
         [
-            wp.vec3(0.4, 0.4, 0.4),
-            -0.5,
-            terms_array((), "cpu"),
-            wp.vec3(5.0, 5.0, 5.0),
+            wp.vec3(1 / 2.5, 1 / 2.0, 1 / 1.5),
+            0.3,
+            terms_array(terms, "cpu"),
+            wp.vec3(5.0, 5.0, 4.0),
             wp.uint64(0),
-            2 * np.pi / 2.5,
+            2 * np.pi / 1.5,
+            wp.zeros(1, dtype=wp.vec4),  # the per-node form computes its own x terms
         ],
         [single],
         "cpu",
         threads=1,
     )
-    np.testing.assert_array_equal(threaded, single.numpy())
+    np.testing.assert_array_equal(threaded.view(np.uint32), single.numpy().view(np.uint32))
 
 
 def test_written_files_get_the_usual_permissions(small_mesh, tmp_path):

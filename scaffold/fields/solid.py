@@ -116,6 +116,28 @@ def launch_z(
             o.assign(sum(p[k].numpy() for p in parts))
 
 
+def x_axis_table(lattice: Lattice, grid: Grid, device):
+    """The x terms of ``lattice``'s surface for each grid column
+    (:func:`kernels.fields.axis_table_kernel`, ``(nx,)`` vec4) where the grid kernels on
+    ``device`` read them (:func:`kernels.fields.sweeps_table`: a separable surface on the
+    CPU), else a one-element placeholder they do not read."""
+    from kernels.fields import axis_table_kernel, sweeps_table
+
+    wp = warp()
+    if not sweeps_table(lattice.surface, str(device).startswith("cpu")):
+        return wp.zeros(1, dtype=wp.vec4, device=device)
+    table = wp.empty(grid.shape[2], dtype=wp.vec4, device=device)
+    wp.launch(
+        axis_table_kernel,
+        dim=grid.shape[2],
+        inputs=[_vec3(grid.origin), _vec3((grid.voxel,) * 3),
+                _vec3([1.0 / a for a in lattice.cell_size])],
+        outputs=[table],
+        device=device,
+    )  # fmt: skip
+    return table
+
+
 def _launch_grid(kernel_for, shape, head, tail, outputs, device, *, z0: int = 0):
     """:func:`launch_z` of a grid kernel ``kernel_for(rows)`` (:func:`kernels.fields.sweep_end`)
     over a ``shape`` grid: on the CPU with ``rows``, one thread per (z, y) row (each thread's
@@ -400,6 +422,7 @@ def solid_field(
             size,
             mesh,
             2.0 * math.pi / min(lattice.cell_size),
+            x_axis_table(lattice, grid, out.device),
         ],
         [out],
         out.device,
@@ -441,6 +464,7 @@ def lattice_terms(
             terms_array(lattice.terms, dev),
             size,
             mesh,
+            x_axis_table(lattice, grid, dev),
         ],
         [a, d],
         dev,

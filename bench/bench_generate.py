@@ -11,6 +11,13 @@ area / volume checks. Warp's module cache is warmed first; each timing is the be
     python bench/bench_generate.py --nodes 128 200 --repeat 2
     python bench/bench_generate.py --domain-cost --nodes 256 --repeat 1   # issue 21: STL domain
     python bench/bench_generate.py --fresh --hide-vtk --nodes 128 320 512  # issue 21: plain install
+    python bench/bench_generate.py --stages --nodes 320 512 --repeat 2   # issue 21: per stage
+
+``--stages`` times each of our stages against the fastest library doing that stage on the same
+input in the same process (the field with NumPy and its level as a quantile; loose pieces and
+closed pores with SciPy's labelling; marching cubes with scikit-image and VTK's flying edges on
+our field; trimesh's watertight / winding / Euler / body / area / volume on our mesh; trimesh's
+STL export of our mesh).
 
 ``--fresh`` runs every case in a fresh interpreter (wall time with imports and start-up, CPU
 time, peak RSS); ``--hide-vtk`` makes VTK unimportable in the runs, as on a plain ``pip install``
@@ -247,6 +254,120 @@ def fresh(nodes: list[int], repeat: int, *, hide_vtk: bool, mesher: str | None) 
             )
 
 
+def _library_stages(
+    nodes: int,
+    field: np.ndarray,
+    mesh,
+    tmp: Path,
+    size: float = 10.0,
+    cell: float = 2.5,
+    porosity: float = 0.7,
+) -> dict[str, dict[str, float]]:
+    """Per stage, the seconds of each library doing it (see ``--stages``): the field and its
+    level with NumPy; the cleanup's labels with SciPy on ``field``; marching cubes of
+    ``field`` with scikit-image and VTK; trimesh's checks and STL export of ``mesh``."""
+    import trimesh
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    out: dict[str, dict[str, float]] = {}
+
+    def timed(stage, name, fn):
+        t = time.perf_counter()
+        fn()
+        out.setdefault(stage, {})[name] = time.perf_counter() - t
+
+    def numpy_field():
+        h = size / (nodes - 3)
+        x = -h + h * np.arange(nodes, dtype=np.float32)
+        q = (2 * np.pi / cell) * x
+        s, c = np.sin(q), np.cos(q)
+        phi = s[None, None, :] * c[None, :, None] + s[None, :, None] * c[:, None, None]
+        phi += s[:, None, None] * c[None, None, :]
+        d = np.abs(x - size / 2) - size / 2
+        sdf = np.maximum(np.maximum(d[:, None, None], d[None, :, None]), d[None, None, :])
+        level = np.quantile(phi[sdf <= 0], 1 - porosity)
+        np.maximum(phi - level, sdf * (2 * np.pi / cell))
+
+    def scipy_cleanup():  # both phases labelled, as our islands stage does
+        ndimage.label(field <= 0)
+        ndimage.label(field > 0)
+
+    timed("field", "NumPy (separable, level as a quantile)", numpy_field)
+    timed("islands", "SciPy ndimage.label, solid and void", scipy_cleanup)
+    timed("mesh", "scikit-image marching_cubes", lambda: marching_cubes(field, 0.0))
+    try:
+        from vtkmodules.util.numpy_support import numpy_to_vtk
+        from vtkmodules.vtkCommonDataModel import vtkImageData
+        from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
+
+        def vtk_mesh():
+            img = vtkImageData()
+            img.SetDimensions(field.shape[2], field.shape[1], field.shape[0])
+            img.GetPointData().SetScalars(numpy_to_vtk(field.ravel(), deep=False))
+            fe = vtkFlyingEdges3D()
+            fe.SetInputData(img)
+            fe.SetValue(0, 0.0)
+            fe.ComputeNormalsOff()
+            fe.ComputeGradientsOff()
+            fe.ComputeScalarsOff()
+            fe.Update()
+
+        timed("mesh", "VTK vtkFlyingEdges3D", vtk_mesh)
+    except ImportError:
+        pass
+
+    def trimesh_checks():
+        m = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+        _ = (m.is_watertight, m.is_winding_consistent, m.euler_number, m.body_count)
+        _ = (m.area, m.volume)
+
+    timed("measure", "trimesh checks (watertight, winding, Euler, bodies, area, volume)",
+          trimesh_checks)  # fmt: skip
+    timed("write", "trimesh STL export",
+          lambda: trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(
+              tmp / "t.stl"))  # fmt: skip
+    return out
+
+
+def per_stage(nodes: list[int], repeat: int) -> None:
+    """Each of our stages (best of ``repeat`` whole runs) against the fastest library doing it
+    (best of ``repeat``), in this process, on the same input."""
+    from scaffold.design.specs import Domain, Grid, Lattice
+    from scaffold.generation.generate import generate
+    from scaffold.io.mesh import export_mesh
+
+    tmp = Path(tempfile.mkdtemp())
+    print("| nodes | stage | ours s | fastest library s (which) | ours / fastest | others s |")
+    print("|---|---|---|---|---|---|")
+    for n in nodes:
+        domain = Domain.box(10.0, 10.0, 10.0)
+        grid = Grid.covering(domain, voxel=10.0 / (n - 3))
+        lattice = Lattice(surface="gyroid", porosity=0.7, cell_size=2.5)
+        our: dict[str, float] = {}
+        for _ in range(repeat):
+            result = generate(lattice, domain, grid)
+            t = time.perf_counter()
+            export_mesh(result.mesh, tmp / "o.stl")
+            st = {**result.report["timings_s"], "write": time.perf_counter() - t}
+            our = {k: min(v, our.get(k, v)) for k, v in st.items()}
+        from scaffold.fields.solid import solid_field
+
+        field = solid_field(lattice, domain, grid, level=result.report["level"]).numpy()
+        lib: dict[str, dict[str, float]] = {}
+        for _ in range(repeat):
+            for stage, runs in _library_stages(n, field, result.mesh, tmp).items():
+                for name, sec in runs.items():
+                    lib.setdefault(stage, {})[name] = min(sec, lib.get(stage, {}).get(name, sec))
+        del field, result
+        for stage in ("field", "islands", "mesh", "measure", "write"):
+            runs = lib[stage]
+            name = min(runs, key=runs.get)
+            others = "; ".join(f"{k} {v:.2f}" for k, v in runs.items() if k != name)
+            print(f"| {n}^3 | {stage} | {our[stage]:.2f} | {runs[name]:.2f} ({name}) | "
+                  f"{our[stage] / runs[name]:.2f} | {others} |", flush=True)  # fmt: skip
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--nodes", type=int, nargs="+", default=[128, 200])
@@ -270,6 +391,11 @@ def main():
         "--hide-vtk", action="store_true", help="VTK unimportable, as on a plain install"
     )
     ap.add_argument("--mesher", default=None, help="marching-cubes backend for ours")
+    ap.add_argument(
+        "--stages",
+        action="store_true",
+        help="each of our stages against the fastest library doing it, same input (issue 21)",
+    )
     args = ap.parse_args()
     if args.hide_vtk:
         import sys
@@ -289,6 +415,14 @@ def main():
         fresh(args.nodes, args.repeat, hide_vtk=args.hide_vtk, mesher=args.mesher)
         return
     ours(48, Path(tempfile.mkdtemp()) / "warm.stl", mesher=args.mesher)  # warm Warp's cache
+    if args.stages:
+        print(
+            f"# generate per stage vs libraries — {platform.processor() or platform.machine()}, "
+            f"warp {wp.__version__}, warp-scaffold {scaffold.__version__}, "
+            f"{time.strftime('%Y-%m-%d')}"
+        )
+        per_stage(args.nodes, args.repeat)
+        return
     if args.domain_cost:
         print(
             "# STL domain vs analytic domain vs naive — "

@@ -120,3 +120,12 @@ def test_gyroid_and_schwarz_p_symmetries():
     np.testing.assert_allclose(p(y, z, x), p(x, y, z), atol=1e-12)
     # gyroid is invariant under the cyclic permutation x -> y -> z
     np.testing.assert_allclose(g(y, z, x), g(x, y, z), atol=1e-12)
+
+
+def test_every_surface_but_the_periodic_one_is_separable():
+    """The CPU's row sweep reads a separable surface's x terms from a column table; a surface
+    without its ``combine`` form would silently take the slower per-node path."""
+    from kernels.surfaces import SEPARABLE, SURFACES
+
+    assert set(SEPARABLE) == set(SURFACES) - {"periodic"}
+    assert set(SEPARABLE) == set(NUMPY_SURFACES)

@@ -296,26 +296,10 @@ def _library_stages(
     timed("field", "NumPy (separable, level as a quantile)", numpy_field)
     timed("islands", "SciPy ndimage.label, solid and void", scipy_cleanup)
     timed("mesh", "scikit-image marching_cubes", lambda: marching_cubes(field, 0.0))
-    try:
-        from vtkmodules.util.numpy_support import numpy_to_vtk
-        from vtkmodules.vtkCommonDataModel import vtkImageData
-        from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
+    from scaffold.meshing.marching_cubes import MESHERS, vtk_available
 
-        def vtk_mesh():
-            img = vtkImageData()
-            img.SetDimensions(field.shape[2], field.shape[1], field.shape[0])
-            img.GetPointData().SetScalars(numpy_to_vtk(field.ravel(), deep=False))
-            fe = vtkFlyingEdges3D()
-            fe.SetInputData(img)
-            fe.SetValue(0, 0.0)
-            fe.ComputeNormalsOff()
-            fe.ComputeGradientsOff()
-            fe.ComputeScalarsOff()
-            fe.Update()
-
-        timed("mesh", "VTK vtkFlyingEdges3D", vtk_mesh)
-    except ImportError:
-        pass
+    if vtk_available():  # flying edges on all cores, triangles out as arrays
+        timed("mesh", "VTK vtkFlyingEdges3D", lambda: MESHERS["vtk"](field))
 
     def trimesh_checks():
         m = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)

@@ -69,6 +69,13 @@ def axis_table_kernel(
     table[k] = axis_terms(q[0])
 
 
+@wp.func
+def row_axis_terms(i: int, j: int, origin: wp.vec3, spacing: wp.vec3, inv_cell: wp.vec3):
+    """:func:`kernels.surfaces.axis_terms` of grid row ``(i, j)``'s ``Y`` and ``Z``."""
+    q = wp.cw_mul(node_position(i, j, 0, origin, spacing), inv_cell) * TWO_PI
+    return axis_terms(q[1]), axis_terms(q[2])
+
+
 def sweeps_table(surface: str, rows: bool) -> bool:
     """Whether a grid kernel of ``surface`` reads the x terms from :func:`axis_table_kernel`'s
     table: on the CPU's rows (``rows``) for a separable surface."""
@@ -117,9 +124,7 @@ def solid_field_kernel(surface: str, kind: str, domain: str, rows: bool = False)
     ):
         t, j, k0 = wp.tid()
         if wp.static(table):
-            q0 = wp.cw_mul(node_position(t + z0, j, 0, origin, spacing), inv_cell) * TWO_PI
-            ay = axis_terms(q0[1])
-            az = axis_terms(q0[2])
+            ay, az = row_axis_terms(t + z0, j, origin, spacing, inv_cell)
             for k in range(field.shape[2]):
                 p = node_position(t + z0, j, k, origin, spacing)
                 f = wp.static(solid)(wp.static(combine)(xaxis[k], ay, az), level)
@@ -270,9 +275,7 @@ def lattice_terms_kernel(surface: str, kind: str, domain: str, rows: bool = Fals
     ):
         t, j, k0 = wp.tid()
         if wp.static(table):
-            q0 = wp.cw_mul(node_position(t + z0, j, 0, origin, spacing), inv_cell) * TWO_PI
-            ay = axis_terms(q0[1])
-            az = axis_terms(q0[2])
+            ay, az = row_axis_terms(t + z0, j, origin, spacing, inv_cell)
             for k in range(lattice.shape[2]):
                 p = node_position(t + z0, j, k, origin, spacing)
                 phi = wp.static(combine)(xaxis[k], ay, az)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -281,11 +282,12 @@ def test_interrupt_between_the_renames_leaves_the_old_pair(tmp_path, capsys, mon
     real = os.replace
     calls = []
 
-    def replace(src, dst):
-        calls.append(dst)
+    def replace(src, dst):  # os.replace is patched everywhere: act on the pair's renames only
         real(src, dst)
-        if len(calls) == 1:
-            raise KeyboardInterrupt
+        if Path(dst) in (out, rep):
+            calls.append(dst)
+            if len(calls) == 1:
+                raise KeyboardInterrupt
 
     monkeypatch.setattr(files.os, "replace", replace)
     rc = main([*SMALL, "-o", str(out), "--report", str(rep)])
@@ -303,9 +305,10 @@ def test_sigint_during_the_renames_is_held_until_both_are_in_place(tmp_path, cap
     out, rep = _old_pair(tmp_path)
     real = os.replace
 
-    def replace(src, dst):
+    def replace(src, dst):  # not for other renames (a calibration stored on the way)
         real(src, dst)
-        os.kill(os.getpid(), signal.SIGINT)
+        if Path(dst) in (out, rep):
+            os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(files.os, "replace", replace)
     rc = main([*SMALL, "-o", str(out), "--report", str(rep)])

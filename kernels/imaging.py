@@ -494,3 +494,38 @@ def paint_spheres_level(
                     done = paint_block(m, bz, by, bx, c, r2, radius, spacing, radius_map)
                     if done != none:
                         wp.atomic_and(free, bz, by, bx, ~done)
+
+
+@wp.kernel
+def glcm_pairs_kernel(
+    q: wp.array3d(dtype=wp.int32),
+    offsets: wp.array2d(dtype=int),
+    n: int,
+    n_src: int,
+    per_slice: int,
+    counts: wp.array(dtype=wp.int64),
+):
+    """Ordered grey-level pair counts: ``counts[s, m, q[p], q[p + o_m]] += 1`` for every source
+    voxel ``p`` in a slice below ``n_src`` whose partner ``p + o_m`` lies in the volume.
+
+    One thread per source row ``(z, y)``, launched over ``(n_src, Y)``. ``offsets`` (M, 3)
+    ``(dz, dy, dx)`` with ``dz >= 0``; ``counts`` is the flat C-order view of ``(S, M, n, n)``
+    where ``s`` is the source slice if ``per_slice`` (``S = n_src``), else 0 (``S = 1``). Grey
+    levels in ``0 .. n - 1`` (an extra level for voxels outside a mask is the caller's to drop).
+    CPU only: the counts are plain increments, right where a launch runs on one thread, as a
+    Warp CPU launch does.
+    """
+    i, j = wp.tid()
+    nz = q.shape[0]
+    ny = q.shape[1]
+    nx = q.shape[2]
+    s = wp.where(per_slice != 0, i, 0)
+    for m in range(offsets.shape[0]):
+        a = i + offsets[m, 0]
+        b = j + offsets[m, 1]
+        dx = offsets[m, 2]
+        base = (s * offsets.shape[0] + m) * n * n
+        if a < nz and b >= 0 and b < ny:
+            for k in range(wp.max(0, -dx), wp.min(nx, nx - dx)):
+                c = base + q[i, j, k] * n + q[a, b, k + dx]
+                counts[c] = counts[c] + wp.int64(1)

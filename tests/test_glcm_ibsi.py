@@ -316,3 +316,37 @@ def test_per_slice_results_of_slabs_merge_to_the_whole_volume(aggregation):
             assert merged[key] == value or (value != value and merged[key] != merged[key]), key
     with pytest.raises(ValueError, match="merge their counts with merge_glcm_counts"):
         merge_glcm_features([glcm_features(img, levels=4, aggregation="2.5d-merged")])
+
+
+@pytest.mark.parametrize("mode", ["2d", "3d"])
+def test_glcm_counts_are_a_brute_force_count_of_the_pairs(mode):
+    """Every (source, source + offset) pair inside the volume and the mask, counted one by one
+    in Python, and symmetrised: the counts the kernel gives, for two distances, a mask and a
+    volume of several blocks' worth of slices."""
+    import itertools
+
+    from scaffold.imaging import texture
+    from scaffold.imaging.texture import glcm_counts, glcm_offsets
+
+    rng = np.random.default_rng(7)
+    img = rng.integers(0, 5, (7, 9, 11))
+    mask = rng.random(img.shape) > 0.2
+    old = texture._BLOCK_VOXELS
+    texture._BLOCK_VOXELS = 2 * 9 * 11  # blocks of two source slices
+    try:
+        got = glcm_counts(img, levels=5, distances=(1, 2), mask=mask, mode=mode).counts
+    finally:
+        texture._BLOCK_VOXELS = old
+    _, offsets = glcm_offsets(distances=(1, 2), mode=mode)
+    shape = (img.shape[0],) if mode == "2d" else ()
+    want = np.zeros((*shape, *offsets.shape[:2], 5, 5), np.int64)
+    for (di, row), z, y, x in itertools.product(enumerate(offsets), *map(range, img.shape)):
+        for ai, (dz, dy, dx) in enumerate(row):
+            a, b, c = z + dz, y + dy, x + dx
+            if not (a < img.shape[0] and 0 <= b < img.shape[1] and 0 <= c < img.shape[2]):
+                continue
+            if mask[z, y, x] and mask[a, b, c]:
+                at = (z, di, ai) if mode == "2d" else (di, ai)
+                want[(*at, img[z, y, x], img[a, b, c])] += 1
+                want[(*at, img[a, b, c], img[z, y, x])] += 1
+    np.testing.assert_array_equal(got, want)

@@ -59,7 +59,7 @@ DIRECTIONS_3D = (
 """The 13 unit lattice directions ``(dz, dy, dx)`` of a 3-D GLCM (one of each +-pair)."""
 
 _BLOCK_VOXELS = 1 << 22
-"""Source voxels counted at once (bounds the int64 temporaries to tens of MB)."""
+"""Source voxels counted at once (bounds the int32 copy of the grey levels to 16 MB)."""
 
 MODES = ("2d", "3d")
 """Kinds of counts: per slice with in-plane directions, or over the volume in 13 directions."""
@@ -174,30 +174,26 @@ def _check_levels(img: np.ndarray, levels: int) -> int:
     return levels
 
 
-def _pair_counts(q, offset, levels, n_src, per_slice):
-    """Ordered counts of pairs (source, source + offset) whose source slice is below ``n_src``.
+def _pair_counts(q: np.ndarray, offsets: np.ndarray, n: int, n_src: int, per_slice: bool):
+    """Ordered counts of pairs (source, source + offset) whose source slice is below ``n_src``,
+    for each of ``offsets`` (M, 3) ``(dz >= 0, dy, dx)`` (:func:`kernels.imaging.glcm_pairs_kernel`,
+    a Warp CPU pass). ``q`` is (Z, Y, X) int32 in ``0 .. n - 1``; returns (n_src, M, n, n)
+    when ``per_slice`` (pairs within a slice), else (M, n, n), int64."""
+    from kernels.imaging import glcm_pairs_kernel
+    from scaffold.runtime.device import warp
 
-    ``q`` is (Z, Y, X) int64 with ``levels`` marking voxels outside the mask (an extra grey
-    level whose row and column are dropped); ``offset`` has ``dz >= 0``. Returns
-    (n_src, L, L) when ``per_slice`` (pairs within a slice), else (L, L).
-    """
-    nz, ny, nx = q.shape
-    dz, dy, dx = (int(c) for c in offset)
-    n = levels + 1
-    shape = (n_src, n, n) if per_slice else (n, n)
-    z_stop = min(n_src, nz - dz)
-    y0, y1 = max(0, -dy), ny - max(0, dy)
-    x0, x1 = max(0, -dx), nx - max(0, dx)
-    if z_stop <= 0 or y1 <= y0 or x1 <= x0:
-        return np.zeros(shape, dtype=np.int64)[..., :levels, :levels]
-    src = (slice(0, z_stop), slice(y0, y1), slice(x0, x1))
-    dst = (slice(dz, z_stop + dz), slice(y0 + dy, y1 + dy), slice(x0 + dx, x1 + dx))
-    code = q[src] * n
-    code += q[dst]
-    if per_slice:
-        code += (np.arange(z_stop, dtype=np.int64) * (n * n))[:, None, None]
-    counts = np.bincount(code.ravel(), minlength=int(np.prod(shape))).reshape(shape)
-    return counts[..., :levels, :levels]
+    wp = warp()
+    counts = np.zeros((n_src if per_slice else 1, len(offsets), n, n), np.int64)
+    if n_src > 0 and q.shape[1] and q.shape[2]:
+        wp.launch(
+            glcm_pairs_kernel, dim=(n_src, q.shape[1]),
+            inputs=[wp.array(q, dtype=wp.int32, device="cpu", copy=False),
+                    wp.array(np.ascontiguousarray(offsets, np.int32), dtype=int, device="cpu"),
+                    n, n_src, int(per_slice)],
+            outputs=[wp.array(counts.reshape(-1), dtype=wp.int64, device="cpu", copy=False)],
+            device="cpu",
+        )  # fmt: skip
+    return counts if per_slice else counts[0]
 
 
 def glcm_counts(
@@ -268,16 +264,15 @@ def glcm_counts(
     block = max(1, _BLOCK_VOXELS // max(1, img.shape[1] * img.shape[2]))
     dz_max = int(offsets[..., 0].max())
     blocks = []
+    flat = offsets.reshape(-1, 3)
     for z0 in range(0, n_src, block):
         z1 = min(z0 + block, n_src)
         z2 = min(z1 + dz_max, img.shape[0])
-        q = img[z0:z2].astype(np.int64)
+        q = img[z0:z2].astype(np.int32)
         if mask is not None:
             q[~mask[z0:z2]] = levels  # outside: an extra level, dropped from the counts
-        mats = [
-            [_pair_counts(q, off, levels, z1 - z0, per_slice) for off in row] for row in offsets
-        ]
-        blocks.append(np.stack([np.stack(row, axis=-3) for row in mats], axis=-4))
+        c = _pair_counts(q, flat, levels + 1, z1 - z0, per_slice)[..., :levels, :levels]
+        blocks.append(c.reshape(*c.shape[:-3], *offsets.shape[:2], levels, levels))
     counts = np.concatenate(blocks, axis=0) if per_slice else np.sum(blocks, axis=0)
     counts = counts + np.swapaxes(counts, -1, -2)
     return GlcmCounts(

@@ -299,6 +299,7 @@ def test_interrupt_between_the_renames_leaves_the_old_pair(tmp_path, capsys, mon
 def test_sigint_during_the_renames_is_held_until_both_are_in_place(tmp_path, capsys, monkeypatch):
     """A real SIGINT that arrives while the files are renamed comes after both renames."""
     import signal
+    import threading
 
     import scaffold.io.files as files
 
@@ -307,8 +308,8 @@ def test_sigint_during_the_renames_is_held_until_both_are_in_place(tmp_path, cap
 
     def replace(src, dst):  # not for other renames (a calibration stored on the way)
         real(src, dst)
-        if Path(dst) in (out, rep):
-            os.kill(os.getpid(), signal.SIGINT)
+        if Path(dst) in (out, rep):  # to the main thread: a process-directed signal may land
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)  # on another one
 
     monkeypatch.setattr(files.os, "replace", replace)
     rc = main([*SMALL, "-o", str(out), "--report", str(rep)])

@@ -308,11 +308,16 @@ def test_sigint_during_the_renames_is_held_until_both_are_in_place(tmp_path, cap
 
     def replace(src, dst):  # not for other renames (a calibration stored on the way)
         real(src, dst)
-        if Path(dst) in (out, rep):  # to the main thread: a process-directed signal may land
-            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)  # on another one
+        if Path(dst) in (out, rep):
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
 
     monkeypatch.setattr(files.os, "replace", replace)
-    rc = main([*SMALL, "-o", str(out), "--report", str(rep)])
+    # Ctrl-C's usual handler, whatever this process inherited (a background job ignores SIGINT)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        rc = main([*SMALL, "-o", str(out), "--report", str(rep)])
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert rc == 130
     report = json.loads(rep.read_text())
     assert trimesh.load(out).faces.shape[0] == report["triangles"]  # a matching, new pair

@@ -318,6 +318,7 @@ def per_stage(nodes: list[int], repeat: int) -> None:
     """Each of our stages (best of ``repeat`` whole runs) against the fastest library doing it
     (best of ``repeat``), in this process, on the same input."""
     from scaffold.design.specs import Domain, Grid, Lattice
+    from scaffold.fields.solid import solid_field
     from scaffold.generation.generate import generate
     from scaffold.io.mesh import export_mesh
 
@@ -335,8 +336,6 @@ def per_stage(nodes: list[int], repeat: int) -> None:
             export_mesh(result.mesh, tmp / "o.stl")
             st = {**result.report["timings_s"], "write": time.perf_counter() - t}
             our = {k: min(v, our.get(k, v)) for k, v in st.items()}
-        from scaffold.fields.solid import solid_field
-
         field = solid_field(lattice, domain, grid, level=result.report["level"]).numpy()
         lib: dict[str, dict[str, float]] = {}
         for _ in range(repeat):

@@ -723,12 +723,6 @@ class RegionPorosity:
         return lo, hi
 
 
-def region_porosity(field, domain: Domain, grid: Grid, target, region_size) -> RegionPorosity:
-    """Achieved vs target porosity per ``region_size`` box (mm) of the domain."""
-    sums, rs, counts = region_sums(field, domain, grid, target, region_size)
-    return RegionPorosity.from_sums(sums, rs, counts)
-
-
 def region_sums(
     field,
     domain: Domain,
